@@ -1,0 +1,188 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""Line measurement model (seed section 2) and its inverse for landmark initialisation.
+
+A landmark is an infinite line m = (α_w, r_w) in Hessian normal form in the map frame: the points
+p with p·(cos α_w, sin α_w) = r_w, r_w ≥ 0. The laser sits at ``mount = (x_l m, y_l m, φ_l rad)``
+in the robot (base) frame; with a zero mount the model is exactly the seed's
+ẑ = (α_w − θ, r_w − x cos α_w − y sin α_w).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ekf_slam_ros.core.motion import wrap_angle
+
+ZERO_MOUNT = np.zeros(3)
+"""Laser at the robot's origin, facing forward."""
+
+
+def laser_pose(pose: np.ndarray, mount: np.ndarray) -> tuple[float, float, float, float, float]:
+    """Laser position in the map frame and its derivative with respect to θ.
+
+    Parameters
+    ----------
+    pose : (3,) ndarray
+        Robot [x m, y m, θ rad] in the map frame.
+    mount : (3,) ndarray
+        Laser [x_l m, y_l m, φ_l rad] in the robot frame.
+
+    Returns
+    -------
+    tuple of float
+        (x_s, y_s, ∂x_s/∂θ, ∂y_s/∂θ, θ + φ_l): laser position (m), its θ-derivative (m/rad)
+        and the laser heading (rad).
+
+    """
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    xs = pose[0] + mount[0] * c - mount[1] * s
+    ys = pose[1] + mount[0] * s + mount[1] * c
+    dxs = -mount[0] * s - mount[1] * c
+    dys = mount[0] * c - mount[1] * s
+    return float(xs), float(ys), float(dxs), float(dys), float(pose[2] + mount[2])
+
+
+def predict_lines(pose: np.ndarray, landmarks: np.ndarray,
+                  mount: np.ndarray = ZERO_MOUNT
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Predicted observations of map lines in the laser frame, with their Jacobians (seed §2).
+
+    When the predicted r is negative the line is seen from its other side: α̂ += π, r̂ = −r̂ and
+    the r-row of H changes sign. α̂ is wrapped to (−π, π].
+
+    Parameters
+    ----------
+    pose : (3,) ndarray
+        Robot [x m, y m, θ rad] in the map frame.
+    landmarks : (m, 2) ndarray
+        Lines [α_w rad, r_w m] in the map frame.
+    mount : (3,) ndarray
+        Laser [x_l m, y_l m, φ_l rad] in the robot frame.
+
+    Returns
+    -------
+    z_hat : (m, 2) ndarray
+        Predicted [α rad, r m ≥ 0] in the laser frame.
+    H_pose : (m, 2, 3) ndarray
+        ∂ẑ/∂(x, y, θ).
+    H_landmark : (m, 2, 2) ndarray
+        ∂ẑ/∂(α_w, r_w).
+
+    """
+    landmarks = np.asarray(landmarks, dtype=float).reshape(-1, 2)
+    n = landmarks.shape[0]
+    xs, ys, dxs, dys, heading = laser_pose(pose, mount)
+    ca, sa = np.cos(landmarks[:, 0]), np.sin(landmarks[:, 0])
+    alpha = landmarks[:, 0] - heading
+    r = landmarks[:, 1] - xs * ca - ys * sa
+    H_pose = np.zeros((n, 2, 3))
+    H_landmark = np.zeros((n, 2, 2))
+    H_pose[:, 0, 2] = -1.0
+    H_pose[:, 1, 0] = -ca
+    H_pose[:, 1, 1] = -sa
+    H_pose[:, 1, 2] = -(dxs * ca + dys * sa)
+    H_landmark[:, 0, 0] = 1.0
+    H_landmark[:, 1, 0] = xs * sa - ys * ca
+    H_landmark[:, 1, 1] = 1.0
+    flip = r < 0.0
+    if np.any(flip):
+        alpha = np.where(flip, alpha + np.pi, alpha)
+        r = np.abs(r)
+        H_pose[flip, 1, :] *= -1.0
+        H_landmark[flip, 1, :] *= -1.0
+    z_hat = np.column_stack([wrap_angle(alpha), r]) if n else np.zeros((0, 2))
+    return z_hat, H_pose, H_landmark
+
+
+def line_to_map(pose: np.ndarray, z: np.ndarray, mount: np.ndarray = ZERO_MOUNT
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Transform an observed line from the laser frame to the map frame (inverse of §2).
+
+    α_w = α + θ + φ_l, r_w = r + x_s cos α_w + y_s sin α_w; when r_w < 0 the line is normalised
+    (α_w += π, r_w = −r_w) and the r-row of both Jacobians changes sign.
+
+    Parameters
+    ----------
+    pose : (3,) ndarray
+        Robot [x m, y m, θ rad] in the map frame.
+    z : (2,) ndarray
+        Observed [α rad, r m] in the laser frame.
+    mount : (3,) ndarray
+        Laser [x_l m, y_l m, φ_l rad] in the robot frame.
+
+    Returns
+    -------
+    m : (2,) ndarray
+        [α_w rad, r_w m ≥ 0] in the map frame.
+    J_pose : (2, 3) ndarray
+        ∂m/∂(x, y, θ) (the seed's J_Tlw J_T).
+    J_z : (2, 2) ndarray
+        ∂m/∂(α, r) (the seed's J_z).
+
+    """
+    xs, ys, dxs, dys, heading = laser_pose(pose, mount)
+    alpha_w = z[0] + heading
+    ca, sa = np.cos(alpha_w), np.sin(alpha_w)
+    r_w = z[1] + xs * ca + ys * sa
+    dr_dalpha = -xs * sa + ys * ca
+    J_pose = np.array([[0.0, 0.0, 1.0],
+                       [ca, sa, dxs * ca + dys * sa + dr_dalpha]])
+    J_z = np.array([[1.0, 0.0],
+                    [dr_dalpha, 1.0]])
+    if r_w < 0.0:
+        alpha_w += np.pi
+        r_w = -r_w
+        J_pose[1] *= -1.0
+        J_z[1] *= -1.0
+    return np.array([wrap_angle(alpha_w), r_w]), J_pose, J_z
+
+
+def points_to_map(pose: np.ndarray, points: np.ndarray,
+                  mount: np.ndarray = ZERO_MOUNT) -> np.ndarray:
+    """Transform points from the laser frame to the map frame.
+
+    Parameters
+    ----------
+    pose : (3,) ndarray
+        Robot [x m, y m, θ rad] in the map frame.
+    points : (k, 2) ndarray
+        Points (m) in the laser frame.
+    mount : (3,) ndarray
+        Laser [x_l m, y_l m, φ_l rad] in the robot frame.
+
+    Returns
+    -------
+    (k, 2) ndarray
+        The points (m) in the map frame.
+
+    """
+    xs, ys, _, _, heading = laser_pose(pose, mount)
+    c, s = np.cos(heading), np.sin(heading)
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    return np.column_stack([xs + c * pts[:, 0] - s * pts[:, 1],
+                            ys + s * pts[:, 0] + c * pts[:, 1]])
+
+
+def extent_along_line(landmark: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Interval covered by points projected on a line's direction.
+
+    The direction is t = (−sin α, cos α); the coordinate of p is t·p, 0 at the foot of the
+    normal from the origin.
+
+    Parameters
+    ----------
+    landmark : (2,) ndarray
+        [α rad, r m] of the line, in the points' frame.
+    points : (k, 2) ndarray
+        Points (m), e.g. a segment's endpoints.
+
+    Returns
+    -------
+    (2,) ndarray
+        [t_min m, t_max m].
+
+    """
+    t = np.asarray(points, dtype=float).reshape(-1, 2) @ np.array(
+        [-np.sin(landmark[0]), np.cos(landmark[0])])
+    return np.array([t.min(), t.max()])

@@ -1,0 +1,235 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""Differential-drive motion model (seed section 1): prediction, Jacobians and noise.
+
+State layout: ``x = [x, y, θ, α_1, r_1, ..., α_m, r_m]`` in the map frame, with the robot pose in
+the first :data:`POSE_DIM` entries. Control ``u = (Δs_l, Δs_r)``: the distances (m) travelled by
+the left and right wheels since the last prediction.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+POSE_DIM = 3
+"""Number of robot pose entries at the head of the state vector."""
+
+
+def wrap_angle(angle):
+    """Wrap an angle (or an array of angles) to (−π, π].
+
+    Parameters
+    ----------
+    angle : float or ndarray
+        Angle(s) in rad.
+
+    Returns
+    -------
+    float or ndarray
+        The same angle(s) in (−π, π] rad.
+
+    """
+    wrapped = np.pi - np.mod(np.pi - np.asarray(angle, dtype=float), 2.0 * np.pi)
+    if np.ndim(wrapped) == 0:
+        return float(wrapped)
+    return wrapped
+
+
+def check_finite(name: str, value) -> None:
+    """Raise a ValueError naming ``name`` when ``value`` holds NaN or ±inf.
+
+    Parameters
+    ----------
+    name : str
+        What the value is, for the message.
+    value : float or array_like
+        The value to check.
+
+    """
+    arr = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f'{name} must be finite, got {arr.tolist()!r}')
+
+
+def predict_pose(pose: np.ndarray, ds_l: float, ds_r: float,
+                 wheel_separation: float) -> np.ndarray:
+    """Move a pose by one differential-drive step (seed §1, midpoint integration).
+
+    ``x += Δs cos(θ + Δθ/2)``, ``y += Δs sin(θ + Δθ/2)``, ``θ += Δθ`` with
+    ``Δs = (Δs_l + Δs_r)/2`` and ``Δθ = (Δs_r − Δs_l)/b``.
+
+    Parameters
+    ----------
+    pose : (3,) ndarray
+        [x m, y m, θ rad] in the map (or odom) frame.
+    ds_l, ds_r : float
+        Left and right wheel travel (m) over the step.
+    wheel_separation : float
+        Distance b (m) between the wheel contact points.
+
+    Returns
+    -------
+    (3,) ndarray
+        The new pose, θ wrapped to (−π, π].
+
+    """
+    ds = 0.5 * (ds_l + ds_r)
+    dth = (ds_r - ds_l) / wheel_separation
+    heading = pose[2] + 0.5 * dth
+    return np.array([pose[0] + ds * math.cos(heading),
+                     pose[1] + ds * math.sin(heading),
+                     wrap_angle(pose[2] + dth)])
+
+
+def motion_jacobians(pose: np.ndarray, ds_l: float, ds_r: float,
+                     wheel_separation: float) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians of :func:`predict_pose` with respect to the pose and the control.
+
+    Parameters
+    ----------
+    pose : (3,) ndarray
+        [x m, y m, θ rad] before the step.
+    ds_l, ds_r : float
+        Left and right wheel travel (m).
+    wheel_separation : float
+        b (m).
+
+    Returns
+    -------
+    F_x : (3, 3) ndarray
+        ∂pose'/∂pose.
+    F_u : (3, 2) ndarray
+        ∂pose'/∂(Δs_l, Δs_r), in m/m and rad/m.
+
+    """
+    b = wheel_separation
+    ds = 0.5 * (ds_l + ds_r)
+    dth = (ds_r - ds_l) / b
+    heading = pose[2] + 0.5 * dth
+    c, s = math.cos(heading), math.sin(heading)
+    F_x = np.array([[1.0, 0.0, -ds * s],
+                    [0.0, 1.0, ds * c],
+                    [0.0, 0.0, 1.0]])
+    F_u = np.array([[0.5 * c + ds * s / (2.0 * b), 0.5 * c - ds * s / (2.0 * b)],
+                    [0.5 * s - ds * c / (2.0 * b), 0.5 * s + ds * c / (2.0 * b)],
+                    [-1.0 / b, 1.0 / b]])
+    return F_x, F_u
+
+
+def motion_noise(ds_l: float, ds_r: float, k: float) -> np.ndarray:
+    """Control noise Q = diag(k|Δs_l|, k|Δs_r|) of seed §1.
+
+    Parameters
+    ----------
+    ds_l, ds_r : float
+        Left and right wheel travel (m).
+    k : float
+        Noise growth (m): the variance (m²) of a wheel's travel per metre travelled.
+
+    Returns
+    -------
+    (2, 2) ndarray
+        Q in m².
+
+    """
+    return np.diag([k * abs(ds_l), k * abs(ds_r)])
+
+
+def propagate_covariance(P: np.ndarray, F_x: np.ndarray, F_u: np.ndarray,
+                         Q: np.ndarray) -> None:
+    """Apply P ← F P Fᵀ + F_u Q F_uᵀ in place, touching only the robot rows and columns.
+
+    With F = blockdiag(F_x, I) the landmark block is unchanged, the robot/landmark block
+    becomes F_x P_rm and the robot block F_x P_rr F_xᵀ + F_u Q F_uᵀ: O(n), not O(n³).
+
+    Parameters
+    ----------
+    P : (3 + 2m, 3 + 2m) ndarray
+        State covariance in the map frame (modified in place, kept symmetric).
+    F_x : (3, 3) ndarray
+        Pose Jacobian.
+    F_u : (3, 2) ndarray
+        Control Jacobian.
+    Q : (2, 2) ndarray
+        Control noise (m²).
+
+    """
+    p = POSE_DIM
+    P_rr = F_x @ P[:p, :p] @ F_x.T + F_u @ Q @ F_u.T
+    P[:p, :p] = 0.5 * (P_rr + P_rr.T)
+    if P.shape[0] > p:
+        P_rm = F_x @ P[:p, p:]
+        P[:p, p:] = P_rm
+        P[p:, :p] = P_rm.T
+
+
+def wheel_travel_from_pose_delta(delta: np.ndarray,
+                                 wheel_separation: float) -> tuple[float, float]:
+    """Wheel travel (Δs_l, Δs_r) that explains a pose increment given in the start frame.
+
+    Inverts the seed's midpoint model: Δθ is the heading change, and Δs the signed chord
+    length (negative when the robot moved backwards). A lateral slip cannot be expressed by a
+    differential drive and is absorbed into the chord.
+
+    Parameters
+    ----------
+    delta : (3,) ndarray
+        [dx m, dy m, dθ rad]: the end pose expressed in the start pose's frame.
+    wheel_separation : float
+        b (m).
+
+    Returns
+    -------
+    tuple of float
+        (Δs_l, Δs_r) in m.
+
+    """
+    dx, dy, dth = float(delta[0]), float(delta[1]), float(wrap_angle(delta[2]))
+    chord = math.hypot(dx, dy)
+    # Forward when the chord points within ±90° of the mid-step heading.
+    if chord > 0.0 and math.cos(math.atan2(dy, dx) - 0.5 * dth) < 0.0:
+        chord = -chord
+    half = 0.5 * wheel_separation * dth
+    return chord - half, chord + half
+
+
+def relative_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pose b expressed in the frame of pose a (a⁻¹ ⊕ b).
+
+    Parameters
+    ----------
+    a, b : (3,) ndarray
+        [x m, y m, θ rad] in a common frame.
+
+    Returns
+    -------
+    (3,) ndarray
+        [dx m, dy m, dθ rad] in a's frame.
+
+    """
+    c, s = math.cos(a[2]), math.sin(a[2])
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    return np.array([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[2] - a[2])])
+
+
+def compose_pose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Pose a ⊕ d: the increment d (in a's frame) applied to a.
+
+    Parameters
+    ----------
+    a : (3,) ndarray
+        [x m, y m, θ rad].
+    d : (3,) ndarray
+        [dx m, dy m, dθ rad] in a's frame.
+
+    Returns
+    -------
+    (3,) ndarray
+        The composed pose in a's parent frame.
+
+    """
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array([a[0] + c * d[0] - s * d[1], a[1] + s * d[0] + c * d[1],
+                     wrap_angle(a[2] + d[2])])
