@@ -1,0 +1,458 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+ROS-free parsers of the real recordings: CARMEN logs, Mines ParisTech runs, SLAM relations.
+
+numpy only (no rclpy, no rosbags), so the replay, the importers, the evaluation and the tests
+share one reading of each file format. The formats are those of ``shared/datasets/README.md``:
+
+- CARMEN ``FLASER`` lines (Radish Intel Research Lab log): 180 beams of 1 degree from -90 deg,
+  raw odometry pose, ``ipc_timestamp`` on the clock of the benchmark relations.
+- Mines ParisTech ``expN.dat`` (CoreSLAM paper): µs stamp, cumulative wheel ticks, 682 Hokuyo
+  URG-04LX ranges in mm.
+- Relations ``t1 t2 dx dy dz roll pitch dyaw`` (Kümmerle et al. 2009 benchmark).
+
+Malformed lines are skipped and counted (``n_skipped``), never fatal: a real log may be cut off
+mid-line. Stamps are kept exactly as recorded, including the ones that go backwards.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+from pathlib import Path
+
+import numpy as np
+
+CARMEN_NO_RETURN = 81.83
+"""Range (m) the Intel log's SICK laser writes for "no return"."""
+
+CARMEN_NO_RETURN_THRESHOLD = 81.8
+"""Ranges (m) at or above this are the no-return code and become +inf."""
+
+CARMEN_RANGE_MAX = 50.0
+"""
+Physical maximum range (m) given to the Intel scans.
+
+The SICK LMS of the Intel log reports 81.83 m for "no return"; its real returns in this log are
+0.23..24.25 m, and the dataset README quotes ~50 m as the reach. 50 m sits well above every real
+return and well below the no-return code, so REP-117 consumers (``r > range_max`` is invalid)
+keep every real return and drop only the code (which the parser maps to +inf anyway).
+"""
+
+CARMEN_RANGE_MIN = 0.1
+"""Minimum valid range (m) of the Intel scans; the log's smallest real return is 0.23 m."""
+
+MINES_TICKS_PER_TURN = 2000
+"""Encoder ticks per wheel revolution of the Mines ParisTech robot."""
+
+MINES_WHEEL_RADIUS = 0.077
+"""Wheel radius (m) of the Mines ParisTech robot."""
+
+MINES_WHEEL_SEPARATION = 0.33
+"""Distance (m) between the wheel contact points of the Mines ParisTech robot."""
+
+MINES_N_BEAMS = 682
+"""Number of ranges in one Mines scan (tokens 24..705)."""
+
+MINES_FIRST_RANGE_TOKEN = 24
+"""Index of the first range token in a Mines line."""
+
+MINES_ANGLE_MIN = -math.radians(120.0)
+"""Angle (rad) of the first Mines beam, in the laser frame (counter-clockwise, x forward)."""
+
+MINES_ANGLE_INCREMENT = 2.0 * math.pi / 1024.0
+"""
+Angle (rad) between Mines beams: the URG-04LX's true step of 360/1024 deg.
+
+The Hokuyo URG-04LX divides a turn into 1024 steps, so 682 beams cover 682 * 360/1024 ≈ 239.8 deg
+(first to last beam centre: 681 steps ≈ 239.4 deg). The nominal 240/681 deg step would be 0.4%
+too wide and bend long corridors.
+"""
+
+MINES_RANGE_MIN = 0.02
+"""Minimum valid range (m) of the URG-04LX; readings below 20 mm are its error codes."""
+
+MINES_RANGE_MAX = 5.6
+"""Maximum range (m) of the URG-04LX (the runs' longest return is 5.58 m)."""
+
+MINES_ERROR_CODE_MAX_MM = 20.0
+"""Mines readings (mm) below this are "no return" (0) or URG error codes (1..19), not ranges."""
+
+
+def _freeze(*arrays: np.ndarray) -> None:
+    for array in arrays:
+        array.setflags(write=False)
+
+
+@dataclass(frozen=True)
+class CarmenLog:
+    """
+    The FLASER scans of a CARMEN log.
+
+    Parameters
+    ----------
+    stamps : (n,) ndarray
+        ``ipc_timestamp`` of each scan (s), as recorded (may go backwards).
+    ranges : (n, k) ndarray
+        Ranges (m) in the laser frame; the no-return code (>= 81.8 m) is +inf.
+    odom : (n, 3) ndarray
+        Raw wheel-odometry pose [x m, y m, θ rad] in the odometry frame (the ``odom_*`` fields).
+    angle_min : float
+        Angle (rad) of the first beam; -π/2 (right), counter-clockwise.
+    angle_increment : float
+        Angle (rad) between beams; π/180 for the 180-beam log.
+    range_min, range_max : float
+        Valid range interval (m); see :data:`CARMEN_RANGE_MAX` for the choice.
+    n_skipped : int
+        Number of FLASER lines skipped as malformed.
+
+    """
+
+    stamps: np.ndarray
+    ranges: np.ndarray
+    odom: np.ndarray
+    angle_min: float
+    angle_increment: float
+    range_min: float = CARMEN_RANGE_MIN
+    range_max: float = CARMEN_RANGE_MAX
+    n_skipped: int = 0
+
+    def __len__(self) -> int:
+        """Return the number of scans."""
+        return int(self.stamps.shape[0])
+
+    @property
+    def n_beams(self) -> int:
+        """Return the number of beams of a scan."""
+        return int(self.ranges.shape[1])
+
+    @property
+    def angle_max(self) -> float:
+        """Return the angle (rad) of the last beam."""
+        return self.angle_min + (self.n_beams - 1) * self.angle_increment
+
+
+@dataclass(frozen=True)
+class MinesLog:
+    """
+    The scans and wheel encoders of a Mines ParisTech run.
+
+    Parameters
+    ----------
+    stamps : (n,) ndarray
+        Scan stamps (s), token 0 (µs) / 1e6, as recorded.
+    ticks : (n, 2) ndarray of int64
+        Cumulative encoder ticks [left, right].
+    wheel_angles : (n, 2) ndarray
+        Cumulative wheel angles [left rad, right rad] = ticks / 2000 · 2π.
+    ranges : (n, 682) ndarray
+        Ranges (m) in the laser frame; no return (0) and URG error codes (< 20 mm) are +inf.
+    angle_min : float
+        Angle (rad) of the first beam, -120 deg, counter-clockwise.
+    angle_increment : float
+        Angle (rad) between beams, 360/1024 deg (see :data:`MINES_ANGLE_INCREMENT`).
+    range_min, range_max : float
+        Valid range interval (m) of the URG-04LX.
+    wheel_radius : float
+        Wheel radius (m).
+    wheel_separation : float
+        Distance (m) between the wheels.
+    n_skipped : int
+        Number of lines skipped as malformed.
+
+    """
+
+    stamps: np.ndarray
+    ticks: np.ndarray
+    wheel_angles: np.ndarray
+    ranges: np.ndarray
+    angle_min: float = MINES_ANGLE_MIN
+    angle_increment: float = MINES_ANGLE_INCREMENT
+    range_min: float = MINES_RANGE_MIN
+    range_max: float = MINES_RANGE_MAX
+    wheel_radius: float = MINES_WHEEL_RADIUS
+    wheel_separation: float = MINES_WHEEL_SEPARATION
+    n_skipped: int = 0
+
+    def __len__(self) -> int:
+        """Return the number of scans."""
+        return int(self.stamps.shape[0])
+
+    @property
+    def n_beams(self) -> int:
+        """Return the number of beams of a scan."""
+        return int(self.ranges.shape[1])
+
+    @property
+    def angle_max(self) -> float:
+        """Return the angle (rad) of the last beam."""
+        return self.angle_min + (self.n_beams - 1) * self.angle_increment
+
+
+@dataclass(frozen=True)
+class Relations:
+    """
+    Ground-truth relative poses of the SLAM benchmark (Kümmerle et al. 2009).
+
+    Parameters
+    ----------
+    t1, t2 : (n,) ndarray
+        The two stamps (s) of each relation, on the log's ``ipc_timestamp`` clock.
+    delta : (n, 3) ndarray
+        True pose at t2 in the robot frame at t1: [dx m, dy m, dyaw rad].
+    n_skipped : int
+        Number of lines skipped as malformed.
+
+    """
+
+    t1: np.ndarray
+    t2: np.ndarray
+    delta: np.ndarray
+    n_skipped: int = 0
+
+    def __len__(self) -> int:
+        """Return the number of relations."""
+        return int(self.t1.shape[0])
+
+    def subset(self, mask: np.ndarray) -> Relations:
+        """Return the relations selected by a boolean mask or index array."""
+        return Relations(t1=self.t1[mask].copy(), t2=self.t2[mask].copy(),
+                         delta=self.delta[mask].copy(), n_skipped=self.n_skipped)
+
+    def within(self, start: float, end: float) -> Relations:
+        """Return the relations whose two stamps (s) both lie in [start, end]."""
+        lo, hi = min(start, end), max(start, end)
+        inside = ((self.t1 >= lo) & (self.t1 <= hi) & (self.t2 >= lo) & (self.t2 <= hi))
+        return self.subset(inside)
+
+
+def _read_lines(path: str | Path) -> list[str]:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f'no such log file: {path}')
+    with path.open('r', encoding='utf-8', errors='replace') as stream:
+        return stream.readlines()
+
+
+def _floats(tokens: list[str]) -> list[float] | None:
+    try:
+        values = [float(token) for token in tokens]
+    except ValueError:
+        return None
+    if not all(math.isfinite(value) for value in values):
+        return None
+    return values
+
+
+def carmen_angle_increment(n_beams: int) -> float:
+    """
+    Return the beam spacing (rad) of a CARMEN 180-degree scan of ``n_beams`` beams.
+
+    CARMEN's convention: an odd count (181, 361) spans -90..+90 deg inclusive, an even count
+    (180, 360) starts at -90 deg and steps 180/n deg.
+
+    Parameters
+    ----------
+    n_beams : int
+        Number of beams of the scan.
+
+    Returns
+    -------
+    float
+        Angle (rad) between consecutive beams.
+
+    """
+    if n_beams < 2:
+        raise ValueError(f'a scan needs at least 2 beams, got {n_beams}')
+    if n_beams % 2 == 1:
+        return math.pi / (n_beams - 1)
+    return math.pi / n_beams
+
+
+def read_carmen_log(path: str | Path) -> CarmenLog:
+    """
+    Read the FLASER lines of a CARMEN log.
+
+    A FLASER line is ``FLASER n r_1 .. r_n x y theta odom_x odom_y odom_theta ipc_timestamp
+    ipc_hostname logger_timestamp``. Other message types and ``#`` comments are ignored. A FLASER
+    line is skipped (and counted in ``n_skipped``) when it is too short, holds a non-number or
+    non-finite value, or has a beam count different from the first good line.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.clf`` / ``.log`` file.
+
+    Returns
+    -------
+    CarmenLog
+        The scans in file order, stamps as recorded.
+
+    Raises
+    ------
+    FileNotFoundError
+        When ``path`` is not a file.
+    ValueError
+        When the file holds no parseable FLASER line.
+
+    """
+    stamps: list[float] = []
+    ranges: list[list[float]] = []
+    odom: list[list[float]] = []
+    n_beams: int | None = None
+    n_skipped = 0
+    for line in _read_lines(path):
+        tokens = line.split()
+        if not tokens or tokens[0] != 'FLASER':
+            continue
+        try:
+            n = int(tokens[1])
+        except (IndexError, ValueError):
+            n_skipped += 1
+            continue
+        # ranges, the laser pose (3), the odometry pose (3) and the ipc stamp are required;
+        # hostname and logger stamp are not used.
+        if n < 2 or len(tokens) < 2 + n + 7 or (n_beams is not None and n != n_beams):
+            n_skipped += 1
+            continue
+        values = _floats(tokens[2:2 + n + 7])
+        if values is None:
+            n_skipped += 1
+            continue
+        n_beams = n
+        ranges.append(values[:n])
+        odom.append(values[n + 3:n + 6])
+        stamps.append(values[n + 6])
+    if n_beams is None:
+        raise ValueError(f'no parseable FLASER line in {path} ({n_skipped} malformed)')
+    ranges_arr = np.asarray(ranges, dtype=float)
+    ranges_arr[ranges_arr >= CARMEN_NO_RETURN_THRESHOLD] = np.inf
+    stamps_arr = np.asarray(stamps, dtype=float)
+    odom_arr = np.asarray(odom, dtype=float)
+    _freeze(stamps_arr, ranges_arr, odom_arr)
+    return CarmenLog(stamps=stamps_arr, ranges=ranges_arr, odom=odom_arr,
+                     angle_min=-0.5 * math.pi, angle_increment=carmen_angle_increment(n_beams),
+                     n_skipped=n_skipped)
+
+
+def read_mines_log(path: str | Path) -> MinesLog:
+    """
+    Read a Mines ParisTech ``expN.dat`` run.
+
+    Token 0 is the stamp (µs), tokens 2 and 3 the cumulative left and right encoder ticks,
+    tokens 24..705 the 682 ranges (mm). A line is skipped (and counted) when it is too short or
+    holds a non-number in those tokens.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.dat`` file.
+
+    Returns
+    -------
+    MinesLog
+        The scans in file order, stamps as recorded.
+
+    Raises
+    ------
+    FileNotFoundError
+        When ``path`` is not a file.
+    ValueError
+        When the file holds no parseable line.
+
+    """
+    end = MINES_FIRST_RANGE_TOKEN + MINES_N_BEAMS
+    stamps: list[float] = []
+    ticks: list[list[float]] = []
+    ranges: list[list[float]] = []
+    n_skipped = 0
+    for line in _read_lines(path):
+        tokens = line.split()
+        if not tokens or tokens[0].startswith('#'):
+            continue
+        if len(tokens) < end:
+            n_skipped += 1
+            continue
+        head = _floats([tokens[0], tokens[2], tokens[3]])
+        scan = _floats(tokens[MINES_FIRST_RANGE_TOKEN:end])
+        if head is None or scan is None:
+            n_skipped += 1
+            continue
+        stamps.append(head[0] * 1e-6)
+        ticks.append(head[1:])
+        ranges.append(scan)
+    if not stamps:
+        raise ValueError(f'no parseable Mines scan line in {path} ({n_skipped} malformed)')
+    stamps_arr = np.asarray(stamps, dtype=float)
+    ticks_arr = np.rint(np.asarray(ticks, dtype=float)).astype(np.int64)
+    wheel_angles = ticks_arr.astype(float) * (2.0 * math.pi / MINES_TICKS_PER_TURN)
+    ranges_mm = np.asarray(ranges, dtype=float)
+    ranges_arr = np.where(ranges_mm < MINES_ERROR_CODE_MAX_MM, np.inf, ranges_mm * 1e-3)
+    _freeze(stamps_arr, ticks_arr, wheel_angles, ranges_arr)
+    return MinesLog(stamps=stamps_arr, ticks=ticks_arr, wheel_angles=wheel_angles,
+                    ranges=ranges_arr, n_skipped=n_skipped)
+
+
+def read_relations(path: str | Path) -> Relations:
+    """
+    Read a relations file ``t1 t2 dx dy dz roll pitch dyaw`` (s, m, rad).
+
+    Only the planar part (dx, dy, dyaw) is kept; dz, roll and pitch are zero in the 2D benchmark.
+    Lines with fewer than 8 numbers are skipped and counted.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.relations`` file.
+
+    Returns
+    -------
+    Relations
+        The relations in file order.
+
+    Raises
+    ------
+    FileNotFoundError
+        When ``path`` is not a file.
+    ValueError
+        When the file holds no parseable relation.
+
+    """
+    rows: list[list[float]] = []
+    n_skipped = 0
+    for line in _read_lines(path):
+        tokens = line.split()
+        if not tokens or tokens[0].startswith('#'):
+            continue
+        values = _floats(tokens[:8]) if len(tokens) >= 8 else None
+        if values is None:
+            n_skipped += 1
+            continue
+        rows.append(values)
+    if not rows:
+        raise ValueError(f'no parseable relation in {path} ({n_skipped} malformed)')
+    table = np.asarray(rows, dtype=float)
+    t1 = table[:, 0].copy()
+    t2 = table[:, 1].copy()
+    delta = table[:, [2, 3, 7]].copy()
+    _freeze(t1, t2, delta)
+    return Relations(t1=t1, t2=t2, delta=delta, n_skipped=n_skipped)
+
+
+def write_relations(path: str | Path, relations: Relations) -> None:
+    """
+    Write relations in the benchmark's format ``t1 t2 dx dy dz roll pitch dyaw``.
+
+    Parameters
+    ----------
+    path : str or Path
+        Output file.
+    relations : Relations
+        The relations; dz, roll and pitch are written as zero.
+
+    """
+    with Path(path).open('w', encoding='utf-8') as stream:
+        for t1, t2, (dx, dy, dyaw) in zip(relations.t1, relations.t2, relations.delta):
+            stream.write(f'{t1:.6f} {t2:.6f} {dx:.6f} {dy:.6f} 0.000000 0.000000 0.000000 '
+                         f'{dyaw:.6f}\n')

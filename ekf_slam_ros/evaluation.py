@@ -1,0 +1,576 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+Trajectory scoring: the relation metric of Kümmerle et al. 2009 and the absolute trajectory error.
+
+``ekf_slam_eval relations TRAJECTORY.tum RELATIONS [--json] [--max-dt S]`` scores an estimated
+trajectory against benchmark relations; ``ekf_slam_eval ate TRAJ.tum GT [--json]`` gives the
+absolute trajectory error after an SE(2) alignment, GT being a TUM file or a bag with
+``/ground_truth``. Both are also pure functions (:func:`relation_errors`,
+:func:`absolute_trajectory_error`) on numpy arrays.
+
+Relation metric (Kümmerle et al., "On measuring the accuracy of SLAM algorithms", Autonomous
+Robots 27:397-407, 2009): for each relation (t1, t2, true δ) the estimated relative pose is
+``δ̂ = T(t1)⁻¹ · T(t2)`` and the error ``e = δ⁻¹ · δ̂``; the score is the mean and the population
+standard deviation of ``|translation(e)|`` (m) and ``|rotation(e)|`` (deg) over the scored
+relations.
+
+Stamp matching: the Intel relations are stamped with the ``ipc_timestamp`` of scans (every
+relation stamp inside the log equals a scan stamp to the microsecond), and a trajectory holds one
+pose per processed scan stamped with that scan's header stamp. So each relation stamp is matched
+to the nearest trajectory stamp, and accepted only within ``max_dt`` (default 1 ms); a relation
+with a stamp outside the trajectory or without a pose within ``max_dt`` is skipped and counted,
+never interpolated (an interpolated pose would be scored as if the estimator had produced it).
+Where a trajectory repeats a stamp, its last pose (the latest estimate) is used.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import asdict, dataclass
+import json
+import math
+from pathlib import Path
+import sys
+from typing import NamedTuple
+
+from ekf_slam_ros.datasets import read_relations, Relations
+import numpy as np
+
+DEFAULT_MAX_DT = 1e-3
+"""Default tolerance (s) between a relation stamp and the trajectory stamp it is matched to."""
+
+DEFAULT_ATE_MAX_DT = 0.02
+"""Default tolerance (s) between an estimated and a ground-truth stamp in the ATE."""
+
+
+class Trajectory(NamedTuple):
+    """
+    A planar trajectory.
+
+    Parameters
+    ----------
+    stamps : (n,) ndarray
+        Stamps (s), in file order.
+    poses : (n, 3) ndarray
+        [x m, y m, θ rad] in the trajectory's fixed frame (map or odom).
+
+    """
+
+    stamps: np.ndarray
+    poses: np.ndarray
+
+
+@dataclass(frozen=True)
+class RelationScore:
+    """
+    The relation metric of one trajectory.
+
+    Parameters
+    ----------
+    n_scored : int
+        Relations whose two stamps were matched to trajectory poses.
+    n_skipped : int
+        Relations left out (a stamp with no trajectory pose within ``max_dt``).
+    translation_mean, translation_std : float
+        Mean and population std of ``|translation(e)|`` (m); NaN when nothing was scored.
+    rotation_mean_deg, rotation_std_deg : float
+        Mean and population std of ``|rotation(e)|`` (deg); NaN when nothing was scored.
+    translation_errors : (n_scored,) ndarray
+        ``|translation(e)|`` (m) of each scored relation, in relation order.
+    rotation_errors_deg : (n_scored,) ndarray
+        ``|rotation(e)|`` (deg) of each scored relation.
+    scored : (n_relations,) ndarray of bool
+        Which relations were scored.
+
+    """
+
+    n_scored: int
+    n_skipped: int
+    translation_mean: float
+    translation_std: float
+    rotation_mean_deg: float
+    rotation_std_deg: float
+    translation_errors: np.ndarray
+    rotation_errors_deg: np.ndarray
+    scored: np.ndarray
+
+    def summary(self) -> dict[str, float | int]:
+        """Return the scalar fields as a JSON-ready dict."""
+        fields = asdict(self)
+        return {key: value for key, value in fields.items() if not isinstance(value, np.ndarray)}
+
+
+@dataclass(frozen=True)
+class AteScore:
+    """
+    Absolute trajectory error after an SE(2) alignment.
+
+    Parameters
+    ----------
+    n_matched : int
+        Estimated poses matched to a ground-truth pose.
+    rmse, mean, median, std, max : float
+        Statistics of the position error (m) after alignment (population std).
+    rotation_rmse_deg : float
+        RMS of the heading error (deg) after alignment.
+    alignment : (3,) ndarray
+        The SE(2) transform [x m, y m, θ rad] applied to the estimate (ground-truth frame ←
+        estimate frame); zeros when not aligned.
+    errors : (n_matched,) ndarray
+        Position error (m) of each matched pose.
+
+    """
+
+    n_matched: int
+    rmse: float
+    mean: float
+    median: float
+    std: float
+    max: float  # noqa: A003 - the statistic's name, as in evo
+    rotation_rmse_deg: float
+    alignment: np.ndarray
+    errors: np.ndarray
+
+    def summary(self) -> dict[str, float | int | list[float]]:
+        """Return the scalar fields and the alignment as a JSON-ready dict."""
+        out: dict[str, float | int | list[float]] = {
+            key: value for key, value in asdict(self).items()
+            if not isinstance(value, np.ndarray)}
+        out['alignment'] = [float(v) for v in self.alignment]
+        return out
+
+
+def wrap(angle: np.ndarray) -> np.ndarray:
+    """
+    Wrap angles to (−π, π].
+
+    Parameters
+    ----------
+    angle : ndarray
+        Angles (rad), any shape.
+
+    Returns
+    -------
+    ndarray
+        The same angles in (−π, π] rad.
+
+    """
+    return np.pi - np.mod(np.pi - np.asarray(angle, dtype=float), 2.0 * np.pi)
+
+
+def relative_poses(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """
+    Return the poses b expressed in the frames of the poses a (a⁻¹ · b), row by row.
+
+    Parameters
+    ----------
+    a, b : (n, 3) ndarray
+        [x m, y m, θ rad] in a common frame.
+
+    Returns
+    -------
+    (n, 3) ndarray
+        [dx m, dy m, dθ rad] in each a's frame, dθ wrapped to (−π, π].
+
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap(b[..., 2] - a[..., 2])], axis=-1)
+
+
+def yaw_from_quaternion(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray,
+                        qw: np.ndarray) -> np.ndarray:
+    """
+    Return the yaw (rad) of quaternions (rotation about z of the ZYX Euler angles).
+
+    Parameters
+    ----------
+    qx, qy, qz, qw : ndarray
+        Quaternion components, same shape; need not be normalised.
+
+    Returns
+    -------
+    ndarray
+        Yaw (rad) in (−π, π].
+
+    """
+    # w² + x² − y² − z² instead of 1 − 2(y² + z²): the same for unit quaternions, and scale-free.
+    return np.arctan2(2.0 * (qw * qz + qx * qy), qw * qw + qx * qx - qy * qy - qz * qz)
+
+
+def read_tum(path: str | Path) -> Trajectory:
+    """
+    Read a TUM trajectory file ``stamp x y z qx qy qz qw`` as a planar trajectory.
+
+    ``#`` comments and blank lines are ignored; z is dropped, the heading is the yaw of the
+    quaternion.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.tum`` file.
+
+    Returns
+    -------
+    Trajectory
+        Stamps (n,) s and poses (n, 3) [x m, y m, θ rad], in file order.
+
+    Raises
+    ------
+    FileNotFoundError
+        When ``path`` is not a file.
+    ValueError
+        When a line is not 8 numbers, or the file holds no pose.
+
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f'no such trajectory file: {path}')
+    rows: list[list[float]] = []
+    with path.open('r', encoding='utf-8') as stream:
+        for number, line in enumerate(stream, start=1):
+            text = line.strip()
+            if not text or text.startswith('#'):
+                continue
+            tokens = text.replace(',', ' ').split()
+            try:
+                values = [float(token) for token in tokens]
+            except ValueError as err:
+                raise ValueError(f'{path}:{number}: expected 8 numbers '
+                                 f'"stamp x y z qx qy qz qw", got {text!r}') from err
+            if len(values) != 8:
+                raise ValueError(f'{path}:{number}: expected 8 numbers '
+                                 f'"stamp x y z qx qy qz qw", got {len(values)}')
+            rows.append(values)
+    if not rows:
+        raise ValueError(f'no pose in trajectory file {path}')
+    table = np.asarray(rows, dtype=float)
+    yaw = yaw_from_quaternion(table[:, 4], table[:, 5], table[:, 6], table[:, 7])
+    return Trajectory(stamps=table[:, 0].copy(),
+                      poses=np.column_stack([table[:, 1], table[:, 2], yaw]))
+
+
+def read_trajectory(path: str | Path, *, topic: str = '/ground_truth') -> Trajectory:
+    """
+    Read a trajectory from a TUM file or from a rosbag2 bag's odometry topic.
+
+    Parameters
+    ----------
+    path : str or Path
+        A TUM file, or a bag folder (holding ``metadata.yaml``).
+    topic : str, keyword-only
+        For a bag: the ``nav_msgs/msg/Odometry`` topic to read, by header stamp.
+
+    Returns
+    -------
+    Trajectory
+        Stamps (n,) s and poses (n, 3) [x m, y m, θ rad].
+
+    """
+    path = Path(path)
+    if not (path / 'metadata.yaml').is_file():
+        return read_tum(path)
+    from ekf_slam_ros import bagio
+    stamps: list[float] = []
+    poses: list[np.ndarray] = []
+    for _, _, msg in bagio.read_messages(path, [topic]):
+        stamps.append(bagio.ns_to_sec(bagio.header_ns(msg)))
+        poses.append(bagio.pose_from_odometry(msg))
+    if not stamps:
+        raise ValueError(f'bag {path} holds no message on {topic}')
+    return Trajectory(stamps=np.asarray(stamps), poses=np.asarray(poses).reshape(-1, 3))
+
+
+def write_tum(path: str | Path, stamps: np.ndarray, poses: np.ndarray) -> None:
+    """
+    Write a planar trajectory as a TUM file ``stamp x y z qx qy qz qw``.
+
+    Stamps are written with 6 decimals (µs, the resolution of the CARMEN stamps), positions with
+    6, z = 0, and the heading as a quaternion about z.
+
+    Parameters
+    ----------
+    path : str or Path
+        Output file (its folder must exist).
+    stamps : (n,) array_like
+        Stamps (s).
+    poses : (n, 3) array_like
+        [x m, y m, θ rad] in the trajectory's fixed frame.
+
+    """
+    stamps = np.asarray(stamps, dtype=float).reshape(-1)
+    poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+    if stamps.shape[0] != poses.shape[0]:
+        raise ValueError(f'{stamps.shape[0]} stamps but {poses.shape[0]} poses')
+    half = 0.5 * poses[:, 2]
+    table = np.column_stack([stamps, poses[:, 0], poses[:, 1], np.zeros_like(half),
+                             np.zeros_like(half), np.zeros_like(half), np.sin(half),
+                             np.cos(half)])
+    np.savetxt(path, table, fmt=['%.6f'] * 3 + ['%.1f'] * 3 + ['%.9f'] * 2,
+               header='stamp x y z qx qy qz qw')
+
+
+def match_stamps(stamps: np.ndarray, queries: np.ndarray, *,
+                 max_dt: float = DEFAULT_MAX_DT) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Match each query stamp to the nearest trajectory stamp.
+
+    Parameters
+    ----------
+    stamps : (n,) ndarray
+        Trajectory stamps (s), any order (backwards stamps allowed). Of repeated stamps the
+        last one in file order wins.
+    queries : (m,) ndarray
+        Stamps (s) to look up.
+    max_dt : float, keyword-only
+        Largest accepted |query − matched stamp| (s).
+
+    Returns
+    -------
+    index : (m,) ndarray of int
+        Index into ``stamps`` of each match (meaningless where not ``ok``).
+    ok : (m,) ndarray of bool
+        Whether a stamp lay within ``max_dt``.
+
+    """
+    stamps = np.asarray(stamps, dtype=float).reshape(-1)
+    queries = np.asarray(queries, dtype=float).reshape(-1)
+    if stamps.size == 0:
+        return np.zeros(queries.shape, dtype=int), np.zeros(queries.shape, dtype=bool)
+    # Sort stably, then keep the last of each run of equal stamps.
+    order = np.argsort(stamps, kind='stable')
+    sorted_stamps = stamps[order]
+    last = np.append(sorted_stamps[1:] != sorted_stamps[:-1], True)
+    order = order[last]
+    sorted_stamps = sorted_stamps[last]
+    right = np.clip(np.searchsorted(sorted_stamps, queries), 0, sorted_stamps.size - 1)
+    left = np.clip(right - 1, 0, sorted_stamps.size - 1)
+    left_closer = (np.abs(sorted_stamps[left] - queries)
+                   <= np.abs(sorted_stamps[right] - queries))
+    pick = np.where(left_closer, left, right)
+    ok = np.abs(sorted_stamps[pick] - queries) <= max_dt
+    return order[pick], ok
+
+
+def relation_errors(stamps: np.ndarray, poses: np.ndarray, relations: Relations, *,
+                    max_dt: float = DEFAULT_MAX_DT) -> RelationScore:
+    """
+    Score a trajectory with the relation metric of Kümmerle et al. 2009.
+
+    Parameters
+    ----------
+    stamps : (n,) ndarray
+        Trajectory stamps (s), on the relations' clock (the scan header stamps).
+    poses : (n, 3) ndarray
+        Estimated poses [x m, y m, θ rad] in any fixed frame (the metric is frame-free).
+    relations : Relations
+        The ground-truth relations.
+    max_dt : float, keyword-only
+        Largest accepted distance (s) between a relation stamp and its trajectory stamp.
+
+    Returns
+    -------
+    RelationScore
+        Mean and population std of the translational (m) and rotational (deg) errors.
+
+    """
+    poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+    if np.asarray(stamps).reshape(-1).shape[0] != poses.shape[0]:
+        raise ValueError(f'{np.asarray(stamps).size} stamps but {poses.shape[0]} poses')
+    i1, ok1 = match_stamps(stamps, relations.t1, max_dt=max_dt)
+    i2, ok2 = match_stamps(stamps, relations.t2, max_dt=max_dt)
+    scored = ok1 & ok2
+    estimated = relative_poses(poses[i1[scored]], poses[i2[scored]])
+    error = relative_poses(relations.delta[scored], estimated)
+    translation = np.hypot(error[:, 0], error[:, 1])
+    rotation = np.degrees(np.abs(error[:, 2]))
+    n_scored = int(np.count_nonzero(scored))
+
+    def stat(values: np.ndarray, fn) -> float:
+        return float(fn(values)) if values.size else math.nan
+
+    return RelationScore(
+        n_scored=n_scored, n_skipped=int(scored.size - n_scored),
+        translation_mean=stat(translation, np.mean), translation_std=stat(translation, np.std),
+        rotation_mean_deg=stat(rotation, np.mean), rotation_std_deg=stat(rotation, np.std),
+        translation_errors=translation, rotation_errors_deg=rotation, scored=scored)
+
+
+def align_se2(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """
+    Find the rigid planar transform that best maps source points onto target points.
+
+    Least squares (Umeyama 1991 without scale): minimises Σ |R·s_i + t − t_i|².
+
+    Parameters
+    ----------
+    source, target : (n, 2) ndarray
+        Matched points [x m, y m] in their frames; n ≥ 2 and not all equal.
+
+    Returns
+    -------
+    (3,) ndarray
+        [tx m, ty m, θ rad] of the transform target ← source.
+
+    """
+    source = np.asarray(source, dtype=float)
+    target = np.asarray(target, dtype=float)
+    mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
+    ds, dt = source - mu_s, target - mu_t
+    # In the plane the optimal rotation has a closed form: atan2 of the cross/dot sums.
+    theta = math.atan2(float(np.sum(ds[:, 0] * dt[:, 1] - ds[:, 1] * dt[:, 0])),
+                       float(np.sum(ds[:, 0] * dt[:, 0] + ds[:, 1] * dt[:, 1])))
+    c, s = math.cos(theta), math.sin(theta)
+    tx = mu_t[0] - (c * mu_s[0] - s * mu_s[1])
+    ty = mu_t[1] - (s * mu_s[0] + c * mu_s[1])
+    return np.array([tx, ty, theta])
+
+
+def transform_poses(transform: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """
+    Apply a planar transform to poses: ``transform · pose`` row by row.
+
+    Parameters
+    ----------
+    transform : (3,) ndarray
+        [tx m, ty m, θ rad] of target ← source.
+    poses : (n, 3) ndarray
+        [x m, y m, θ rad] in the source frame.
+
+    Returns
+    -------
+    (n, 3) ndarray
+        The poses in the target frame.
+
+    """
+    c, s = math.cos(transform[2]), math.sin(transform[2])
+    poses = np.asarray(poses, dtype=float)
+    return np.column_stack([transform[0] + c * poses[:, 0] - s * poses[:, 1],
+                            transform[1] + s * poses[:, 0] + c * poses[:, 1],
+                            wrap(poses[:, 2] + transform[2])])
+
+
+def absolute_trajectory_error(stamps: np.ndarray, poses: np.ndarray, gt_stamps: np.ndarray,
+                              gt_poses: np.ndarray, *, max_dt: float = DEFAULT_ATE_MAX_DT,
+                              align: bool = True) -> AteScore:
+    """
+    Return the absolute trajectory error of an estimate against ground truth.
+
+    Each estimated pose is matched to the nearest ground-truth stamp within ``max_dt``; the
+    estimate is then aligned to the ground truth by the least-squares SE(2) transform of the
+    matched positions (no scale), and the position errors are summarised.
+
+    Parameters
+    ----------
+    stamps : (n,) ndarray
+        Estimate stamps (s).
+    poses : (n, 3) ndarray
+        Estimated poses [x m, y m, θ rad] in the estimate's fixed frame.
+    gt_stamps : (k,) ndarray
+        Ground-truth stamps (s), same clock.
+    gt_poses : (k, 3) ndarray
+        Ground-truth poses [x m, y m, θ rad] in the ground-truth frame.
+    max_dt : float, keyword-only
+        Largest accepted stamp difference (s) of a match.
+    align : bool, keyword-only
+        Whether to align first (otherwise the frames are taken as equal).
+
+    Returns
+    -------
+    AteScore
+        The error statistics (m) and the alignment used.
+
+    Raises
+    ------
+    ValueError
+        When fewer than 2 poses can be matched.
+
+    """
+    poses = np.asarray(poses, dtype=float).reshape(-1, 3)
+    gt_poses = np.asarray(gt_poses, dtype=float).reshape(-1, 3)
+    index, ok = match_stamps(gt_stamps, stamps, max_dt=max_dt)
+    if np.count_nonzero(ok) < 2:
+        raise ValueError(f'only {int(np.count_nonzero(ok))} estimated poses have a ground-truth '
+                         f'pose within {max_dt} s; need at least 2')
+    est = poses[ok]
+    ref = gt_poses[index[ok]]
+    transform = align_se2(est[:, :2], ref[:, :2]) if align else np.zeros(3)
+    aligned = transform_poses(transform, est)
+    errors = np.hypot(aligned[:, 0] - ref[:, 0], aligned[:, 1] - ref[:, 1])
+    heading = wrap(aligned[:, 2] - ref[:, 2])
+    return AteScore(n_matched=int(errors.size), rmse=float(np.sqrt(np.mean(errors ** 2))),
+                    mean=float(np.mean(errors)), median=float(np.median(errors)),
+                    std=float(np.std(errors)), max=float(np.max(errors)),
+                    rotation_rmse_deg=float(np.degrees(np.sqrt(np.mean(heading ** 2)))),
+                    alignment=transform, errors=errors)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog='ekf_slam_eval', description='Score an estimated trajectory (TUM file).')
+    sub = parser.add_subparsers(dest='command', required=True)
+    rel = sub.add_parser('relations', help='relation metric of Kümmerle et al. 2009')
+    rel.add_argument('trajectory', type=Path, help='estimated trajectory, TUM format')
+    rel.add_argument('relations', type=Path, help='relations file (t1 t2 dx dy dz r p dyaw)')
+    rel.add_argument('--max-dt', type=float, default=DEFAULT_MAX_DT,
+                     help='stamp matching tolerance in s (default %(default)s)')
+    rel.add_argument('--json', action='store_true', help='print the result as JSON')
+    ate = sub.add_parser('ate', help='absolute trajectory error after SE(2) alignment')
+    ate.add_argument('trajectory', type=Path, help='estimated trajectory, TUM format')
+    ate.add_argument('ground_truth', type=Path,
+                     help='ground truth: TUM file, or a bag folder with the --gt-topic')
+    ate.add_argument('--gt-topic', default='/ground_truth',
+                     help='nav_msgs/Odometry topic when the ground truth is a bag '
+                          '(default %(default)s)')
+    ate.add_argument('--max-dt', type=float, default=DEFAULT_ATE_MAX_DT,
+                     help='stamp matching tolerance in s (default %(default)s)')
+    ate.add_argument('--no-align', action='store_true', help='do not align before scoring')
+    ate.add_argument('--json', action='store_true', help='print the result as JSON')
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the ``ekf_slam_eval`` command line; return the exit code."""
+    args = _build_parser().parse_args(argv)
+    try:
+        trajectory = read_tum(args.trajectory)
+        if args.command == 'relations':
+            relations = read_relations(args.relations)
+            score = relation_errors(trajectory.stamps, trajectory.poses, relations,
+                                    max_dt=args.max_dt)
+            result: dict = {'metric': 'relations', **score.summary()}
+            text = (f'relations scored {score.n_scored}, skipped {score.n_skipped}\n'
+                    f'translation {score.translation_mean:.4f} +- {score.translation_std:.4f} m\n'
+                    f'rotation    {score.rotation_mean_deg:.3f} +- '
+                    f'{score.rotation_std_deg:.3f} deg')
+            failed = score.n_scored == 0
+        else:
+            gt = read_trajectory(args.ground_truth, topic=args.gt_topic)
+            ate_score = absolute_trajectory_error(
+                trajectory.stamps, trajectory.poses, gt.stamps, gt.poses, max_dt=args.max_dt,
+                align=not args.no_align)
+            result = {'metric': 'ate', **ate_score.summary()}
+            text = (f'ATE over {ate_score.n_matched} poses: rmse {ate_score.rmse:.4f} m, '
+                    f'mean {ate_score.mean:.4f} m, median {ate_score.median:.4f} m, '
+                    f'max {ate_score.max:.4f} m, heading rmse '
+                    f'{ate_score.rotation_rmse_deg:.3f} deg')
+            failed = False
+    except (OSError, ValueError) as err:
+        print(f'ekf_slam_eval: error: {err}', file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(result, indent=2, allow_nan=True))
+    else:
+        print(text)
+    if failed:
+        print('ekf_slam_eval: error: no relation could be matched to the trajectory '
+              '(check the stamps and --max-dt)', file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,230 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""Relation metric, ATE and TUM files: synthetic trajectories and the Intel reproduction."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from ekf_slam_ros import evaluation
+from ekf_slam_ros.datasets import read_carmen_log, read_relations, Relations
+import numpy as np
+import pytest
+
+
+def _compose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    return np.stack([a[..., 0] + c * d[..., 0] - s * d[..., 1],
+                     a[..., 1] + s * d[..., 0] + c * d[..., 1],
+                     evaluation.wrap(a[..., 2] + d[..., 2])], axis=-1)
+
+
+def _random_walk(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    steps = np.column_stack([rng.uniform(0.0, 0.3, n), rng.normal(0.0, 0.02, n),
+                             rng.normal(0.0, 0.2, n)])
+    poses = np.zeros((n, 3))
+    for i in range(1, n):
+        poses[i] = _compose(poses[i - 1], steps[i])
+    stamps = 1e9 + 0.1 * np.arange(n) + rng.uniform(0.0, 1e-3, n)
+    return stamps, poses
+
+
+def _relations_of(stamps, poses, pairs) -> Relations:
+    i, j = np.asarray(pairs).T
+    return Relations(t1=stamps[i], t2=stamps[j],
+                     delta=evaluation.relative_poses(poses[i], poses[j]))
+
+
+def test_identity_scores_zero() -> None:
+    stamps, poses = _random_walk(200)
+    rng = np.random.default_rng(1)
+    pairs = rng.integers(0, 200, size=(300, 2))
+    score = evaluation.relation_errors(stamps, poses, _relations_of(stamps, poses, pairs))
+    assert score.n_scored == 300 and score.n_skipped == 0
+    assert score.translation_mean == pytest.approx(0.0, abs=1e-9)
+    assert score.rotation_mean_deg == pytest.approx(0.0, abs=1e-7)
+    # the metric is frame-free: a rigid transform of the whole estimate changes nothing
+    moved = evaluation.transform_poses(np.array([5.0, -3.0, 2.0]), poses)
+    again = evaluation.relation_errors(stamps, moved, _relations_of(stamps, poses, pairs))
+    assert again.translation_mean == pytest.approx(0.0, abs=1e-9)
+    assert again.rotation_std_deg == pytest.approx(0.0, abs=1e-7)
+
+
+def test_known_error_pose() -> None:
+    """A relation set off by a known ε from the estimate scores exactly |ε|."""
+    stamps, poses = _random_walk(100, seed=3)
+    pairs = np.column_stack([np.arange(0, 90), np.arange(10, 100)])
+    exact = _relations_of(stamps, poses, pairs)
+    eps = np.array([0.3, -0.4, math.radians(7.0)])
+    # true δ = est δ · ε⁻¹  ⇒  e = δ⁻¹ · est δ = ε
+    eps_inv = evaluation.relative_poses(eps[None, :], np.zeros((1, 3)))[0]
+    shifted = Relations(t1=exact.t1, t2=exact.t2,
+                        delta=_compose(exact.delta, np.broadcast_to(eps_inv, exact.delta.shape)))
+    score = evaluation.relation_errors(stamps, poses, shifted)
+    np.testing.assert_allclose(score.translation_errors, 0.5, atol=1e-9)
+    np.testing.assert_allclose(score.rotation_errors_deg, 7.0, atol=1e-7)
+    assert score.translation_std == pytest.approx(0.0, abs=1e-9)
+
+
+def test_scale_error_straight_line() -> None:
+    """Odometry that over-reads by 10 % on a straight line errs by 0.1 m per metre."""
+    n = 50
+    stamps = 100.0 + 0.2 * np.arange(n)
+    truth = np.column_stack([np.arange(n, dtype=float), np.zeros(n), np.zeros(n)])
+    estimate = truth * np.array([1.1, 1.0, 1.0])
+    pairs = [(i, i + k) for k in (1, 5) for i in range(0, n - k, 7)]
+    score = evaluation.relation_errors(stamps, estimate, _relations_of(stamps, truth, pairs))
+    expected = np.array([0.1 * (j - i) for i, j in pairs])
+    np.testing.assert_allclose(score.translation_errors, expected, atol=1e-9)
+    assert score.translation_mean == pytest.approx(expected.mean())
+    assert score.translation_std == pytest.approx(expected.std())   # population std
+    assert score.rotation_mean_deg == pytest.approx(0.0, abs=1e-9)
+
+
+def test_stamp_matching() -> None:
+    stamps, poses = _random_walk(20, seed=5)
+    rel = _relations_of(stamps, poses, [(0, 5), (2, 7), (3, 9), (4, 12)])
+    t1 = rel.t1.copy()
+    t1[1] += 0.5e-3          # within the 1 ms default
+    t1[2] += 5e-3            # outside it
+    t2 = rel.t2.copy()
+    t2[3] = stamps[-1] + 10.0  # after the trajectory
+    score = evaluation.relation_errors(stamps, poses, Relations(t1=t1, t2=t2, delta=rel.delta))
+    assert score.n_scored == 2 and score.n_skipped == 2
+    np.testing.assert_array_equal(score.scored, [True, True, False, False])
+    loose = evaluation.relation_errors(stamps, poses, Relations(t1=t1, t2=rel.t2,
+                                                                delta=rel.delta), max_dt=0.01)
+    assert loose.n_scored == 4
+
+
+def test_matching_backwards_and_repeated_stamps() -> None:
+    stamps = np.array([10.0, 10.2, 10.1, 10.3, 10.3])
+    poses = np.array([[0, 0, 0], [2, 0, 0], [1, 0, 0], [3, 0, 0], [3.5, 0, 0]], dtype=float)
+    index, ok = evaluation.match_stamps(stamps, np.array([10.1, 10.2, 10.3, 9.0]))
+    assert ok.tolist() == [True, True, True, False]
+    assert index[:3].tolist() == [2, 1, 4]   # last of the repeated stamps wins
+    rel = Relations(t1=np.array([10.0]), t2=np.array([10.1]), delta=np.array([[1.0, 0, 0]]))
+    assert evaluation.relation_errors(stamps, poses, rel).translation_mean == pytest.approx(0.0)
+
+
+def test_nothing_scored_gives_nan() -> None:
+    rel = Relations(t1=np.array([1.0]), t2=np.array([2.0]), delta=np.zeros((1, 3)))
+    score = evaluation.relation_errors(np.array([50.0, 51.0]), np.zeros((2, 3)), rel)
+    assert score.n_scored == 0 and score.n_skipped == 1 and math.isnan(score.translation_mean)
+    with pytest.raises(ValueError):
+        evaluation.relation_errors(np.zeros(3), np.zeros((2, 3)), rel)
+
+
+def test_tum_roundtrip(tmp_path: Path) -> None:
+    stamps, poses = _random_walk(60, seed=7)
+    poses[0, 2] = math.pi - 1e-4
+    poses[1, 2] = -math.pi + 1e-4
+    path = tmp_path / 'traj.tum'
+    evaluation.write_tum(path, stamps, poses)
+    rows = [line.split() for line in path.read_text().splitlines() if not line.startswith('#')]
+    assert len(rows) == 60 and all(len(r) == 8 for r in rows)
+    assert len(rows[0][0].split('.')[1]) >= 6
+    traj = evaluation.read_tum(path)
+    np.testing.assert_allclose(traj.stamps, stamps, atol=1e-6)
+    np.testing.assert_allclose(traj.poses[:, :2], poses[:, :2], atol=1e-6)
+    np.testing.assert_allclose(evaluation.wrap(traj.poses[:, 2] - poses[:, 2]), 0.0, atol=1e-8)
+    bad = tmp_path / 'bad.tum'
+    bad.write_text('1.0 2.0 3.0\n')
+    with pytest.raises(ValueError, match='8 numbers'):
+        evaluation.read_tum(bad)
+
+
+def test_ate_recovers_alignment() -> None:
+    stamps, gt = _random_walk(150, seed=11)
+    transform = np.array([1.5, -2.0, 0.7])
+    # the estimate lives in another frame: est = transform⁻¹ · gt
+    inverse = evaluation.relative_poses(transform[None, :], np.zeros((1, 3)))[0]
+    est = evaluation.transform_poses(inverse, gt)
+    score = evaluation.absolute_trajectory_error(stamps, est, stamps, gt)
+    assert score.n_matched == 150 and score.rmse == pytest.approx(0.0, abs=1e-9)
+    np.testing.assert_allclose(score.alignment, transform, atol=1e-9)
+    unaligned = evaluation.absolute_trajectory_error(stamps, est, stamps, gt, align=False)
+    assert unaligned.rmse > 1.0
+    rng = np.random.default_rng(2)
+    noisy = est + np.column_stack([rng.normal(0, 0.05, (150, 2)), np.zeros(150)])
+    assert evaluation.absolute_trajectory_error(stamps, noisy, stamps, gt).rmse == \
+        pytest.approx(0.05 * math.sqrt(2.0), rel=0.2)
+    with pytest.raises(ValueError, match='at least 2'):
+        evaluation.absolute_trajectory_error(stamps + 100.0, est, stamps, gt)
+
+
+def test_ate_matches_evo() -> None:
+    evo_sync = pytest.importorskip('evo.core.sync')
+    from evo.core import metrics
+    from evo.core.trajectory import PoseTrajectory3D
+    stamps, gt = _random_walk(120, seed=13)
+    rng = np.random.default_rng(4)
+    est = evaluation.transform_poses(np.array([0.3, 0.2, -0.4]), gt)
+    est[:, :2] += rng.normal(0.0, 0.1, (120, 2))
+
+    def to_evo(poses: np.ndarray) -> PoseTrajectory3D:
+        xyz = np.column_stack([poses[:, :2], np.zeros(len(poses))])
+        quat = np.column_stack([np.cos(poses[:, 2] / 2), np.zeros((len(poses), 2)),
+                                np.sin(poses[:, 2] / 2)])   # evo: w x y z
+        return PoseTrajectory3D(positions_xyz=xyz, orientations_quat_wxyz=quat,
+                                timestamps=stamps)
+
+    ref, traj = evo_sync.associate_trajectories(to_evo(gt), to_evo(est))
+    traj.align(ref, correct_scale=False)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((ref, traj))
+    ours = evaluation.absolute_trajectory_error(stamps, est, stamps, gt)
+    assert ours.rmse == pytest.approx(ape.get_statistic(metrics.StatisticsType.rmse), rel=1e-6)
+
+
+def test_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    stamps, poses = _random_walk(40, seed=17)
+    traj = tmp_path / 'est.tum'
+    evaluation.write_tum(traj, stamps, poses)
+    rel_path = tmp_path / 'r.relations'
+    rel = _relations_of(stamps, poses, [(0, 10), (5, 30)])
+    rel_path.write_text(''.join(f'{a:.6f} {b:.6f} {d[0]} {d[1]} 0 0 0 {d[2]}\n'
+                                for a, b, d in zip(rel.t1, rel.t2, rel.delta)))
+    assert evaluation.main(['relations', str(traj), str(rel_path), '--json']) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out['n_scored'] == 2 and out['translation_mean'] == pytest.approx(0.0, abs=1e-5)
+    assert evaluation.main(['ate', str(traj), str(traj), '--json']) == 0
+    assert json.loads(capsys.readouterr().out)['rmse'] == pytest.approx(0.0, abs=1e-9)
+    assert evaluation.main(['relations', str(tmp_path / 'none.tum'), str(rel_path)]) == 2
+    assert 'none.tum' in capsys.readouterr().err
+    far = tmp_path / 'far.tum'
+    evaluation.write_tum(far, stamps + 1000.0, poses)
+    assert evaluation.main(['relations', str(far), str(rel_path)]) == 1
+
+
+def test_ate_against_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from ekf_slam_ros import bagio
+    stamps, gt = _random_walk(30, seed=19)
+    bag = tmp_path / 'gt_bag'
+    with bagio.BagWriter(bag) as writer:
+        for stamp, pose in zip(stamps, gt):
+            stamp_ns = bagio.stamp_to_ns(stamp, resolution_ns=1000)
+            writer.write('/ground_truth', bagio.odometry(stamp_ns, 'map', 'base_link', pose))
+    traj = evaluation.read_trajectory(bag)
+    np.testing.assert_allclose(traj.stamps, stamps, atol=1e-6)
+    np.testing.assert_allclose(traj.poses, gt, atol=1e-9)
+    est = tmp_path / 'est.tum'
+    evaluation.write_tum(est, stamps, evaluation.transform_poses(np.array([1.0, 2.0, 0.5]), gt))
+    assert evaluation.main(['ate', str(est), str(bag), '--json']) == 0
+    assert json.loads(capsys.readouterr().out)['rmse'] == pytest.approx(0.0, abs=1e-5)
+    assert evaluation.main(['ate', str(est), str(bag), '--gt-topic', '/other']) == 2
+
+
+def test_intel_raw_odometry_reproduces_readme(shared_datasets: Path) -> None:
+    """Raw Intel odometry: 3.53 +- 5.55 m and 41.1 +- 57.9 deg on 1030 relations (README)."""
+    log = read_carmen_log(shared_datasets / 'intel_lab' / 'intel-1088s.clf')
+    rel = read_relations(shared_datasets / 'intel_lab' / 'intel.relations')
+    score = evaluation.relation_errors(log.stamps, log.odom, rel)
+    assert score.n_scored == 1030 and score.n_skipped == len(rel) - 1030
+    assert round(score.translation_mean, 2) == 3.53
+    assert round(score.translation_std, 2) == 5.55
+    assert round(score.rotation_mean_deg, 1) == 41.1
+    assert round(score.rotation_std_deg, 1) == 57.9
