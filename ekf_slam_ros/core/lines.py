@@ -35,9 +35,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 import math
-from typing import Any
 
 import cv2
+from ekf_slam_ros.core.config import param_field
 import numpy as np
 
 
@@ -84,17 +84,6 @@ _RANGE_CAP = 1e9
 """Ranges above 10⁶ km are never real returns (and would overflow squared distances)."""
 
 
-def _param(default: Any, unit: str, description: str, *, low: float | None = None,
-           high: float | None = None) -> Any:
-    """Return a dataclass field whose metadata (unit, description, min, max) feeds ROS params."""
-    meta: dict[str, Any] = {'unit': unit, 'description': description}
-    if low is not None:
-        meta['min'] = low
-    if high is not None:
-        meta['max'] = high
-    return field(default=default, metadata=meta)
-
-
 @dataclass(frozen=True)
 class LineExtractionConfig:
     """
@@ -132,21 +121,21 @@ class LineExtractionConfig:
 
     """
 
-    range_std: float = _param(0.01, 'm', 'range noise standard deviation at zero range',
-                              low=0.0)
-    range_std_per_m: float = _param(0.0, 'm/m', 'growth of the range standard deviation '
-                                    'with range', low=0.0)
-    bearing_std: float = _param(0.001, 'rad', 'bearing noise standard deviation', low=0.0)
-    max_line_gap: float = _param(0.3, 'm', 'consecutive points farther apart than this '
-                                 'never share a line', low=0.0)
-    min_split_dist: float = _param(0.05, 'm', 'split a piece while its farthest point from '
-                                   'the chord is farther than this', low=0.0)
-    merge_confidence: float = _param(0.99, '', 'chi-square confidence (2 dof) under which '
-                                     'adjacent collinear pieces merge', low=0.0, high=1.0)
-    min_line_points: int = _param(6, '', 'lines with fewer points are dropped', low=2)
-    min_line_length: float = _param(0.3, 'm', 'lines shorter than this are dropped', low=0.0)
-    scale_by_residual: bool = _param(True, '', 'scale each line covariance by max(1, '
-                                     'chi2/(n - 2)) of its point residuals')
+    range_std: float = param_field(0.01, 'm', 'range noise standard deviation at zero range',
+                                   low=0.0)
+    range_std_per_m: float = param_field(0.0, 'm/m', 'growth of the range standard deviation '
+                                         'with range', low=0.0)
+    bearing_std: float = param_field(0.001, 'rad', 'bearing noise standard deviation', low=0.0)
+    max_line_gap: float = param_field(0.3, 'm', 'consecutive points farther apart than this '
+                                      'never share a line', low=0.0)
+    min_split_dist: float = param_field(0.05, 'm', 'split a piece while its farthest point from '
+                                        'the chord is farther than this', low=0.0)
+    merge_confidence: float = param_field(0.99, '', 'chi-square confidence (2 dof) under which '
+                                          'adjacent collinear pieces merge', low=0.0, high=1.0)
+    min_line_points: int = param_field(6, '', 'lines with fewer points are dropped', low=2)
+    min_line_length: float = param_field(0.3, 'm', 'lines shorter than this are dropped', low=0.0)
+    scale_by_residual: bool = param_field(True, '', 'scale each line covariance by max(1, '
+                                          'chi2/(n - 2)) of its point residuals')
 
     def __post_init__(self) -> None:
         """Check every field, raising ValueError naming the first bad one."""

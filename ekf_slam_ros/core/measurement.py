@@ -1,6 +1,7 @@
 # Copyright 2026 The ekf_slam_ros authors
 # SPDX-License-Identifier: Apache-2.0
-"""Line measurement model (seed section 2) and its inverse for landmark initialisation.
+"""
+Line measurement model (seed section 2) and its inverse for landmark initialisation.
 
 A landmark is an infinite line m = (α_w, r_w) in Hessian normal form in the map frame: the points
 p with p·(cos α_w, sin α_w) = r_w, r_w ≥ 0. The laser sits at ``mount = (x_l m, y_l m, φ_l rad)``
@@ -10,16 +11,16 @@ in the robot (base) frame; with a zero mount the model is exactly the seed's
 
 from __future__ import annotations
 
-import numpy as np
-
 from ekf_slam_ros.core.motion import wrap_angle
+import numpy as np
 
 ZERO_MOUNT = np.zeros(3)
 """Laser at the robot's origin, facing forward."""
 
 
 def laser_pose(pose: np.ndarray, mount: np.ndarray) -> tuple[float, float, float, float, float]:
-    """Laser position in the map frame and its derivative with respect to θ.
+    """
+    Laser position in the map frame and its derivative with respect to θ.
 
     Parameters
     ----------
@@ -46,7 +47,8 @@ def laser_pose(pose: np.ndarray, mount: np.ndarray) -> tuple[float, float, float
 def predict_lines(pose: np.ndarray, landmarks: np.ndarray,
                   mount: np.ndarray = ZERO_MOUNT
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Predicted observations of map lines in the laser frame, with their Jacobians (seed §2).
+    """
+    Predicted observations of map lines in the laser frame, with their Jacobians (seed §2).
 
     When the predicted r is negative the line is seen from its other side: α̂ += π, r̂ = −r̂ and
     the r-row of H changes sign. α̂ is wrapped to (−π, π].
@@ -97,7 +99,8 @@ def predict_lines(pose: np.ndarray, landmarks: np.ndarray,
 
 def line_to_map(pose: np.ndarray, z: np.ndarray, mount: np.ndarray = ZERO_MOUNT
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Transform an observed line from the laser frame to the map frame (inverse of §2).
+    """
+    Transform an observed line from the laser frame to the map frame (inverse of §2).
 
     α_w = α + θ + φ_l, r_w = r + x_s cos α_w + y_s sin α_w; when r_w < 0 the line is normalised
     (α_w += π, r_w = −r_w) and the r-row of both Jacobians changes sign.
@@ -140,7 +143,8 @@ def line_to_map(pose: np.ndarray, z: np.ndarray, mount: np.ndarray = ZERO_MOUNT
 
 def points_to_map(pose: np.ndarray, points: np.ndarray,
                   mount: np.ndarray = ZERO_MOUNT) -> np.ndarray:
-    """Transform points from the laser frame to the map frame.
+    """
+    Transform points from the laser frame to the map frame.
 
     Parameters
     ----------
@@ -165,7 +169,8 @@ def points_to_map(pose: np.ndarray, points: np.ndarray,
 
 
 def extent_along_line(landmark: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Interval covered by points projected on a line's direction.
+    """
+    Interval covered by points projected on a line's direction.
 
     The direction is t = (−sin α, cos α); the coordinate of p is t·p, 0 at the foot of the
     normal from the origin.

@@ -1,6 +1,7 @@
 # Copyright 2026 The ekf_slam_ros authors
 # SPDX-License-Identifier: Apache-2.0
-"""Differential-drive motion model (seed section 1): prediction, Jacobians and noise.
+"""
+Differential-drive motion model (seed section 1): prediction, Jacobians and noise.
 
 State layout: ``x = [x, y, θ, α_1, r_1, ..., α_m, r_m]`` in the map frame, with the robot pose in
 the first :data:`POSE_DIM` entries. Control ``u = (Δs_l, Δs_r)``: the distances (m) travelled by
@@ -18,7 +19,8 @@ POSE_DIM = 3
 
 
 def wrap_angle(angle):
-    """Wrap an angle (or an array of angles) to (−π, π].
+    """
+    Wrap an angle (or an array of angles) to (−π, π].
 
     Parameters
     ----------
@@ -38,7 +40,8 @@ def wrap_angle(angle):
 
 
 def check_finite(name: str, value) -> None:
-    """Raise a ValueError naming ``name`` when ``value`` holds NaN or ±inf.
+    """
+    Raise a ValueError naming ``name`` when ``value`` holds NaN or ±inf.
 
     Parameters
     ----------
@@ -55,7 +58,8 @@ def check_finite(name: str, value) -> None:
 
 def predict_pose(pose: np.ndarray, ds_l: float, ds_r: float,
                  wheel_separation: float) -> np.ndarray:
-    """Move a pose by one differential-drive step (seed §1, midpoint integration).
+    """
+    Move a pose by one differential-drive step (seed §1, midpoint integration).
 
     ``x += Δs cos(θ + Δθ/2)``, ``y += Δs sin(θ + Δθ/2)``, ``θ += Δθ`` with
     ``Δs = (Δs_l + Δs_r)/2`` and ``Δθ = (Δs_r − Δs_l)/b``.
@@ -85,7 +89,8 @@ def predict_pose(pose: np.ndarray, ds_l: float, ds_r: float,
 
 def motion_jacobians(pose: np.ndarray, ds_l: float, ds_r: float,
                      wheel_separation: float) -> tuple[np.ndarray, np.ndarray]:
-    """Jacobians of :func:`predict_pose` with respect to the pose and the control.
+    """
+    Jacobians of :func:`predict_pose` with respect to the pose and the control.
 
     Parameters
     ----------
@@ -119,7 +124,8 @@ def motion_jacobians(pose: np.ndarray, ds_l: float, ds_r: float,
 
 
 def motion_noise(ds_l: float, ds_r: float, k: float) -> np.ndarray:
-    """Control noise Q = diag(k|Δs_l|, k|Δs_r|) of seed §1.
+    """
+    Control noise Q = diag(k|Δs_l|, k|Δs_r|) of seed §1.
 
     Parameters
     ----------
@@ -139,7 +145,8 @@ def motion_noise(ds_l: float, ds_r: float, k: float) -> np.ndarray:
 
 def propagate_covariance(P: np.ndarray, F_x: np.ndarray, F_u: np.ndarray,
                          Q: np.ndarray) -> None:
-    """Apply P ← F P Fᵀ + F_u Q F_uᵀ in place, touching only the robot rows and columns.
+    """
+    Apply P ← F P Fᵀ + F_u Q F_uᵀ in place, touching only the robot rows and columns.
 
     With F = blockdiag(F_x, I) the landmark block is unchanged, the robot/landmark block
     becomes F_x P_rm and the robot block F_x P_rr F_xᵀ + F_u Q F_uᵀ: O(n), not O(n³).
@@ -167,7 +174,8 @@ def propagate_covariance(P: np.ndarray, F_x: np.ndarray, F_u: np.ndarray,
 
 def wheel_travel_from_pose_delta(delta: np.ndarray,
                                  wheel_separation: float) -> tuple[float, float]:
-    """Wheel travel (Δs_l, Δs_r) that explains a pose increment given in the start frame.
+    """
+    Wheel travel (Δs_l, Δs_r) that explains a pose increment given in the start frame.
 
     Inverts the seed's midpoint model: Δθ is the heading change, and Δs the signed chord
     length (negative when the robot moved backwards). A lateral slip cannot be expressed by a
@@ -196,7 +204,8 @@ def wheel_travel_from_pose_delta(delta: np.ndarray,
 
 
 def relative_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pose b expressed in the frame of pose a (a⁻¹ ⊕ b).
+    """
+    Pose b expressed in the frame of pose a (a⁻¹ ⊕ b).
 
     Parameters
     ----------
@@ -215,7 +224,8 @@ def relative_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def compose_pose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Pose a ⊕ d: the increment d (in a's frame) applied to a.
+    """
+    Pose a ⊕ d: the increment d (in a's frame) applied to a.
 
     Parameters
     ----------

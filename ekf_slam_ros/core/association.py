@@ -1,0 +1,694 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+Data association of observed lines with map lines (seed section 3).
+
+Pure functions over the filter state. The pipeline for one scan is
+
+1. predicted lines ẑ_j and Jacobians for every landmark j (seed §2, O(m));
+2. the predicted innovation covariance H_j P H_jᵀ of every landmark from the sparse blocks
+   (pose columns and the landmark's two columns) — never a dense 2 × (3 + 2m) H;
+3. the individual-compatibility matrix d²_ij = v_ijᵀ S_ij⁻¹ v_ij over all (observation,
+   landmark) pairs with S_ij = H_j P H_jᵀ + R_i, gated at χ²₂(gate_confidence). A cheap exact
+   bound (vᵀS⁻¹v ≥ v_a² / S_aa for SPD S) discards most pairs before any 2 × 2 solve;
+4. the segment-extent test: the observed segment, in the map frame, projected on the landmark's
+   direction must overlap the landmark's known extent or come within ``extent_gap``; this keeps
+   a collinear wall in another room from being matched;
+5. a unique, jointly compatible assignment. Joint Compatibility Branch and Bound (JCBB, Neira &
+   Tardós 2001) when the number of compatible pairs is at most ``jcbb_max_pairs``: it maximises
+   the number of pairings; observations with the fewest options are expanded first and each
+   observation's options in order of increasing d², so among hypotheses of equal size the first
+   found is the nearest-first one. The joint d² is grown incrementally with the Cholesky factor
+   of the hypothesis' S (O(h²) per node). When no observation has a rival, the full hypothesis
+   is tested once. The search is capped at ``jcbb_max_nodes`` nodes; when the cap is hit, the
+   better of the best hypothesis found so far and the assignment below is kept (both jointly
+   compatible). Above ``jcbb_max_pairs`` the optimal assignment
+   on d² (Hungarian, ``scipy.optimize.linear_sum_assignment``) is followed by a joint test that
+   drops the pair with the largest individual d² until the rest is jointly compatible.
+
+Observations are then classified: matched; ambiguous (compatible with some landmark but left
+unassigned — dropped, never mapped); near (outside every individual gate but inside a wider
+exclusion gate of an extent-compatible landmark — dropped, since a true observation of a known
+line falls outside a 99 % gate once in a hundred times and must not start a duplicate);
+unmatched (none of these — a new-landmark candidate). A pair is compatible when it is inside
+the χ² gate and passes the extent test.
+
+Innovations compare the observation in whichever of its two equivalent forms (α, r) and
+(α + π, −r) is nearer the prediction, so a line seen edge-on (laser within noise of the line)
+does not jump by π between scans.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+from ekf_slam_ros.core.measurement import laser_pose, predict_lines
+from ekf_slam_ros.core.motion import POSE_DIM, wrap_angle
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.stats import chi2
+
+_BIG_COST = 1e12
+"""Assignment cost of an incompatible pair (finite, so the Hungarian solver always succeeds)."""
+
+
+@lru_cache(maxsize=256)
+def chi2_threshold(confidence: float, dof: int) -> float:
+    """
+    χ² quantile used as a gate.
+
+    Parameters
+    ----------
+    confidence : float
+        Probability mass inside the gate, in (0, 1).
+    dof : int
+        Degrees of freedom (2 per line pairing).
+
+    Returns
+    -------
+    float
+        chi2.ppf(confidence, dof).
+
+    """
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f'confidence must be in (0, 1), got {confidence!r}')
+    if dof < 1:
+        raise ValueError(f'dof must be >= 1, got {dof!r}')
+    return float(chi2.ppf(confidence, dof))
+
+
+def innovations(z: np.ndarray, z_hat: np.ndarray) -> np.ndarray:
+    """
+    All innovations v_ij = z_i − ẑ_j with α wrapped to (−π, π].
+
+    Parameters
+    ----------
+    z : (k, 2) ndarray
+        Observed [α rad, r m] in the laser frame.
+    z_hat : (m, 2) ndarray
+        Predicted [α rad, r m] in the laser frame.
+
+    Returns
+    -------
+    (k, m, 2) ndarray
+        [v_α rad, v_r m].
+
+    """
+    v = z[:, None, :] - z_hat[None, :, :]
+    v[..., 0] = wrap_angle(v[..., 0])
+    return v
+
+
+def innovations_nearest(z: np.ndarray, z_hat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Innovations against the nearer of an observation's two (α, r) forms.
+
+    (α, r) and (α + π, −r) are the same line. Near r = 0 (the laser close to the line) noise
+    can put the observation and the prediction on opposite sides, making their α differ by
+    about π although the lines agree; the measurement model is smooth in the unnormalised form,
+    so the observation is written as (α + π, −r) whenever that brings its α closer to α̂. Far
+    from r = 0 the flipped form has a large r innovation and fails the gate as it should.
+
+    Parameters
+    ----------
+    z : (k, 2) ndarray
+        Observed [α rad, r m ≥ 0] in the laser frame.
+    z_hat : (m, 2) ndarray
+        Predicted [α rad, r m ≥ 0] in the laser frame.
+
+    Returns
+    -------
+    v : (k, m, 2) ndarray
+        [v_α rad in [−π/2, π/2], v_r m].
+    flipped : (k, m) ndarray of bool
+        Pairs where the (α + π, −r) form was used; its covariance has the α/r term negated.
+
+    """
+    d = z[:, None, 0] - z_hat[None, :, 0]
+    turns = np.round(d * (1.0 / np.pi))
+    flipped = (turns.astype(np.int64) & 1).astype(bool)
+    v = np.empty(d.shape + (2,))
+    v[..., 0] = d - turns * np.pi
+    v[..., 1] = np.where(flipped, -z[:, None, 1], z[:, None, 1]) - z_hat[None, :, 1]
+    return v, flipped
+
+
+def _pair_covariance(R: np.ndarray, pairs: np.ndarray, flipped: np.ndarray) -> np.ndarray:
+    """Observation covariance (n, 2, 2) of each (observation, landmark) pair's form."""
+    R_pairs = R[pairs[:, 0]].copy()
+    sign = np.where(flipped[pairs[:, 0], pairs[:, 1]], -1.0, 1.0)
+    R_pairs[:, 0, 1] *= sign
+    R_pairs[:, 1, 0] *= sign
+    return R_pairs
+
+
+def landmark_blocks(P: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Blocks of P needed by the sparse measurement Jacobians.
+
+    Parameters
+    ----------
+    P : (3 + 2m, 3 + 2m) ndarray
+        State covariance in the map frame.
+    m : int
+        Number of landmarks.
+
+    Returns
+    -------
+    P_rr : (3, 3) ndarray
+        Robot block.
+    P_rl : (m, 3, 2) ndarray
+        Robot/landmark cross blocks, one per landmark.
+    P_ll : (m, 2, 2) ndarray
+        Diagonal landmark blocks.
+
+    """
+    p = POSE_DIM
+    n = p + 2 * m
+    P_rr = P[:p, :p]
+    P_rl = P[:p, p:n].reshape(p, m, 2).transpose(1, 0, 2)
+    diag = np.diagonal(P)[p:n]
+    off = np.diagonal(P, offset=1)[p:n:2]
+    P_ll = np.empty((m, 2, 2))
+    P_ll[:, 0, 0] = diag[0::2]
+    P_ll[:, 1, 1] = diag[1::2]
+    P_ll[:, 0, 1] = off
+    P_ll[:, 1, 0] = off
+    return P_rr, P_rl, P_ll
+
+
+def predicted_covariance(H_pose: np.ndarray, H_landmark: np.ndarray, P_rr: np.ndarray,
+                         P_rl: np.ndarray, P_ll: np.ndarray) -> np.ndarray:
+    """
+    H_j P H_jᵀ of every landmark from the sparse blocks (seed §3), O(m).
+
+    H_j P H_jᵀ = H_p P_rr H_pᵀ + H_p P_rl H_lᵀ + H_l P_lr H_pᵀ + H_l P_ll H_lᵀ, evaluated entry by
+    entry as bilinear forms over all landmarks at once (no per-landmark matrix products).
+
+    Parameters
+    ----------
+    H_pose : (m, 2, 3) ndarray
+        ∂ẑ_j/∂(x, y, θ).
+    H_landmark : (m, 2, 2) ndarray
+        ∂ẑ_j/∂(α_j, r_j).
+    P_rr, P_rl, P_ll : ndarray
+        Blocks of P, see :func:`landmark_blocks`.
+
+    Returns
+    -------
+    (m, 2, 2) ndarray
+        Predicted measurement covariance (rad², rad·m, m²) without the observation noise.
+
+    """
+    def pose_pose(u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        return ((u @ P_rr) * w).sum(axis=1)
+
+    def pose_landmark(u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        uP = u[:, 0, None] * P_rl[:, 0] + u[:, 1, None] * P_rl[:, 1] + u[:, 2, None] * P_rl[:, 2]
+        return uP[:, 0] * w[:, 0] + uP[:, 1] * w[:, 1]
+
+    def landmark_landmark(u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        return (u[:, 0] * w[:, 0] * P_ll[:, 0, 0] + u[:, 1] * w[:, 1] * P_ll[:, 1, 1]
+                + (u[:, 0] * w[:, 1] + u[:, 1] * w[:, 0]) * P_ll[:, 0, 1])
+
+    rows_p = (H_pose[:, 0], H_pose[:, 1])
+    rows_l = (H_landmark[:, 0], H_landmark[:, 1])
+    S = np.empty((H_pose.shape[0], 2, 2))
+    for i in range(2):
+        for j in range(i, 2):
+            s_ij = (pose_pose(rows_p[i], rows_p[j]) + pose_landmark(rows_p[i], rows_l[j])
+                    + pose_landmark(rows_p[j], rows_l[i])
+                    + landmark_landmark(rows_l[i], rows_l[j]))
+            S[:, i, j] = s_ij
+            S[:, j, i] = s_ij
+    return S
+
+
+def _jacobians_at(pose: np.ndarray, landmarks: np.ndarray, linearisation: np.ndarray,
+                  mount: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Measurement Jacobians at other landmark values, with the side (r̂ sign) of the estimate."""
+    _, H_pose, H_landmark = predict_lines(pose, linearisation, mount)
+    xs, ys, _, _, _ = laser_pose(pose, mount)
+
+    def raw_r(lines: np.ndarray) -> np.ndarray:
+        return lines[:, 1] - xs * np.cos(lines[:, 0]) - ys * np.sin(lines[:, 0])
+
+    # predict_lines flipped the r-rows where the linearisation point is seen from its other
+    # side; the innovation uses the estimate's side.
+    other = (raw_r(landmarks) < 0.0) != (raw_r(linearisation) < 0.0)
+    if np.any(other):
+        H_pose[other, 1, :] *= -1.0
+        H_landmark[other, 1, :] *= -1.0
+    return H_pose, H_landmark
+
+
+def segments_to_map(pose: np.ndarray, endpoints: np.ndarray, mount: np.ndarray) -> np.ndarray:
+    """
+    Observed segment endpoints from the laser frame to the map frame.
+
+    Parameters
+    ----------
+    pose : (3,) ndarray
+        Robot [x m, y m, θ rad] in the map frame.
+    endpoints : (k, 2, 2) ndarray
+        Segment ends [[x0, y0], [x1, y1]] (m) in the laser frame.
+    mount : (3,) ndarray
+        Laser [x_l m, y_l m, φ_l rad] in the robot frame.
+
+    Returns
+    -------
+    (k, 2, 2) ndarray
+        The same ends (m) in the map frame.
+
+    """
+    xs, ys, _, _, heading = laser_pose(pose, mount)
+    c, s = np.cos(heading), np.sin(heading)
+    rot = np.array([[c, -s], [s, c]])
+    return endpoints @ rot.T + np.array([xs, ys])
+
+
+def extent_compatibility(segments_map: np.ndarray, landmarks: np.ndarray, extents: np.ndarray,
+                         gap: float) -> np.ndarray:
+    """
+    Segment-extent test of every (observation, landmark) pair.
+
+    Parameters
+    ----------
+    segments_map : (k, 2, 2) ndarray
+        Observed segment ends (m) in the map frame.
+    landmarks : (m, 2) ndarray
+        [α_w rad, r_w m] in the map frame.
+    extents : (m, 2) ndarray
+        Known [t_min m, t_max m] of each landmark along its direction (−sin α_w, cos α_w).
+    gap : float
+        Largest gap (m) between the projected segment and the extent still accepted.
+
+    Returns
+    -------
+    (k, m) ndarray of bool
+        True where the projected segment overlaps [t_min − gap, t_max + gap].
+
+    """
+    directions = np.vstack([-np.sin(landmarks[:, 0]), np.cos(landmarks[:, 0])])
+    t = segments_map @ directions
+    t_lo = np.minimum(t[:, 0, :], t[:, 1, :])
+    t_hi = np.maximum(t[:, 0, :], t[:, 1, :])
+    return (t_hi >= extents[None, :, 0] - gap) & (t_lo <= extents[None, :, 1] + gap)
+
+
+def joint_mahalanobis(v: np.ndarray, S: np.ndarray) -> float:
+    """
+    Squared Mahalanobis distance vᵀ S⁻¹ v by a linear solve.
+
+    Parameters
+    ----------
+    v : (d,) ndarray
+        Stacked innovation.
+    S : (d, d) ndarray
+        Its covariance.
+
+    Returns
+    -------
+    float
+        vᵀ S⁻¹ v (inf when S is singular).
+
+    """
+    if v.shape[0] == 0:
+        return 0.0
+    try:
+        return float(v @ np.linalg.solve(S, v))
+    except np.linalg.LinAlgError:
+        return float('inf')
+
+
+@dataclass(frozen=True)
+class Association:
+    """
+    Result of :func:`associate` for one scan.
+
+    Attributes
+    ----------
+    matches : (n, 2) ndarray of int
+        [observation index, landmark index] pairs; the landmark index is the position in the
+        state (0..m−1), not a landmark id. Each observation and each landmark at most once.
+    ambiguous : (a,) ndarray of int
+        Observations compatible with some landmark but not assigned (to be dropped).
+    unmatched : (u,) ndarray of int
+        Observations compatible with no landmark and not near one (new-landmark candidates).
+    near : (q,) ndarray of int
+        Observations outside every individual gate but inside the exclusion gate of an
+        extent-compatible landmark (to be dropped: too close to a known line to be a new one).
+    d2 : (k, m) ndarray
+        Individual d²; inf where a cheap exact bound already places the pair outside the gate.
+    gated : (k, m) ndarray of bool
+        Pairs inside the individual χ² gate.
+    compatible : (k, m) ndarray of bool
+        Pairs inside the gate that also pass the extent test.
+    flipped : (k, m) ndarray of bool
+        Pairs compared with the observation written as (α + π, −r), see
+        :func:`innovations_nearest`.
+    rejected_extent : int
+        Pairs inside the gate rejected by the extent test.
+    nis : float
+        Joint d² of the accepted pairs (their normalised innovation squared).
+    dof : int
+        2 × number of matches.
+    method : str
+        'none', 'jcbb', 'jcbb_budget' (node budget hit; the better of the partial search and
+        the assignment kept) or 'assignment'.
+    matched_v : (n, 2) ndarray
+        Innovations [rad, m] of the matches, in the observation form used for gating.
+    matched_R : (n, 2, 2) ndarray
+        Observation covariances of the matches in that same form.
+    z_hat : (m, 2) ndarray
+        Predicted [α rad, r m] of every landmark in the laser frame.
+    H_pose : (m, 2, 3) ndarray
+        ∂ẑ/∂(x, y, θ) of every landmark.
+    H_landmark : (m, 2, 2) ndarray
+        ∂ẑ/∂(α_w, r_w) of every landmark.
+
+    """
+
+    matches: np.ndarray
+    ambiguous: np.ndarray
+    unmatched: np.ndarray
+    near: np.ndarray
+    d2: np.ndarray
+    gated: np.ndarray
+    compatible: np.ndarray
+    flipped: np.ndarray
+    rejected_extent: int
+    nis: float
+    dof: int
+    method: str
+    matched_v: np.ndarray
+    matched_R: np.ndarray
+    z_hat: np.ndarray
+    H_pose: np.ndarray
+    H_landmark: np.ndarray
+
+
+class _Budget(Exception):
+    """JCBB node budget exhausted."""
+
+
+class _JointModel:
+    """
+    Joint innovation covariance over a set of candidate pairs.
+
+    The full joint S over all candidate pairs is formed once on the robot and involved landmark
+    columns; a hypothesis' S is then a principal sub-matrix of it.
+    """
+
+    def __init__(self, pairs: np.ndarray, v: np.ndarray, R_pairs: np.ndarray, P: np.ndarray,
+                 H_pose: np.ndarray, H_landmark: np.ndarray) -> None:
+        p = POSE_DIM
+        landmarks, local = np.unique(pairs[:, 1], return_inverse=True)
+        cols = np.concatenate([np.arange(p), (p + 2 * landmarks[:, None]
+                                              + np.arange(2)[None, :]).ravel()])
+        n_pairs = pairs.shape[0]
+        H = np.zeros((n_pairs, 2, cols.shape[0]))
+        H[:, :, :p] = H_pose[pairs[:, 1]]
+        rows = np.arange(n_pairs)
+        for c in range(2):
+            H[rows, :, p + 2 * local + c] = H_landmark[pairs[:, 1], :, c]
+        H = H.reshape(2 * n_pairs, -1)
+        S = H @ P[np.ix_(cols, cols)] @ H.T
+        blocks = 2 * rows[:, None] + np.arange(2)[None, :]
+        S[blocks[:, :, None], blocks[:, None, :]] += R_pairs
+        self.S = 0.5 * (S + S.T)
+        self.v = v[pairs[:, 0], pairs[:, 1]].reshape(-1)
+
+        n = 2 * n_pairs
+        # Depth-first search state: the Cholesky factor L of the current hypothesis' S and
+        # y = L⁻¹ v, grown two rows at a time so extending costs O(h²), not O(h³).
+        self._L = np.zeros((n, n))
+        self._y = np.zeros(n)
+        self._rows = np.zeros(n, dtype=np.intp)
+        self._d2 = np.zeros(n_pairs + 1)
+
+    def d2(self, hypothesis: list[int]) -> float:
+        idx = (2 * np.asarray(hypothesis)[:, None] + np.arange(2)[None, :]).ravel()
+        return joint_mahalanobis(self.v[idx], self.S[np.ix_(idx, idx)])
+
+    def extend(self, h: int, hypothesis: list[int], a: int) -> float:
+        """
+        Joint d² of the first h pairs of ``hypothesis`` plus pair a.
+
+        The factor rows of the first h pairs must be those written by the calls that built
+        the hypothesis (depth-first order); this call writes the rows of position h.
+        """
+        ra = slice(2 * a, 2 * a + 2)
+        C = self.S[ra, ra]
+        v_a = self.v[ra]
+        k = 2 * h
+        if h:
+            # L_h M = S_Ha (lower-triangular system, solved as a general one: h is small).
+            M = np.linalg.solve(self._L[:k, :k], self.S[self._rows[:k], ra])
+            schur = C - M.T @ M
+            rhs = v_a - M.T @ self._y[:k]
+        else:
+            M = np.zeros((0, 2))
+            schur = C
+            rhs = v_a
+        a11 = schur[0, 0]
+        if a11 <= 0.0:
+            return float('inf')
+        l11 = np.sqrt(a11)
+        l21 = schur[1, 0] / l11
+        a22 = schur[1, 1] - l21 * l21
+        if a22 <= 0.0:
+            return float('inf')
+        l22 = np.sqrt(a22)
+        y1 = rhs[0] / l11
+        y2 = (rhs[1] - l21 * y1) / l22
+        self._rows[k:k + 2] = (2 * a, 2 * a + 1)
+        self._L[k:k + 2, :k] = M.T
+        self._L[k:k + 2, k:k + 2] = [[l11, 0.0], [l21, l22]]
+        self._y[k:k + 2] = (y1, y2)
+        self._d2[h + 1] = self._d2[h] + y1 * y1 + y2 * y2
+        return float(self._d2[h + 1])
+
+
+def _jcbb(pair_obs: np.ndarray, pair_lm: np.ndarray, pair_d2: np.ndarray, model: _JointModel,
+          joint_confidence: float, max_nodes: int) -> tuple[list[int], float, bool]:
+    """
+    Joint Compatibility Branch and Bound over candidate pairs.
+
+    Returns the best hypothesis (pair indices), its joint d² and whether the search finished.
+    """
+    n_pairs = pair_obs.shape[0]
+    # No conflicts (one option per observation, distinct landmarks): the full hypothesis is the
+    # only one of maximal size, so when it is jointly compatible it is JCBB's answer.
+    if np.unique(pair_obs).size == n_pairs and np.unique(pair_lm).size == n_pairs:
+        d2 = joint_mahalanobis(model.v, model.S)
+        if d2 <= chi2_threshold(joint_confidence, 2 * n_pairs):
+            return list(range(n_pairs)), d2, True
+    by_obs = np.lexsort((pair_d2, pair_obs))
+    starts = np.flatnonzero(np.r_[True, pair_obs[by_obs][1:] != pair_obs[by_obs][:-1]])
+    groups = np.split(by_obs, starts[1:])
+    # Observations with few options first: they constrain the search most.
+    groups.sort(key=lambda g: (g.size, int(pair_obs[g[0]])))
+    options = [g.tolist() for g in groups]
+    lm_of = pair_lm.tolist()
+    levels = len(options)
+    best: list[int] = []
+    best_d2 = float('inf')
+    nodes = 0
+    used: set[int] = set()
+
+    def recurse(level: int, hyp: list[int], hyp_d2: float) -> None:
+        nonlocal best, best_d2, nodes
+        nodes += 1
+        if nodes > max_nodes:
+            raise _Budget
+        if level == levels:
+            if len(hyp) > len(best) or (len(hyp) == len(best) and hyp_d2 < best_d2):
+                best, best_d2 = list(hyp), hyp_d2
+            return
+        for a in options[level]:
+            lm = lm_of[a]
+            if lm in used:
+                continue
+            d2 = model.extend(len(hyp), hyp, a)
+            hyp.append(a)
+            if d2 <= chi2_threshold(joint_confidence, 2 * len(hyp)):
+                used.add(lm)
+                recurse(level + 1, hyp, d2)
+                used.discard(lm)
+            hyp.pop()
+        # Leave this observation unpaired only if that can still beat the best size.
+        if len(hyp) + levels - level - 1 > len(best):
+            recurse(level + 1, hyp, hyp_d2)
+
+    try:
+        recurse(0, [], 0.0)
+    except _Budget:
+        return best, (best_d2 if best else 0.0), False
+    return best, (best_d2 if best else 0.0), True
+
+
+def _assignment(pairs: np.ndarray, pair_d2: np.ndarray) -> np.ndarray:
+    """
+    Optimal unique assignment minimising the summed d² over candidate pairs.
+
+    Returns the chosen pairs (rows of ``pairs``) sorted by increasing individual d².
+    """
+    obs_u, obs_i = np.unique(pairs[:, 0], return_inverse=True)
+    lm_u, lm_i = np.unique(pairs[:, 1], return_inverse=True)
+    cost = np.full((obs_u.shape[0], lm_u.shape[0]), _BIG_COST)
+    pair_of = np.full(cost.shape, -1, dtype=int)
+    cost[obs_i, lm_i] = pair_d2
+    pair_of[obs_i, lm_i] = np.arange(pairs.shape[0])
+    rows, cols = linear_sum_assignment(cost)
+    chosen = pair_of[rows, cols]
+    chosen = chosen[chosen >= 0]
+    return pairs[chosen[np.argsort(pair_d2[chosen], kind='stable')]]
+
+
+def _prune_to_joint(model: _JointModel, n: int,
+                    joint_confidence: float) -> tuple[list[int], float]:
+    """Drop the pairs of largest individual d² until the rest is jointly compatible."""
+    chosen = list(range(n))
+    while chosen:
+        d2 = model.d2(chosen)
+        if d2 <= chi2_threshold(joint_confidence, 2 * len(chosen)):
+            return chosen, d2
+        chosen.pop()
+    return [], 0.0
+
+
+def associate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray,
+              endpoints: np.ndarray, extents: np.ndarray, *, mount: np.ndarray,
+              linearisation: np.ndarray | None = None,
+              gate_confidence: float = 0.99, joint_confidence: float = 0.99,
+              extent_gap: float = 1.0, exclusion_confidence: float | None = None,
+              jcbb_max_pairs: int = 40, jcbb_max_nodes: int = 500) -> Association:
+    """
+    Associate one scan's lines with the map (seed §3).
+
+    Parameters
+    ----------
+    x : (3 + 2m,) ndarray
+        State [x m, y m, θ rad, α_1 rad, r_1 m, ...] in the map frame.
+    P : (3 + 2m, 3 + 2m) ndarray
+        State covariance.
+    z : (k, 2) ndarray
+        Observed [α rad, r m] in the laser frame.
+    R : (k, 2, 2) ndarray
+        Observation covariances (rad², rad·m, m²).
+    endpoints : (k, 2, 2) ndarray
+        Observed segment ends (m) in the laser frame.
+    extents : (m, 2) ndarray
+        Landmark extents [t_min m, t_max m] along each line's direction (−sin α_w, cos α_w).
+    mount : (3,) ndarray
+        Laser [x_l m, y_l m, φ_l rad] in the robot frame.
+    linearisation : (m, 2) ndarray, optional
+        Landmark values [α_w rad, r_w m] at which to evaluate the Jacobians (first estimates,
+        FEJ); ẑ always comes from x. None: the Jacobians at x.
+    gate_confidence : float
+        Individual χ²₂ gate probability.
+    joint_confidence : float
+        Joint χ²₂ₙ gate probability.
+    extent_gap : float
+        Largest gap (m) between an observed segment and a landmark's extent.
+    exclusion_confidence : float or None
+        Probability of a wider χ²₂ gate: an observation outside every individual gate but
+        inside this one of an extent-compatible landmark is "near" (dropped, not a new-landmark
+        candidate). None: no such zone.
+    jcbb_max_pairs : int
+        Above this many compatible pairs, use assignment + joint test instead of JCBB.
+    jcbb_max_nodes : int
+        Node budget of the JCBB search.
+
+    Returns
+    -------
+    Association
+        Matches, ambiguous and unmatched observations, and diagnostics.
+
+    """
+    p = POSE_DIM
+    m = (x.shape[0] - p) // 2
+    k = z.shape[0]
+    pose = x[:p]
+    landmarks = x[p:p + 2 * m].reshape(m, 2)
+    z_hat, H_pose, H_landmark = predict_lines(pose, landmarks, mount)
+    if linearisation is not None and m:
+        H_pose, H_landmark = _jacobians_at(pose, landmarks, linearisation, mount)
+    empty = np.zeros(0, dtype=int)
+    d2 = np.full((k, m), np.inf)
+    gated = np.zeros((k, m), dtype=bool)
+    if k == 0 or m == 0:
+        return Association(matches=np.zeros((0, 2), dtype=int), ambiguous=empty,
+                           unmatched=np.arange(k), near=empty, d2=d2, gated=gated,
+                           compatible=gated.copy(), flipped=gated.copy(), rejected_extent=0,
+                           nis=0.0, dof=0, method='none', matched_v=np.zeros((0, 2)),
+                           matched_R=np.zeros((0, 2, 2)), z_hat=z_hat, H_pose=H_pose,
+                           H_landmark=H_landmark)
+
+    gate = chi2_threshold(gate_confidence, 2)
+    outer = gate if exclusion_confidence is None else max(
+        gate, chi2_threshold(exclusion_confidence, 2))
+    HPH = predicted_covariance(H_pose, H_landmark, *landmark_blocks(P, m))
+    v, flipped = innovations_nearest(z, z_hat)
+    # vᵀS⁻¹v ≥ v_a²/S_aa for SPD S: pairs failing either bound are outside the outer gate.
+    maybe = ((v[..., 0] ** 2 <= outer * (HPH[None, :, 0, 0] + R[:, None, 0, 0]))
+             & (v[..., 1] ** 2 <= outer * (HPH[None, :, 1, 1] + R[:, None, 1, 1])))
+    ii, jj = np.nonzero(maybe)
+    if ii.size:
+        S = HPH[jj] + _pair_covariance(R, np.column_stack([ii, jj]), flipped)
+        vv = v[ii, jj]
+        d2[ii, jj] = np.einsum('ij,ij->i', vv, np.linalg.solve(S, vv[..., None])[..., 0])
+    gated = d2 <= gate
+    extent_ok = extent_compatibility(segments_to_map(pose, endpoints, mount), landmarks,
+                                     extents, extent_gap)
+    compatible = gated & extent_ok
+    rejected_extent = int(np.count_nonzero(gated & ~extent_ok))
+
+    pair_obs, pair_lm = np.nonzero(compatible)
+    pairs = np.zeros((0, 2), dtype=int)
+    chosen: list[int] = []
+    nis = 0.0
+    method = 'none'
+    if pair_obs.size:
+        pair_d2 = d2[pair_obs, pair_lm]
+        pairs = np.column_stack([pair_obs, pair_lm])
+        if pair_obs.size <= jcbb_max_pairs:
+            model = _JointModel(pairs, v, _pair_covariance(R, pairs, flipped), P, H_pose,
+                                H_landmark)
+            chosen, nis, finished = _jcbb(pair_obs, pair_lm, pair_d2, model, joint_confidence,
+                                          jcbb_max_nodes)
+            method = 'jcbb'
+            if not finished:
+                # Budget hit: keep the better of the partial search and assignment + joint test.
+                method = 'jcbb_budget'
+                alt_pairs = _assignment(pairs, pair_d2)
+                alt_model = _JointModel(alt_pairs, v, _pair_covariance(R, alt_pairs, flipped),
+                                        P, H_pose, H_landmark)
+                alt, alt_nis = _prune_to_joint(alt_model, alt_pairs.shape[0], joint_confidence)
+                if len(alt) > len(chosen) or (len(alt) == len(chosen) and alt_nis < nis):
+                    pairs, chosen, nis = alt_pairs, alt, alt_nis
+        else:
+            # The joint model only needs the pairs the assignment picked.
+            pairs = _assignment(pairs, pair_d2)
+            model = _JointModel(pairs, v, _pair_covariance(R, pairs, flipped), P, H_pose,
+                                H_landmark)
+            chosen, nis = _prune_to_joint(model, pairs.shape[0], joint_confidence)
+            method = 'assignment'
+    matches = pairs[np.asarray(chosen, dtype=int)] if chosen else np.zeros((0, 2), dtype=int)
+    matches = matches[np.argsort(matches[:, 0], kind='stable')]
+    has_pair = compatible.any(axis=1)
+    near = ~has_pair & ((d2 <= outer) & extent_ok).any(axis=1)
+    is_matched = np.zeros(k, dtype=bool)
+    is_matched[matches[:, 0]] = True
+    return Association(matches=matches,
+                       ambiguous=np.flatnonzero(has_pair & ~is_matched),
+                       unmatched=np.flatnonzero(~has_pair & ~near),
+                       near=np.flatnonzero(near),
+                       d2=d2, gated=gated, compatible=compatible, flipped=flipped,
+                       rejected_extent=rejected_extent, nis=float(nis),
+                       dof=2 * int(matches.shape[0]), method=method,
+                       matched_v=v[matches[:, 0], matches[:, 1]],
+                       matched_R=_pair_covariance(R, matches, flipped),
+                       z_hat=z_hat, H_pose=H_pose, H_landmark=H_landmark)

@@ -1,0 +1,1303 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+The EKF-SLAM filter over line landmarks (seed sections 4 and 5).
+
+State ``x = [x, y, θ, α_1, r_1, ..., α_m, r_m]`` in the map frame with covariance P. The
+filter predicts with the differential-drive model of :mod:`ekf_slam_ros.core.motion` (O(n)),
+associates each scan's lines with :func:`ekf_slam_ros.core.association.associate`, updates
+with all matched lines at once (Joseph form, expanded so it costs O(n²) per observation) and
+adds landmarks through a candidate list so that a line seen once never enters the map.
+
+Jacobians follow the first-estimates EKF (FEJ, Huang, Mourikis & Roumeliotis 2010) unless
+``first_estimate_jacobians`` is off: measurement Jacobians at each landmark's first estimate,
+motion Jacobians from propagated estimates. The textbook EKF gains spurious information about
+the unobservable global pose and turns overconfident over long runs; FEJ keeps the filter's
+unobservable directions those of the true system. Two landmarks that turn out to be one line
+(parts of a wall first seen apart whose extents grew together) are fused.
+
+x and P live in preallocated buffers whose landmark capacity doubles when full; the live P is
+kept C-contiguous at the head of its buffer so the O(n²) part of the update is a single in-place
+BLAS call. The public ``x`` and ``P`` are read-only views of the live part.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+import math
+from numbers import Integral, Real
+from typing import Any
+
+from ekf_slam_ros.core.association import associate, chi2_threshold, segments_to_map
+from ekf_slam_ros.core.config import param_field
+from ekf_slam_ros.core.measurement import line_to_map
+from ekf_slam_ros.core.motion import (
+    motion_jacobians, motion_noise, POSE_DIM, predict_pose, propagate_covariance, wrap_angle)
+import numpy as np
+from scipy.linalg import blas
+
+MODES = ('mapping', 'localization')
+"""Filter modes: build the map, or localise against a fixed one."""
+
+MAP_VERSION = 1
+"""Version of the dictionary written by :meth:`EkfSlam.to_map_dict`."""
+
+
+def _bad(name: str, value: Any, expected: str) -> ValueError:
+    return ValueError(f'EkfConfig.{name} must be {expected}, got {value!r}')
+
+
+@dataclass(frozen=True)
+class EkfConfig:
+    """
+    Filter parameters; every field is also a ROS parameter of the same name.
+
+    Attributes
+    ----------
+    wheel_separation : float
+        Distance (m) between the wheel contact points, > 0 (TurtleBot3 Burger: 0.160).
+    motion_noise_k : float
+        Wheel-travel variance growth k (m): Q = diag(k|Δs_l|, k|Δs_r|) m², ≥ 0.
+    laser_mount : tuple of float
+        Laser pose (x_l m, y_l m, φ_l rad) in the robot base frame.
+    gate_confidence : float
+        Probability of the individual χ²₂ association gate, in (0, 1). 0.999 rather than 0.99:
+        JCBB's joint test guards against false pairs, and a narrower gate loses track after
+        an ordinary ~4σ odometry excursion (seen in a 4000 s simulated run).
+    joint_confidence : float
+        Probability of the joint χ²₂ₙ compatibility test, in (0, 1).
+    extent_gap : float
+        Largest gap (m) between an observed segment and a landmark's (or candidate's) known
+        extent along the line for the two to be associated, ≥ 0.
+    candidate_confirmations : int
+        Consistent sightings (the first included) a candidate needs in distinct scans before it
+        becomes a landmark, ≥ 1; 1 maps an unmatched line at once.
+    candidate_max_age : int
+        Scans after its first sighting within which a candidate must be confirmed, ≥ 1.
+    candidate_gate_confidence : float
+        Probability of the χ²₂ gate between a new line and a candidate (map frame), in (0, 1).
+    new_landmark_confidence : float
+        Probability of the χ²₂ exclusion gate, in [gate_confidence, 1): a line outside every
+        association gate but inside this one of an extent-compatible landmark is dropped rather
+        than becoming a candidate (a known line's tail beyond the gate must not start a
+        duplicate).
+    mode : str
+        'mapping' (SLAM) or 'localization' (map fixed: Schmidt–Kalman update, no new lines).
+    min_init_points : int
+        Scan points a line needs to start or confirm a candidate, ≥ 0.
+    min_init_length : float
+        Segment length (m) a line needs to start or confirm a candidate, ≥ 0.
+    jcbb_max_pairs : int
+        Compatible pairs above which the optimal assignment + joint test replaces JCBB, ≥ 0.
+    jcbb_max_nodes : int
+        Node budget of the JCBB search, ≥ 1 (bounds its worst-case time; past it the better of
+        the partial search and assignment + joint test is used).
+    initial_capacity : int
+        Landmarks the state buffers hold before their first growth, ≥ 1.
+    first_estimate_jacobians : bool
+        First-estimates Jacobian EKF (FEJ, Huang, Mourikis & Roumeliotis 2010): measurement
+        Jacobians at each landmark's first estimate and the motion Jacobian from propagated
+        estimates, so the filter gains no spurious information about the unobservable global
+        pose; without it (the textbook EKF) NEES creeps up over thousands of scans.
+
+    """
+
+    wheel_separation: float = param_field(0.160, 'm', 'distance between the wheel contact '
+                                          'points, b', low=1e-3)
+    motion_noise_k: float = param_field(0.001, 'm', 'wheel travel variance per metre '
+                                        'travelled: Q = diag(k|Δs_l|, k|Δs_r|)', low=0.0)
+    laser_mount: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    gate_confidence: float = param_field(0.999, '', 'probability of the individual χ²(2) '
+                                         'association gate', low=0.5, high=0.9999999)
+    joint_confidence: float = param_field(0.999, '', 'probability of the joint-compatibility '
+                                          'χ²(2n) test of a whole assignment', low=0.5,
+                                          high=0.9999999)
+    extent_gap: float = param_field(1.0, 'm', 'largest gap between an observed segment and '
+                                    "a landmark's known extent along the line for them to "
+                                    'match (another room on the same line does not)', low=0.0)
+    candidate_confirmations: int = param_field(2, 'scans', 'consistent sightings in distinct '
+                                               'scans before a new line enters the map (1: at '
+                                               'once)', low=1)
+    candidate_max_age: int = param_field(10, 'scans', 'scans after its first sighting within '
+                                         'which a candidate must be confirmed, else it expires',
+                                         low=1)
+    candidate_gate_confidence: float = param_field(0.99, '', 'probability of the χ²(2) gate '
+                                                   'between a new line and a candidate (map '
+                                                   'frame)', low=0.5, high=0.9999999)
+    new_landmark_confidence: float = param_field(0.99999, '', 'a line inside this χ²(2) gate '
+                                                 'of a known landmark but outside its '
+                                                 'association gate is dropped, not mapped '
+                                                 '(≥ gate_confidence)', low=0.5,
+                                                 high=0.999999999)
+    mode: str = 'mapping'
+    min_init_points: int = param_field(5, 'points', 'scan points a line needs to start or '
+                                       'confirm a candidate', low=0)
+    min_init_length: float = param_field(0.3, 'm', 'segment length a line needs to start or '
+                                         'confirm a candidate', low=0.0)
+    jcbb_max_pairs: int = param_field(40, 'pairs', 'compatible pairs above which optimal '
+                                      'assignment + joint test replaces the JCBB search',
+                                      low=0)
+    jcbb_max_nodes: int = param_field(500, 'nodes', 'node budget of the JCBB search', low=1)
+    initial_capacity: int = param_field(64, 'landmarks', 'landmarks the state buffers hold '
+                                        'before their first growth', low=1)
+    first_estimate_jacobians: bool = param_field(True, '', "evaluate each landmark's "
+                                                 'measurement Jacobian at its first estimate '
+                                                 '(FEJ: keeps the filter consistent)')
+
+    def __post_init__(self) -> None:
+        """Validate every field, raising ValueError naming the field and the bad value."""
+        def real(name: str, low: float, low_open: bool, high: float | None = None,
+                 high_open: bool = True) -> None:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, Real) \
+                    or not math.isfinite(float(value)):
+                raise _bad(name, value, 'a finite number')
+            v = float(value)
+            if (v <= low if low_open else v < low) or (
+                    high is not None and (v >= high if high_open else v > high)):
+                lo = '(' if low_open else '['
+                hi = 'inf)' if high is None else (f'{high})' if high_open else f'{high}]')
+                raise _bad(name, value, f'in {lo}{low}, {hi}')
+            object.__setattr__(self, name, v)
+
+        def integer(name: str, low: int) -> None:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, Integral) or value < low:
+                raise _bad(name, value, f'an integer >= {low}')
+            object.__setattr__(self, name, int(value))
+
+        real('wheel_separation', 0.0, True)
+        real('motion_noise_k', 0.0, False)
+        for name in ('gate_confidence', 'joint_confidence', 'candidate_gate_confidence',
+                     'new_landmark_confidence'):
+            real(name, 0.0, True, 1.0, True)
+        if self.new_landmark_confidence < self.gate_confidence:
+            raise _bad('new_landmark_confidence', self.new_landmark_confidence,
+                       f'>= gate_confidence ({self.gate_confidence})')
+        real('extent_gap', 0.0, False)
+        real('min_init_length', 0.0, False)
+        integer('candidate_confirmations', 1)
+        integer('candidate_max_age', 1)
+        integer('min_init_points', 0)
+        integer('jcbb_max_pairs', 0)
+        integer('jcbb_max_nodes', 1)
+        integer('initial_capacity', 1)
+        if not isinstance(self.first_estimate_jacobians, (bool, np.bool_)):
+            raise _bad('first_estimate_jacobians', self.first_estimate_jacobians, 'a bool')
+        object.__setattr__(self, 'first_estimate_jacobians', bool(self.first_estimate_jacobians))
+        mount = self.laser_mount
+        try:
+            values = tuple(float(v) for v in mount)
+        except (TypeError, ValueError) as err:
+            raise _bad('laser_mount', mount, 'three finite numbers (x m, y m, yaw rad)') from err
+        if len(values) != 3 or not all(math.isfinite(v) for v in values) or any(
+                isinstance(v, bool) for v in mount):
+            raise _bad('laser_mount', mount, 'three finite numbers (x m, y m, yaw rad)')
+        object.__setattr__(self, 'laser_mount', values)
+        if self.mode not in MODES:
+            raise _bad('mode', self.mode, f'one of {MODES}')
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """
+    A line seen but not yet in the map, kept in the map frame.
+
+    Attributes
+    ----------
+    line : (2,) ndarray
+        [α_w rad, r_w m ≥ 0] from its latest sighting, map frame.
+    cov : (2, 2) ndarray
+        Covariance of ``line`` (rad², rad·m, m²), observation and pose noise.
+    extent : (2,) ndarray
+        [t_min m, t_max m] of all sightings along (−sin α_w, cos α_w).
+    first_scan : int
+        Scan index of the first sighting.
+    last_scan : int
+        Scan index of the latest sighting.
+    count : int
+        Number of consistent sightings.
+
+    """
+
+    line: np.ndarray
+    cov: np.ndarray
+    extent: np.ndarray
+    first_scan: int
+    last_scan: int
+    count: int = 1
+
+
+@dataclass(frozen=True)
+class UpdateReport:
+    """
+    What one :meth:`EkfSlam.update` did.
+
+    Attributes
+    ----------
+    scan_index : int
+        Index of this scan (0 for the first update since construction or reset).
+    matched : list of (int, int)
+        (observation index, landmark id) pairs used in the update; observation indices are
+        those of the input ``Lines`` (pieces fused into one observation share the id).
+    new_landmarks : list of int
+        Ids of the landmarks added by this scan.
+    candidates_added : int
+        Candidates started by this scan.
+    candidates_confirmed : int
+        Candidates that became landmarks in this scan.
+    candidates_expired : int
+        Candidates dropped unconfirmed in this scan.
+    candidates_pending : int
+        Candidates left after this scan.
+    candidates_reobserved : int
+        Existing candidates seen again (confirmed or not) in this scan.
+    dropped_ambiguous : list of int
+        Observations compatible with some landmark but not assigned: neither used nor mapped.
+    dropped_near : list of int
+        Observations outside every gate but inside the ``new_landmark_confidence`` gate of an
+        extent-compatible landmark: neither used nor mapped.
+    unmatched : list of int
+        Observations compatible with no landmark.
+    ignored_small : list of int
+        Unmatched observations too short or with too few points to start a candidate.
+    rejected_extent : int
+        (Observation, landmark) pairs inside the χ² gate rejected by the extent test.
+    nis : float
+        Joint normalised innovation squared of the update (0 without matches).
+    dof : int
+        Its degrees of freedom, 2 per matched line.
+    association_method : str
+        'none', 'jcbb', 'jcbb_budget' or 'assignment'.
+    merged : list of (int, int)
+        (kept id, removed id): landmarks found to be one line (same line within the χ² gate,
+        extents within ``extent_gap``) and fused; the removed id leaves the map for good.
+    merged_observations : list of list of int
+        Observations fused as pieces of one line before association (each group is used as
+        one observation; its members all appear in ``matched`` with the same id).
+    num_landmarks : int
+        Landmarks in the state after this scan.
+
+    """
+
+    scan_index: int
+    matched: list[tuple[int, int]] = field(default_factory=list)
+    new_landmarks: list[int] = field(default_factory=list)
+    candidates_added: int = 0
+    candidates_confirmed: int = 0
+    candidates_expired: int = 0
+    candidates_pending: int = 0
+    candidates_reobserved: int = 0
+    dropped_ambiguous: list[int] = field(default_factory=list)
+    dropped_near: list[int] = field(default_factory=list)
+    unmatched: list[int] = field(default_factory=list)
+    ignored_small: list[int] = field(default_factory=list)
+    rejected_extent: int = 0
+    nis: float = 0.0
+    dof: int = 0
+    association_method: str = 'none'
+    merged: list[tuple[int, int]] = field(default_factory=list)
+    merged_observations: list[list[int]] = field(default_factory=list)
+    num_landmarks: int = 0
+
+
+def _finite_or_raise(name: str, arr: np.ndarray) -> None:
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        index = ', '.join(str(int(i)) for i in bad)
+        raise ValueError(f'{name}[{index}] must be finite, got {arr[tuple(bad)]!r}')
+
+
+def _validate_lines(lines: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Check one scan's lines and return (z (k,2), R (k,2,2), endpoints (k,2,2), n_points (k,)).
+
+    A line given with r < 0 is normalised to (α + π, −r) with its α/r covariance negated.
+    """
+    try:
+        alpha = np.array(lines.alpha, dtype=float).reshape(-1)
+        r = np.array(lines.r, dtype=float).reshape(-1)
+        cov = np.array(lines.cov, dtype=float)
+        endpoints = np.array(lines.endpoints, dtype=float)
+        n_points = np.array(getattr(lines, 'n_points', np.full(alpha.shape, np.inf)),
+                            dtype=float).reshape(-1)
+    except (AttributeError, TypeError, ValueError) as err:
+        raise ValueError(f'lines must provide numeric alpha, r, cov, endpoints: {err}') from err
+    k = alpha.shape[0]
+    for name, arr, shape in (('r', r, (k,)), ('cov', cov, (k, 2, 2)),
+                             ('endpoints', endpoints, (k, 2, 2)), ('n_points', n_points, (k,))):
+        if arr.shape != shape:
+            raise ValueError(f'lines.{name} must have shape {shape}, got {arr.shape}')
+    for name, arr in (('alpha', alpha), ('r', r), ('cov', cov), ('endpoints', endpoints)):
+        _finite_or_raise(f'lines.{name}', arr)
+    if np.any(np.isnan(n_points)) or np.any(n_points < 0):
+        raise ValueError(f'lines.n_points must be >= 0, got {n_points.tolist()!r}')
+    asym = np.abs(cov[:, 0, 1] - cov[:, 1, 0])
+    det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0]
+    bad = (cov[:, 0, 0] <= 0.0) | (cov[:, 1, 1] <= 0.0) | (det <= 0.0) | (
+        asym > 1e-9 * np.sqrt(np.abs(cov[:, 0, 0] * cov[:, 1, 1])) + 1e-300)
+    if np.any(bad):
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f'lines.cov[{i}] must be symmetric positive definite, got '
+                         f'{cov[i].tolist()!r}')
+    flip = r < 0.0
+    if np.any(flip):
+        alpha = np.where(flip, alpha + np.pi, alpha)
+        r = np.abs(r)
+        cov[flip, 0, 1] *= -1.0
+        cov[flip, 1, 0] *= -1.0
+    cov = 0.5 * (cov + cov.transpose(0, 2, 1))
+    z = np.column_stack([wrap_angle(alpha), r]) if k else np.zeros((0, 2))
+    return z, cov, endpoints, n_points
+
+
+def _segment_extent(line: np.ndarray, segment: np.ndarray) -> np.ndarray:
+    """[t_min m, t_max m] of a map-frame segment (2, 2) along a line's direction."""
+    t = segment @ np.array([-math.sin(line[0]), math.cos(line[0])])
+    return np.array([t.min(), t.max()])
+
+
+def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_points: np.ndarray,
+                     *, gate: float, gap: float
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[list[int]]]:
+    """
+    Fuse the pieces of one line seen in one scan (split by an occlusion or a doorway).
+
+    Two observations are pieces of one line when their (α, r) difference is inside the χ²₂
+    gate under R_i + R_j and their segments are within ``gap`` (m) of each other along it, the
+    rule that makes them one landmark. Left apart, only one piece could be paired with the
+    landmark, and the one kept would be the nearer to the prediction: a selection that makes
+    the filter overconfident. The pieces' points are disjoint, so their noises are independent
+    and the fusion is the information-weighted mean z = z_i + R_i (R_i + R_j)⁻¹ (z_j − z_i),
+    R = R_i − R_i (R_i + R_j)⁻¹ R_i; the segment spans both pieces.
+
+    Parameters
+    ----------
+    z : (k, 2) ndarray
+        [α rad, r m] in the laser frame.
+    R : (k, 2, 2) ndarray
+        Their covariances.
+    endpoints : (k, 2, 2) ndarray
+        Segment ends (m) in the laser frame.
+    n_points : (k,) ndarray
+        Supporting points.
+    gate : float
+        χ²₂ threshold.
+    gap : float
+        Largest gap (m) between the pieces.
+
+    Returns
+    -------
+    tuple
+        (z, R, endpoints, n_points) of the fused observations and, for each, the input
+        indices it stands for.
+
+    """
+    k = z.shape[0]
+    groups = [[i] for i in range(k)]
+    if k < 2:
+        return z, R, endpoints, n_points, groups
+    z, R, endpoints, n_points = z.copy(), R.copy(), endpoints.copy(), n_points.copy()
+    alive = np.ones(k, dtype=bool)
+    while True:
+        idx = np.flatnonzero(alive)
+        d = z[idx, None, :] - z[None, idx, :]
+        d[..., 0] = wrap_angle(d[..., 0])
+        S = R[idx, None] + R[None, idx]
+        d2 = np.einsum('uvk,uvk->uv', d, np.linalg.solve(S, d[..., None])[..., 0])
+        direction = np.column_stack([-np.sin(z[idx, 0]), np.cos(z[idx, 0])])     # (u, 2)
+        # t[v, u, e]: end e of piece u along the direction of line v.
+        t = np.einsum('uek,vk->vue', endpoints[idx], direction)
+        lo, hi = t.min(axis=2), t.max(axis=2)
+        apart = np.maximum(lo - hi.diagonal()[:, None], lo.diagonal()[:, None] - hi)
+        ok = (d2 <= gate) & (np.abs(d[..., 0]) < 0.5 * np.pi) & (apart <= gap)
+        np.fill_diagonal(ok, False)
+        if not ok.any():
+            break
+        flat = np.where(ok, d2, np.inf)
+        u, v = np.unravel_index(int(np.argmin(flat)), flat.shape)
+        i, j = int(idx[u]), int(idx[v])
+        gain = np.linalg.solve(R[i] + R[j], R[i]).T                  # R_i (R_i + R_j)⁻¹
+        dz = np.array([wrap_angle(z[j, 0] - z[i, 0]), z[j, 1] - z[i, 1]])
+        z_new = z[i] + gain @ dz
+        R_new = R[i] - gain @ R[i]
+        R[i] = 0.5 * (R_new + R_new.T)
+        z[i] = [wrap_angle(z_new[0]), z_new[1]]
+        if z[i, 1] < 0.0:
+            z[i] = [wrap_angle(z[i, 0] + np.pi), -z[i, 1]]
+            R[i, 0, 1] *= -1.0
+            R[i, 1, 0] *= -1.0
+        # The fused segment: the extreme ends of both pieces, projected onto the fused line.
+        normal = np.array([math.cos(z[i, 0]), math.sin(z[i, 0])])
+        tangent = np.array([-normal[1], normal[0]])
+        ends = np.concatenate([endpoints[i], endpoints[j]]) @ tangent
+        endpoints[i] = [normal * z[i, 1] + tangent * ends.min(),
+                        normal * z[i, 1] + tangent * ends.max()]
+        n_points[i] = n_points[i] + n_points[j]
+        groups[i] = groups[i] + groups[j]
+        alive[j] = False
+    keep = np.flatnonzero(alive)
+    return z[keep], R[keep], endpoints[keep], n_points[keep], [groups[i] for i in keep]
+
+
+def _subtract_product(P: np.ndarray, A: np.ndarray, B: np.ndarray) -> None:
+    """
+    P ← P − A Bᵀ in place, P (n, n) C-contiguous, A and B (n, k), in one BLAS call.
+
+    Pᵀ is Fortran-ordered on the same memory, so dgemm with β = 1 updates it in place:
+    Pᵀ ← Pᵀ − B Aᵀ, i.e. P ← P − A Bᵀ.
+    """
+    out = blas.dgemm(-1.0, B, A, beta=1.0, c=P.T, trans_b=1, overwrite_c=1)
+    if not np.shares_memory(out, P):
+        P[...] = out.T
+
+
+def _symmetrise_in_place(P: np.ndarray, tile: int = 256) -> None:
+    """P ← ½(P + Pᵀ) in cache-friendly tiles."""
+    n = P.shape[0]
+    for i in range(0, n, tile):
+        bi = slice(i, min(i + tile, n))
+        diag = P[bi, bi]
+        diag += diag.T.copy()
+        diag *= 0.5
+        for j in range(i + tile, n, tile):
+            bj = slice(j, min(j + tile, n))
+            avg = P[bi, bj] + P[bj, bi].T
+            avg *= 0.5
+            P[bi, bj] = avg
+            P[bj, bi] = avg.T
+
+
+class EkfSlam:
+    """
+    Line-landmark EKF-SLAM filter.
+
+    Parameters
+    ----------
+    config : EkfConfig, optional
+        Filter parameters (defaults when None).
+    pose : (3,) array_like, optional
+        Initial robot [x m, y m, θ rad] in the map frame (zeros when None).
+    pose_cov : (3, 3) array_like, optional
+        Initial pose covariance (m², m·rad, rad²); zeros when None (the map frame is the start
+        pose).
+
+    """
+
+    def __init__(self, config: EkfConfig | None = None, *, pose: Any = None,
+                 pose_cov: Any = None) -> None:
+        self._config = config if config is not None else EkfConfig()
+        if not isinstance(self._config, EkfConfig):
+            raise ValueError(f'config must be an EkfConfig, got {type(config).__name__}')
+        self._mount = np.array(self._config.laser_mount)
+        self._gate_candidate = chi2_threshold(self._config.candidate_gate_confidence, 2)
+        # Warm the χ² quantile cache so the first scans pay no scipy start-up cost.
+        for dof in range(2, 2 * max(self._config.jcbb_max_pairs, 20) + 1, 2):
+            chi2_threshold(self._config.joint_confidence, dof)
+        self._next_id = 0
+        self._updates = 0
+        self._m = 0
+        self._allocate(self._config.initial_capacity)
+        self._P = self._Pflat[:POSE_DIM * POSE_DIM].reshape(POSE_DIM, POSE_DIM)
+        self.reset(pose=pose, pose_cov=pose_cov)
+
+    # ----------------------------------------------------------------------------- storage
+
+    def _allocate(self, capacity: int) -> None:
+        n = POSE_DIM + 2 * capacity
+        self._capacity = capacity
+        self._xbuf = np.zeros(n)
+        self._Pflat = np.zeros(n * n)
+        self._ids = np.zeros(capacity, dtype=np.int64)
+        self._ext = np.zeros((capacity, 2))
+        self._lin = np.zeros((capacity, 2))
+
+    def _resize(self, m: int) -> None:
+        """
+        Make room for m landmarks, keeping the leading block of x and P.
+
+        The live P is kept C-contiguous (n × n at the start of a flat buffer) so the update can
+        run as one in-place BLAS call; growing re-lays it out in the buffer, O(n²) per batch of
+        new landmarks, and the buffer's landmark capacity doubles when full. Entries of new
+        rows and columns are undefined until the caller writes them.
+        """
+        n_old = POSE_DIM + 2 * self._m
+        n_new = POSE_DIM + 2 * m
+        keep = min(n_old, n_new)
+        if m > self._capacity:
+            xbuf, P_old, ids, ext, lin = (self._xbuf, self._P, self._ids, self._ext,
+                                          self._lin)
+            self._allocate(max(m, 2 * self._capacity))
+            self._xbuf[:keep] = xbuf[:keep]
+            self._ids[:self._m] = ids[:self._m]
+            self._ext[:self._m] = ext[:self._m]
+            self._lin[:self._m] = lin[:self._m]
+            P_new = self._Pflat[:n_new * n_new].reshape(n_new, n_new)
+            P_new[:keep, :keep] = P_old[:keep, :keep]
+        elif n_new != n_old:
+            flat = self._Pflat
+            # Move rows to the new row length in place, in the order that never overwrites a
+            # row not yet moved (last row first when growing, first row first when shrinking).
+            rows = range(keep - 1, 0, -1) if n_new > n_old else range(1, keep)
+            for i in rows:
+                flat[i * n_new:i * n_new + keep] = flat[i * n_old:i * n_old + keep]
+            P_new = flat[:n_new * n_new].reshape(n_new, n_new)
+        else:
+            P_new = self._P
+        self._m = m
+        self._P = P_new
+
+    @property
+    def _n(self) -> int:
+        return POSE_DIM + 2 * self._m
+
+    def _xv(self) -> np.ndarray:
+        return self._xbuf[:self._n]
+
+    def _symmetrise(self, *, force: bool = False) -> None:
+        """Re-symmetrise P: after every update while small, else every 16th (~1 ulp drift)."""
+        self._updates += 1
+        n = self._n
+        if force or n <= 128 or self._updates % 16 == 0:
+            _symmetrise_in_place(self._P)
+
+    # ------------------------------------------------------------------------- properties
+
+    @property
+    def config(self) -> EkfConfig:
+        """Return the filter parameters."""
+        return self._config
+
+    @property
+    def x(self) -> np.ndarray:
+        """Return the state (3 + 2m,) [x m, y m, θ rad, α_1 rad, r_1 m, ...], read-only view."""
+        view = self._xv()
+        view.flags.writeable = False
+        return view
+
+    @property
+    def P(self) -> np.ndarray:
+        """Return the state covariance (3 + 2m, 3 + 2m) in the map frame, read-only view."""
+        view = self._P.view()
+        view.flags.writeable = False
+        return view
+
+    @property
+    def pose(self) -> np.ndarray:
+        """Return a copy of the robot [x m, y m, θ rad] (3,) in the map frame."""
+        return self._xbuf[:POSE_DIM].copy()
+
+    @property
+    def pose_cov(self) -> np.ndarray:
+        """Return a copy of the pose covariance (3, 3) (m², m·rad, rad²)."""
+        return self._P[:POSE_DIM, :POSE_DIM].copy()
+
+    @property
+    def num_landmarks(self) -> int:
+        """Return the number of landmarks m in the state."""
+        return self._m
+
+    @property
+    def landmark_ids(self) -> np.ndarray:
+        """Return the stable ids (m,) of the landmarks, in state order; ids are never reused."""
+        return self._ids[:self._m].copy()
+
+    @property
+    def landmarks(self) -> np.ndarray:
+        """Return a copy of the landmark lines (m, 2) [α_w rad, r_w m] in the map frame."""
+        return self._xbuf[POSE_DIM:self._n].reshape(self._m, 2).copy()
+
+    @property
+    def extents(self) -> np.ndarray:
+        """Return a copy of the (m, 2) [t_min m, t_max m] along (−sin α_w, cos α_w)."""
+        return self._ext[:self._m].copy()
+
+    @property
+    def first_estimates(self) -> np.ndarray:
+        """
+        Return the (m, 2) [α_w rad, r_w m] at which measurement Jacobians are evaluated.
+
+        Each landmark's first estimate (its value at initialisation or map load); used when
+        ``first_estimate_jacobians`` is set.
+        """
+        return self._lin[:self._m].copy()
+
+    @property
+    def candidates(self) -> tuple[Candidate, ...]:
+        """Return the pending new-landmark candidates, oldest first."""
+        return tuple(replace(c, line=c.line.copy(), cov=c.cov.copy(), extent=c.extent.copy())
+                     for c in self._candidates)
+
+    @property
+    def scan_index(self) -> int:
+        """Return the index the next scan will get."""
+        return self._scan
+
+    def landmark_index(self, landmark_id: int) -> int:
+        """Return the state position (0..m−1) of a landmark id; ValueError if unknown."""
+        hits = np.flatnonzero(self._ids[:self._m] == landmark_id)
+        if hits.size == 0:
+            raise ValueError(f'unknown landmark id {landmark_id!r}')
+        return int(hits[0])
+
+    def segments(self) -> np.ndarray:
+        """
+        Return every landmark's known segment in the map frame.
+
+        Returns
+        -------
+        (m, 2, 2) ndarray
+            [[x0, y0], [x1, y1]] (m): the points at t_min and t_max on each line.
+
+        """
+        lines = self._xbuf[POSE_DIM:self._n].reshape(self._m, 2)
+        normal = np.column_stack([np.cos(lines[:, 0]), np.sin(lines[:, 0])])
+        direction = np.column_stack([-normal[:, 1], normal[:, 0]])
+        foot = normal * lines[:, 1:2]
+        ext = self._ext[:self._m]
+        return np.stack([foot + direction * ext[:, 0:1], foot + direction * ext[:, 1:2]],
+                        axis=1)
+
+    def endpoints(self, landmark_id: int) -> np.ndarray:
+        """Return one landmark's segment (2, 2) [[x0, y0], [x1, y1]] (m) in the map frame."""
+        return self.segments()[self.landmark_index(landmark_id)]
+
+    # -------------------------------------------------------------------------- lifecycle
+
+    def reset(self, *, pose: Any = None, pose_cov: Any = None, keep_map: bool = False) -> None:
+        """
+        Restart the filter at a pose.
+
+        Parameters
+        ----------
+        pose : (3,) array_like, optional
+            Robot [x m, y m, θ rad] in the map frame (zeros when None).
+        pose_cov : (3, 3) array_like, optional
+            Pose covariance (zeros when None).
+        keep_map : bool
+            Keep the landmarks and their covariance (e.g. to relocalise); the robot/landmark
+            correlation is cleared. Otherwise the map is emptied. Ids are never reused.
+
+        """
+        p = POSE_DIM
+        pose = np.zeros(p) if pose is None else np.array(pose, dtype=float).reshape(-1)
+        cov = np.zeros((p, p)) if pose_cov is None else np.array(pose_cov, dtype=float)
+        if pose.shape != (p,):
+            raise ValueError(f'pose must have 3 entries, got shape {pose.shape}')
+        if cov.shape != (p, p):
+            raise ValueError(f'pose_cov must be 3 x 3, got shape {cov.shape}')
+        _finite_or_raise('pose', pose)
+        _finite_or_raise('pose_cov', cov)
+        if not np.allclose(cov, cov.T, rtol=1e-9, atol=1e-12) or \
+                np.linalg.eigvalsh(0.5 * (cov + cov.T)).min() < -1e-12:
+            raise ValueError(f'pose_cov must be symmetric positive semi-definite, '
+                             f'got {cov.tolist()!r}')
+        if not keep_map:
+            self._resize(0)
+        self._xbuf[:p] = [pose[0], pose[1], wrap_angle(pose[2])]
+        self._P[:p, :] = 0.0
+        self._P[:, :p] = 0.0
+        self._P[:p, :p] = 0.5 * (cov + cov.T)
+        self._candidates: list[Candidate] = []
+        self._scan = 0
+        self._fej_offset = np.zeros(2)
+
+    # ------------------------------------------------------------------------- prediction
+
+    def predict(self, ds_l: float, ds_r: float) -> None:
+        """
+        Propagate the pose with wheel travel (seed §1), O(n).
+
+        Parameters
+        ----------
+        ds_l, ds_r : float
+            Left and right wheel travel (m) since the last prediction.
+
+        """
+        for name, value in (('ds_l', ds_l), ('ds_r', ds_r)):
+            try:
+                v = float(value)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f'{name} must be a finite number (m), got {value!r}') from err
+            if not math.isfinite(v):
+                raise ValueError(f'{name} must be a finite number (m), got {value!r}')
+        ds_l, ds_r = float(ds_l), float(ds_r)
+        b = self._config.wheel_separation
+        pose = self._xbuf[:POSE_DIM]
+        F_x, F_u = motion_jacobians(pose, ds_l, ds_r, b)
+        if self._config.first_estimate_jacobians:
+            # FEJ (Huang, Mourikis, Roumeliotis 2010): Φ's position/heading column from the
+            # propagated estimates, p̂(k+1|k) − p̂(k|k−1) rotated by 90°, i.e. the textbook
+            # column plus the last update's position correction.
+            F_x[0, 2] -= self._fej_offset[1]
+            F_x[1, 2] += self._fej_offset[0]
+        self._fej_offset[:] = 0.0
+        Q = motion_noise(ds_l, ds_r, self._config.motion_noise_k)
+        self._xbuf[:POSE_DIM] = predict_pose(pose, ds_l, ds_r, b)
+        propagate_covariance(self._P, F_x, F_u, Q)
+
+    # ----------------------------------------------------------------------------- update
+
+    def update(self, lines: Any) -> UpdateReport:
+        """
+        Associate one scan's lines, update the state and manage candidates (seed §3–5).
+
+        Parameters
+        ----------
+        lines : Lines
+            Observed lines in the laser frame (alpha (k,) rad, r (k,) m, cov (k, 2, 2),
+            endpoints (k, 2, 2) m, n_points (k,)).
+
+        Returns
+        -------
+        UpdateReport
+            What was matched, added, dropped and the joint NIS.
+
+        """
+        z, R, endpoints, n_points = _validate_lines(lines)
+        cfg = self._config
+        z, R, endpoints, n_points, groups = _merge_collinear(
+            z, R, endpoints, n_points, gate=chi2_threshold(cfg.gate_confidence, 2),
+            gap=cfg.extent_gap)
+        m = self._m
+        lin = self._lin[:m] if cfg.first_estimate_jacobians else None
+        assoc = associate(self._xv(), self._P, z, R, endpoints, self._ext[:m],
+                          linearisation=lin, mount=self._mount,
+                          gate_confidence=cfg.gate_confidence,
+                          joint_confidence=cfg.joint_confidence, extent_gap=cfg.extent_gap,
+                          exclusion_confidence=cfg.new_landmark_confidence,
+                          jcbb_max_pairs=cfg.jcbb_max_pairs, jcbb_max_nodes=cfg.jcbb_max_nodes)
+        matches = assoc.matches
+        mapping = cfg.mode == 'mapping'
+        nis = 0.0
+        if matches.shape[0]:
+            nis = self._kalman_update(matches, assoc.matched_v, assoc.matched_R,
+                                      assoc.H_pose, assoc.H_landmark, schmidt=not mapping)
+            if mapping:
+                self._grow_extents(matches[:, 1], endpoints[matches[:, 0]])
+        matched = [(o, int(self._ids[j])) for i, j in matches for o in groups[i]]
+        merged = self._merge_duplicates([j for _, j in matched]) if mapping else []
+
+        counts = {'added': 0, 'confirmed': 0, 'expired': 0, 'reobserved': 0}
+        new_ids: list[int] = []
+        ignored: list[int] = []
+        if mapping:
+            lengths = np.linalg.norm(endpoints[:, 1] - endpoints[:, 0], axis=1)
+            eligible = []
+            for i in assoc.unmatched:
+                if n_points[i] >= cfg.min_init_points and lengths[i] >= cfg.min_init_length:
+                    eligible.append(int(i))
+                else:
+                    ignored.append(int(i))
+            new_ids = self._handle_candidates(eligible, z, R, endpoints, counts)
+        report = UpdateReport(
+            scan_index=self._scan, matched=matched, new_landmarks=new_ids,
+            candidates_added=counts['added'], candidates_confirmed=counts['confirmed'],
+            candidates_expired=counts['expired'], candidates_pending=len(self._candidates),
+            candidates_reobserved=counts['reobserved'],
+            dropped_ambiguous=sorted(o for i in assoc.ambiguous for o in groups[i]),
+            dropped_near=sorted(o for i in assoc.near for o in groups[i]),
+            unmatched=sorted(o for i in assoc.unmatched for o in groups[i]),
+            ignored_small=sorted(o for i in ignored for o in groups[i]),
+            merged_observations=[g for g in groups if len(g) > 1],
+            rejected_extent=assoc.rejected_extent, nis=float(nis), dof=assoc.dof,
+            association_method=assoc.method, merged=merged, num_landmarks=self._m)
+        self._scan += 1
+        return report
+
+    def _kalman_update(self, matches: np.ndarray, v: np.ndarray, R: np.ndarray,
+                       H_pose: np.ndarray, H_landmark: np.ndarray, *, schmidt: bool) -> float:
+        """
+        Stacked EKF update on the matched pairs; returns the joint NIS (seed §4).
+
+        Only the robot and matched landmark columns of H are non-zero, so P Hᵀ = P[:, idx] H_idxᵀ.
+        The Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ is applied as the algebraically equal
+        P − K(HP) − (HP)ᵀKᵀ + K S Kᵀ = P − (D + Dᵀ), D = K (HP − ½ S Kᵀ), valid for any gain,
+        so the Schmidt gain (landmark rows of K zero) of the localization mode uses it too.
+        """
+        p = POSE_DIM
+        lm = matches[:, 1]
+        q = lm.shape[0]
+        idx = np.concatenate([np.arange(p), (p + 2 * lm[:, None] + np.arange(2)).ravel()])
+        H = np.zeros((q, 2, p + 2 * q))
+        H[:, :, :p] = H_pose[lm]
+        rows = np.arange(q)
+        for c in range(2):
+            H[rows, :, p + 2 * rows + c] = H_landmark[lm, :, c]
+        H = H.reshape(2 * q, p + 2 * q)
+        v = v.ravel()                                           # (2q,) stacked innovation
+        x = self._xv()
+        P = self._P
+        prior_xy = x[:2].copy()
+        PHt = P[:, idx] @ H.T                                   # (n, 2q)
+        S = H @ PHt[idx]
+        blocks = 2 * rows[:, None] + np.arange(2)
+        S[blocks[:, :, None], blocks[:, None, :]] += R
+        S = 0.5 * (S + S.T)
+        if schmidt:
+            # Schmidt–Kalman: only the robot rows of K are non-zero; the map stays fixed.
+            sol = np.linalg.solve(S, np.column_stack([PHt[:p].T, v]))
+            K_r = sol[:, :p].T                                   # (3, 2q)
+            nis = float(v @ sol[:, p])
+            x[:p] += K_r @ v
+            C = PHt.copy()
+            C[:p] -= 0.5 * (K_r @ S)
+            D_r = K_r @ C.T                                      # (3, n)
+            P[:p, :] -= D_r
+            P[:, :p] -= D_r.T
+        else:
+            sol = np.linalg.solve(S, np.column_stack([PHt.T, v]))
+            K = sol[:, :-1].T                                    # (n, 2q)
+            nis = float(v @ sol[:, -1])
+            x += K @ v
+            C = PHt - 0.5 * (K @ S)
+            # P ← P − (K Cᵀ + C Kᵀ) as one rank-4q product: [K C] [C K]ᵀ.
+            _subtract_product(P, np.hstack([K, C]), np.hstack([C, K]))
+        if schmidt:
+            # Only the robot rows and columns changed.
+            P[:p, :p] = 0.5 * (P[:p, :p] + P[:p, :p].T)
+        else:
+            self._symmetrise()
+        x[2] = wrap_angle(x[2])
+        self._fej_offset += x[:2] - prior_xy
+        if self._m:
+            x[p::2] = wrap_angle(x[p::2])
+            self._normalise_landmarks()
+        return nis
+
+    def _normalise_landmarks(self) -> None:
+        """Keep r_w ≥ 0: (α, r) → (α + π, −r), negating r's rows/columns of P and the extent."""
+        p = POSE_DIM
+        x = self._xv()
+        neg = np.flatnonzero(x[p + 1::2] < 0.0)
+        if neg.size == 0:
+            return
+        P = self._P
+        r_idx = p + 2 * neg + 1
+        x[r_idx - 1] = wrap_angle(x[r_idx - 1] + np.pi)
+        x[r_idx] = -x[r_idx]
+        P[r_idx, :] *= -1.0
+        P[:, r_idx] *= -1.0
+        self._ext[neg] = -self._ext[neg][:, ::-1]
+        self._lin[neg] = np.column_stack([wrap_angle(self._lin[neg, 0] + np.pi),
+                                          -self._lin[neg, 1]])
+
+    def _grow_extents(self, lm: np.ndarray, endpoints: np.ndarray) -> None:
+        """Extend the matched landmarks' extents with the observed segments (map frame)."""
+        p = POSE_DIM
+        seg = segments_to_map(self._xbuf[:p], endpoints, self._mount)
+        alpha = self._xbuf[p + 2 * lm]
+        direction = np.column_stack([-np.sin(alpha), np.cos(alpha)])
+        t = np.einsum('kij,kj->ki', seg, direction)
+        self._ext[lm, 0] = np.minimum(self._ext[lm, 0], t.min(axis=1))
+        self._ext[lm, 1] = np.maximum(self._ext[lm, 1], t.max(axis=1))
+
+    def _merge_duplicates(self, touched_ids: list[int]) -> list[tuple[int, int]]:
+        """
+        Fuse landmarks that turned out to be one line; returns (kept id, removed id) pairs.
+
+        Two landmarks are one line when their difference m_a − m_b is inside the χ²₂ gate
+        (with the full covariance, cross terms included) and their extents overlap or lie
+        within ``extent_gap``. That happens when two parts of a wall were first seen apart
+        and grew together. The fusion is the exact constraint m_a − m_b = 0 applied as a
+        noise-free measurement (Joseph form as in :meth:`_kalman_update`), after which b is a
+        copy of a and is marginalised out; the extent is the union.
+        """
+        merged: list[tuple[int, int]] = []
+        gate = chi2_threshold(self._config.gate_confidence, 2)
+        gap = self._config.extent_gap
+        p = POSE_DIM
+        pending = set(touched_ids)
+        while pending and self._m >= 2:
+            m = self._m
+            ids = self._ids[:m]
+            rows = np.flatnonzero(np.isin(ids, list(pending)))
+            if rows.size == 0:
+                break
+            lines = self._xbuf[p:p + 2 * m].reshape(m, 2)
+            ext = self._ext[:m]
+            # Cheap vectorised screen: extents within the gap, and each of α, r within the gate
+            # of var(d) ≤ (σ_a + σ_b)², a bound for any correlation.
+            d_alpha = wrap_angle(lines[None, :, 0] - lines[rows, None, 0])
+            d_r = lines[None, :, 1] - lines[rows, None, 1]
+            sd = np.sqrt(np.clip(np.diagonal(self._P)[p:p + 2 * m], 0.0, None)).reshape(m, 2)
+            bound = (sd[None, :, :] + sd[rows, None, :]) ** 2 * gate
+            near = ((d_alpha ** 2 <= bound[..., 0]) & (d_r ** 2 <= bound[..., 1])
+                    & (ext[None, :, 1] >= ext[rows, None, 0] - gap)
+                    & (ext[None, :, 0] <= ext[rows, None, 1] + gap))
+            near[np.arange(rows.size), rows] = False
+            fused = False
+            for i, b in zip(*np.nonzero(near)):
+                a = int(rows[i])
+                d = np.array([d_alpha[i, b], lines[b, 1] - lines[a, 1]])
+                ra = slice(p + 2 * a, p + 2 * a + 2)
+                rb = slice(p + 2 * b, p + 2 * b + 2)
+                S = self._P[ra, ra] + self._P[rb, rb] - self._P[ra, rb] - self._P[rb, ra]
+                try:
+                    d2 = float(d @ np.linalg.solve(S, d))
+                except np.linalg.LinAlgError:
+                    continue
+                if d2 <= gate:
+                    keep, drop = (a, int(b)) if ids[a] < ids[b] else (int(b), a)
+                    merged.append((int(ids[keep]), int(ids[drop])))
+                    pending.discard(int(ids[drop]))
+                    self._fuse(keep, drop)
+                    fused = True
+                    break           # indices changed: screen again
+            if not fused:
+                break
+        return merged
+
+    def _fuse(self, keep: int, drop: int) -> None:
+        """Apply m_keep − m_drop = 0 exactly, then remove landmark ``drop`` (state indices)."""
+        p = POSE_DIM
+        x = self._xv()
+        P = self._P
+        ra = np.arange(p + 2 * keep, p + 2 * keep + 2)
+        rb = np.arange(p + 2 * drop, p + 2 * drop + 2)
+        v = x[rb] - x[ra]
+        v[0] = wrap_angle(v[0])
+        PHt = P[:, ra] - P[:, rb]                                  # H = [.. I(keep) .. −I(drop)]
+        S = PHt[ra] - PHt[rb]
+        S = 0.5 * (S + S.T)
+        sol = np.linalg.solve(S, np.column_stack([PHt.T, v]))
+        K = sol[:, :-1].T
+        x += K @ v
+        C = PHt - 0.5 * (K @ S)
+        _subtract_product(P, np.hstack([K, C]), np.hstack([C, K]))
+        self._symmetrise(force=True)
+        x[2] = wrap_angle(x[2])
+        x[p::2] = wrap_angle(x[p::2])
+        lo = np.minimum(self._ext[keep, 0], self._ext[drop, 0])
+        hi = np.maximum(self._ext[keep, 1], self._ext[drop, 1])
+        self._ext[keep] = (lo, hi)
+        self._remove_landmark(drop)
+        self._normalise_landmarks()
+
+    def _remove_landmark(self, j: int) -> None:
+        """Marginalise landmark j (state index) out of x and P, O(n²)."""
+        p = POSE_DIM
+        n = self._n
+        keep = np.r_[0:p + 2 * j, p + 2 * j + 2:n]
+        x_new = self._xbuf[keep].copy()
+        P_new = self._P[np.ix_(keep, keep)]
+        m = self._m - 1
+        self._ids[j:m] = self._ids[j + 1:m + 1].copy()
+        self._ext[j:m] = self._ext[j + 1:m + 1].copy()
+        self._lin[j:m] = self._lin[j + 1:m + 1].copy()
+        self._m = m
+        n_new = n - 2
+        self._xbuf[:n_new] = x_new
+        self._P = self._Pflat[:n_new * n_new].reshape(n_new, n_new)
+        self._P[...] = P_new
+
+    # ------------------------------------------------------------------------- candidates
+
+    def _world_line(self, z: np.ndarray, R: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Map-frame line of an observation, its covariance and Jacobians (seed §5)."""
+        p = POSE_DIM
+        line, J_pose, J_z = line_to_map(self._xbuf[:p], z, self._mount)
+        cov = J_z @ R @ J_z.T + J_pose @ self._P[:p, :p] @ J_pose.T
+        return line, 0.5 * (cov + cov.T), J_pose, J_z
+
+    def _handle_candidates(self, eligible: list[int], z: np.ndarray, R: np.ndarray,
+                           endpoints: np.ndarray, counts: dict[str, int]) -> list[int]:
+        """Match unmatched lines to candidates, start, confirm and expire candidates."""
+        cfg = self._config
+        scan = self._scan
+        batch: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        old = self._candidates
+        seg = segments_to_map(self._xbuf[:POSE_DIM], endpoints, self._mount)
+        worlds = {i: self._world_line(z[i], R[i]) for i in eligible}
+        spans = {i: _segment_extent(worlds[i][0], seg[i]) for i in eligible}
+        # All compatible (observation, candidate) pairs, then greedily by increasing d².
+        options = []
+        if eligible and old:
+            obs_line = np.array([worlds[i][0] for i in eligible])          # (u, 2)
+            obs_cov = np.array([worlds[i][1] for i in eligible])           # (u, 2, 2)
+            cand_line = np.array([c.line for c in old])                     # (c, 2)
+            cand_cov = np.array([c.cov for c in old])
+            alive = np.array([scan - c.first_scan <= cfg.candidate_max_age for c in old])
+            # Compare with the nearer of the candidate's forms (α, r) and (α + π, −r); the
+            # second has its α/r covariance negated.
+            d_a = wrap_angle(obs_line[:, None, 0] - cand_line[None, :, 0])
+            d_a_flip = wrap_angle(d_a - np.pi)
+            flip = np.abs(d_a_flip) < np.abs(d_a)
+            d = np.stack([np.where(flip, d_a_flip, d_a),
+                          obs_line[:, None, 1] - np.where(flip, -1.0, 1.0)
+                          * cand_line[None, :, 1]], axis=-1)
+            S = obs_cov[:, None] + cand_cov[None]
+            S[..., 0, 1] = obs_cov[:, None, 0, 1] + np.where(flip, -1.0, 1.0) * cand_cov[
+                None, :, 0, 1]
+            S[..., 1, 0] = S[..., 0, 1]
+            d2 = np.einsum('uck,uck->uc', d, np.linalg.solve(S, d[..., None])[..., 0])
+            for u, c in zip(*np.nonzero(alive[None, :] & (d2 <= self._gate_candidate))):
+                i = eligible[u]
+                ext = -old[c].extent[::-1] if flip[u, c] else old[c].extent
+                t = spans[i]
+                if t[1] < ext[0] - cfg.extent_gap or t[0] > ext[1] + cfg.extent_gap:
+                    continue
+                options.append((float(d2[u, c]), i, int(c), ext))
+        options.sort(key=lambda o: (o[0], o[1], o[2]))
+        taken_obs: set[int] = set()
+        taken_cand: set[int] = set()
+        keep = list(old)
+        confirmed: set[int] = set()
+        for _, i, c, ext in options:
+            if i in taken_obs or c in taken_cand:
+                continue
+            taken_obs.add(i)
+            taken_cand.add(c)
+            counts['reobserved'] += 1
+            line, cov = worlds[i][0], worlds[i][1]
+            t = spans[i]
+            extent = np.array([min(ext[0], t[0]), max(ext[1], t[1])])
+            count = old[c].count + 1
+            if count >= cfg.candidate_confirmations:
+                batch.append((z[i], R[i], extent))
+                confirmed.add(c)
+                counts['confirmed'] += 1
+            else:
+                keep[c] = replace(old[c], line=line, cov=cov, extent=extent, last_scan=scan,
+                                  count=count)
+        # New lines of this scan; pieces of one line (a wall split by an occlusion) are merged
+        # into the first piece rather than started twice.
+        fresh: list[Candidate] = []
+        fresh_obs: list[int] = []
+        for i in eligible:
+            if i in taken_obs:
+                continue
+            line, cov = worlds[i][0], worlds[i][1]
+            extent = spans[i]
+            same = self._same_line(line, cov, extent, [worlds[f][0] for f in fresh_obs],
+                                   [worlds[f][1] for f in fresh_obs],
+                                   [spans[f] for f in fresh_obs])
+            if same is not None:
+                f = fresh_obs[same]
+                ext = spans[f]
+                spans[f] = np.array([min(ext[0], extent[0]), max(ext[1], extent[1])])
+                if cfg.candidate_confirmations > 1:
+                    fresh[same] = replace(fresh[same], extent=spans[f])
+                else:
+                    # Without candidates the batch holds exactly this scan's new lines.
+                    batch[same] = (z[f], R[f], spans[f])
+                continue
+            fresh_obs.append(i)
+            if cfg.candidate_confirmations <= 1:
+                batch.append((z[i], R[i], extent))
+                fresh.append(Candidate(line=line, cov=cov, extent=extent, first_scan=scan,
+                                       last_scan=scan, count=1))
+            else:
+                fresh.append(Candidate(line=line, cov=cov, extent=extent, first_scan=scan,
+                                       last_scan=scan, count=1))
+                counts['added'] += 1
+        if cfg.candidate_confirmations <= 1:
+            fresh = []
+        survivors = []
+        for c, cand in enumerate(keep):
+            if c in confirmed:
+                continue
+            # Expire once it can no longer be confirmed by the next scan.
+            if scan + 1 - cand.first_scan > cfg.candidate_max_age:
+                counts['expired'] += 1
+                continue
+            survivors.append(cand)
+        self._candidates = survivors + fresh
+        return self._add_landmarks(batch)
+
+    def _same_line(self, line: np.ndarray, cov: np.ndarray, extent: np.ndarray,
+                   lines: list[np.ndarray], covs: list[np.ndarray],
+                   extents: list[np.ndarray]) -> int | None:
+        """Index of the first map-frame line compatible with ``line`` (χ² and extent), or None."""
+        gap = self._config.extent_gap
+        for f, (other, other_cov, other_ext) in enumerate(zip(lines, covs, extents)):
+            d = np.array([wrap_angle(line[0] - other[0]), line[1] - other[1]])
+            if abs(d[0]) > 0.5 * np.pi:
+                continue      # opposite normals: only the same line when r ≈ 0, not merged
+            if float(d @ np.linalg.solve(cov + other_cov, d)) > self._gate_candidate:
+                continue
+            if extent[1] < other_ext[0] - gap or extent[0] > other_ext[1] + gap:
+                continue
+            return f
+        return None
+
+    def _add_landmarks(self, batch: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+                       ) -> list[int]:
+        """
+        Append landmarks initialised from observations (seed §5); returns their ids.
+
+        Each is initialised in turn (so later ones are correlated with earlier ones through the
+        pose): m_w = line_to_map(pose, z), P_mm = J_z R J_zᵀ + J_pose P_rr J_poseᵀ and the
+        cross-covariance with the whole state P_m,x = J_pose P[0:3, :].
+
+        Parameters
+        ----------
+        batch : list of (z (2,), R (2, 2), extent (2,))
+            Observation [α rad, r m] in the laser frame, its covariance and the extent
+            [t_min m, t_max m] of the new line.
+
+        """
+        if not batch:
+            return []
+        p = POSE_DIM
+        m0 = self._m
+        self._resize(m0 + len(batch))
+        P = self._P
+        pose = self._xbuf[:p]
+        ids = []
+        for b, (z, R, extent) in enumerate(batch):
+            n = p + 2 * (m0 + b)
+            line, J_pose, J_z = line_to_map(pose, z, self._mount)
+            P_mx = J_pose @ P[:p, :n]                             # (2, n)
+            P_mm = J_z @ R @ J_z.T + J_pose @ P[:p, :p] @ J_pose.T
+            self._xbuf[n:n + 2] = line
+            P[n:n + 2, :n] = P_mx
+            P[:n, n:n + 2] = P_mx.T
+            P[n:n + 2, n:n + 2] = 0.5 * (P_mm + P_mm.T)
+            self._ids[m0 + b] = self._next_id
+            self._ext[m0 + b] = extent
+            self._lin[m0 + b] = line
+            ids.append(self._next_id)
+            self._next_id += 1
+        return ids
+
+    # ----------------------------------------------------------------------------- maps
+
+    def to_map_dict(self, *, full_covariance: bool = True) -> dict[str, Any]:
+        """
+        Return the map as plain Python types (for a YAML map file).
+
+        Parameters
+        ----------
+        full_covariance : bool
+            Also store the full (2m × 2m) landmark covariance block; per-landmark 2 × 2 blocks
+            are always stored.
+
+        Returns
+        -------
+        dict
+            ``{'version': 1, 'frame': 'map', 'next_id': int, 'landmarks': [{'id', 'alpha' rad,
+            'r' m, 'extent' [t_min m, t_max m], 'cov' 2 × 2}, ...], 'covariance': 2m × 2m}``
+            (``covariance`` only with ``full_covariance``), in state order.
+
+        """
+        p = POSE_DIM
+        n = self._n
+        lines = self._xbuf[p:n].reshape(self._m, 2)
+        P_ll = self._P[p:n, p:n]
+        landmarks = []
+        for j in range(self._m):
+            block = P_ll[2 * j:2 * j + 2, 2 * j:2 * j + 2]
+            landmarks.append({'id': int(self._ids[j]), 'alpha': float(lines[j, 0]),
+                              'r': float(lines[j, 1]),
+                              'extent': [float(self._ext[j, 0]), float(self._ext[j, 1])],
+                              'cov': block.tolist()})
+        out: dict[str, Any] = {'version': MAP_VERSION, 'frame': 'map',
+                               'next_id': int(self._next_id), 'landmarks': landmarks}
+        if full_covariance:
+            out['covariance'] = P_ll.tolist()
+        return out
+
+    def load_map_dict(self, d: Any) -> None:
+        """
+        Replace the map by one from :meth:`to_map_dict`; the pose and its covariance stay.
+
+        Everything is validated before the state changes; on any problem a ValueError says what
+        is wrong and the filter is untouched. Candidates are cleared and the robot/landmark
+        correlation is zero.
+
+        Parameters
+        ----------
+        d : dict
+            The map dictionary (see :meth:`to_map_dict`); ``covariance`` is optional.
+
+        """
+        lines, extents, ids, P_ll, next_id = _parse_map_dict(d)
+        m = lines.shape[0]
+        p = POSE_DIM
+        P_rr = self._P[:p, :p].copy()
+        self._resize(m)
+        n = self._n
+        self._xbuf[p:n] = lines.ravel()
+        self._P[:, :] = 0.0
+        self._P[:p, :p] = P_rr
+        self._P[p:n, p:n] = P_ll
+        self._ids[:m] = ids
+        self._ext[:m] = extents
+        self._lin[:m] = lines
+        self._next_id = max(self._next_id, next_id, int(ids.max()) + 1 if m else 0)
+        self._candidates = []
+
+
+def _parse_map_dict(d: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """Validate a map dictionary; return lines (m,2), extents (m,2), ids (m,), P_ll, next_id."""
+    if not isinstance(d, dict):
+        raise ValueError(f'map must be a dict, got {type(d).__name__}')
+    if d.get('version') != MAP_VERSION:
+        raise ValueError(f'map version must be {MAP_VERSION}, got {d.get("version")!r}')
+    entries = d.get('landmarks')
+    if not isinstance(entries, list):
+        raise ValueError(f'map landmarks must be a list, got {type(entries).__name__}')
+    m = len(entries)
+    lines = np.zeros((m, 2))
+    extents = np.zeros((m, 2))
+    ids = np.zeros(m, dtype=np.int64)
+    blocks = np.zeros((m, 2, 2))
+    for j, e in enumerate(entries):
+        where = f'map landmarks[{j}]'
+        if not isinstance(e, dict):
+            raise ValueError(f'{where} must be a dict, got {type(e).__name__}')
+        missing = {'id', 'alpha', 'r', 'extent', 'cov'} - set(e)
+        if missing:
+            raise ValueError(f'{where} lacks {sorted(missing)}')
+        if isinstance(e['id'], bool) or not isinstance(e['id'], Integral) or e['id'] < 0:
+            raise ValueError(f'{where}.id must be an integer >= 0, got {e["id"]!r}')
+        ids[j] = int(e['id'])
+        for key, shape in (('alpha', ()), ('r', ()), ('extent', (2,)), ('cov', (2, 2))):
+            try:
+                arr = np.array(e[key], dtype=float)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f'{where}.{key} must be numeric, got {e[key]!r}') from err
+            if arr.shape != shape or not np.all(np.isfinite(arr)):
+                raise ValueError(f'{where}.{key} must be finite with shape {shape}, '
+                                 f'got {e[key]!r}')
+        lines[j] = [wrap_angle(float(e['alpha'])), float(e['r'])]
+        if lines[j, 1] < 0.0:
+            raise ValueError(f'{where}.r must be >= 0 m, got {e["r"]!r}')
+        extents[j] = e['extent']
+        if extents[j, 0] > extents[j, 1]:
+            raise ValueError(f'{where}.extent must have t_min <= t_max, got {e["extent"]!r}')
+        blocks[j] = e['cov']
+    if np.unique(ids).shape[0] != m:
+        raise ValueError(f'map landmark ids must be unique, got {ids.tolist()!r}')
+    if 'covariance' in d and d['covariance'] is not None:
+        try:
+            P_ll = np.array(d['covariance'], dtype=float)
+        except (TypeError, ValueError) as err:
+            raise ValueError('map covariance must be a numeric 2m x 2m matrix') from err
+        if P_ll.shape != (2 * m, 2 * m) or not np.all(np.isfinite(P_ll)):
+            raise ValueError(f'map covariance must be finite with shape {(2 * m, 2 * m)}, got '
+                             f'shape {P_ll.shape}')
+        r = np.arange(m)[:, None] * 2 + np.arange(2)
+        if not np.allclose(P_ll[r[:, :, None], r[:, None, :]], blocks, rtol=1e-6, atol=1e-12):
+            raise ValueError('map covariance diagonal blocks disagree with the landmark cov')
+        name = 'map covariance'
+    else:
+        P_ll = np.zeros((2 * m, 2 * m))
+        r = np.arange(m)[:, None] * 2 + np.arange(2)
+        P_ll[r[:, :, None], r[:, None, :]] = blocks
+        name = 'map landmark cov'
+    if m:
+        scale = max(float(np.abs(P_ll).max()), 1e-300)
+        if not np.allclose(P_ll, P_ll.T, rtol=1e-9, atol=1e-12 * scale):
+            raise ValueError(f'{name} must be symmetric')
+        P_ll = 0.5 * (P_ll + P_ll.T)
+        try:
+            np.linalg.cholesky(P_ll + 1e-9 * scale * np.eye(2 * m))
+        except np.linalg.LinAlgError as err:
+            raise ValueError(f'{name} must be positive semi-definite') from err
+    next_id = d.get('next_id', 0)
+    if isinstance(next_id, bool) or not isinstance(next_id, Integral) or next_id < 0:
+        raise ValueError(f'map next_id must be an integer >= 0, got {next_id!r}')
+    return lines, extents, ids, P_ll, int(next_id)

@@ -1,0 +1,347 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""Gating, extent test and unique joint assignment of ekf_slam_ros.core.association."""
+
+from __future__ import annotations
+
+from ekf_slam_ros.core.association import (
+    associate, chi2_threshold, extent_compatibility, innovations, landmark_blocks,
+    predicted_covariance, segments_to_map)
+from ekf_slam_ros.core.measurement import predict_lines
+from ekf_slam_ros.core.motion import wrap_angle
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+MOUNT = np.array([0.12, -0.03, 0.05])
+R_LINE = np.diag([0.01 ** 2, 0.02 ** 2])
+
+
+def to_laser(pose, mount, points):
+    """Map-frame points (…, 2) into the laser frame."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    origin = pose[:2] + np.array([c * mount[0] - s * mount[1], s * mount[0] + c * mount[1]])
+    h = pose[2] + mount[2]
+    rot = np.array([[np.cos(h), -np.sin(h)], [np.sin(h), np.cos(h)]])
+    return (np.asarray(points, dtype=float) - origin) @ rot
+
+
+def state(pose, lines, pose_std=(0.05, 0.05, 0.02), lm_std=(0.01, 0.02), seed=0,
+          correlated=True):
+    """State vector and a random SPD covariance with the given marginal scales."""
+    lines = np.asarray(lines, dtype=float).reshape(-1, 2)
+    x = np.concatenate([pose, lines.ravel()])
+    n = x.shape[0]
+    scale = np.concatenate([pose_std, np.tile(lm_std, lines.shape[0])])
+    if correlated:
+        rng = np.random.default_rng(seed)
+        A = rng.normal(size=(n, n))
+        C = A @ A.T / n + np.eye(n)
+        d = np.sqrt(np.diag(C))
+        C = C / np.outer(d, d)
+    else:
+        C = np.eye(n)
+    return x, C * np.outer(scale, scale)
+
+
+def line_through(p0, p1):
+    """Hessian normal form (α, r ≥ 0) of the line through two map points."""
+    d = np.subtract(p1, p0)
+    alpha = np.arctan2(d[0], -d[1])
+    r = float(np.dot(p0, [np.cos(alpha), np.sin(alpha)]))
+    if r < 0:
+        alpha, r = alpha + np.pi, -r
+    return np.array([wrap_angle(alpha), r])
+
+
+def observe(pose, line, segment, mount=MOUNT, dz=(0.0, 0.0)):
+    """Observation of a map line (with an offset dz) and its segment in the laser frame."""
+    z_hat, _, _ = predict_lines(pose, np.asarray(line)[None], mount)
+    z = z_hat[0] + np.asarray(dz)
+    return z, to_laser(pose, mount, segment)
+
+
+def run(x, P, obs, extents, **kw):
+    z = np.array([o[0] for o in obs]).reshape(-1, 2)
+    ep = np.array([o[1] for o in obs]).reshape(-1, 2, 2)
+    R = np.repeat(R_LINE[None], z.shape[0], axis=0)
+    kw.setdefault('mount', MOUNT)
+    return associate(x, P, z, R, ep, np.asarray(extents, dtype=float).reshape(-1, 2), **kw)
+
+
+def dense_H(x, j, H_pose, H_lm):
+    n = x.shape[0]
+    H = np.zeros((2, n))
+    H[:, :3] = H_pose[j]
+    H[:, 3 + 2 * j:5 + 2 * j] = H_lm[j]
+    return H
+
+
+def test_chi2_threshold_and_innovation_wrapping():
+    assert chi2_threshold(0.95, 2) == pytest.approx(chi2.ppf(0.95, 2))
+    assert chi2_threshold(0.99, 6) == pytest.approx(chi2.ppf(0.99, 6))
+    with pytest.raises(ValueError, match='confidence'):
+        chi2_threshold(1.0, 2)
+    v = innovations(np.array([[np.pi - 0.01, 1.0]]), np.array([[-np.pi + 0.01, 0.5]]))
+    np.testing.assert_allclose(v[0, 0], [-0.02, 0.5], atol=1e-12)
+
+
+def test_sparse_blocks_match_dense_H_P_Ht():
+    pose = np.array([1.0, -0.5, 0.4])
+    lines = [[0.3, 4.0], [2.0, 3.0], [-1.2, 5.0], [2.9, 0.7]]
+    x, P = state(pose, lines, seed=4)
+    z_hat, H_pose, H_lm = predict_lines(pose, np.array(lines), MOUNT)
+    S = predicted_covariance(H_pose, H_lm, *landmark_blocks(P, 4))
+    for j in range(4):
+        H = dense_H(x, j, H_pose, H_lm)
+        np.testing.assert_allclose(S[j], H @ P @ H.T, rtol=1e-12, atol=1e-15)
+
+
+def test_individual_d2_matches_dense_computation():
+    rng = np.random.default_rng(7)
+    pose = np.array([0.2, 0.1, -0.3])
+    lines = np.array([[0.0, 3.0], [np.pi / 2, 2.5], [np.pi, 4.0], [-np.pi / 2, 3.5]])
+    x, P = state(pose, lines, pose_std=(0.1, 0.1, 0.05), seed=1)
+    big = [[-100.0, -100.0], [100.0, 100.0]]
+    obs = []
+    for j in range(4):
+        z, ep = observe(pose, lines[j], big, dz=rng.normal(0, [0.02, 0.05]))
+        obs.append((z, ep))
+    a = run(x, P, obs, np.tile([-200.0, 200.0], (4, 1)))
+    z_hat, H_pose, H_lm = predict_lines(pose, lines, MOUNT)
+    gate = chi2.ppf(0.99, 2)
+    for i in range(4):
+        for j in range(4):
+            H = dense_H(x, j, H_pose, H_lm)
+            S = H @ P @ H.T + R_LINE
+            v = obs[i][0] - z_hat[j]
+            v[0] = wrap_angle(v[0])
+            d2 = float(v @ np.linalg.solve(S, v))
+            if np.isfinite(a.d2[i, j]):
+                assert a.d2[i, j] == pytest.approx(d2, rel=1e-9)
+            else:
+                assert d2 > gate    # the cheap bound never discards a pair inside the gate
+            assert a.gated[i, j] == (d2 <= gate)
+    np.testing.assert_array_equal(a.matches, [[0, 0], [1, 1], [2, 2], [3, 3]])
+    # The reported joint NIS is that of the stacked innovation.
+    Hs = np.vstack([dense_H(x, j, H_pose, H_lm) for j in range(4)])
+    S = Hs @ P @ Hs.T + np.kron(np.eye(4), R_LINE)
+    v = np.concatenate([obs[j][0] - z_hat[j] for j in range(4)])
+    v[0::2] = wrap_angle(v[0::2])
+    assert a.nis == pytest.approx(float(v @ np.linalg.solve(S, v)), rel=1e-9)
+    assert a.dof == 8
+
+
+def test_two_observations_never_share_a_landmark():
+    pose = np.array([0.0, 0.0, 0.0])
+    wall = line_through([3.0, -2.0], [3.0, 2.0])
+    x, P = state(pose, [wall])
+    seg = [[3.0, -1.0], [3.0, 1.0]]
+    obs = [observe(pose, wall, seg), observe(pose, wall, seg, dz=(0.0, 0.01))]
+    for kw in ({}, {'jcbb_max_pairs': 0}):
+        a = run(x, P, obs, [[-2.0, 2.0]], **kw)
+        assert a.compatible[:, 0].all()
+        assert a.matches.shape == (1, 2)
+        np.testing.assert_array_equal(a.matches[0], [0, 0])    # the closer one wins
+        np.testing.assert_array_equal(a.ambiguous, [1])
+        assert a.unmatched.size == 0
+
+
+@pytest.mark.parametrize('force_assignment', [False, True])
+def test_collinear_wall_far_from_extent_is_not_matched(force_assignment):
+    pose = np.array([0.0, 0.0, 0.3])
+    wall = line_through([4.0, 0.0], [4.0, 1.0])     # x = 4
+    x, P = state(pose, [wall])
+    # Extent along the direction (−sin α, cos α) = (0, 1): the known part is y ∈ [−1, 1].
+    extent = [[-1.0, 1.0]]
+    kw = {'extent_gap': 0.5, 'jcbb_max_pairs': 0 if force_assignment else 40}
+    far = run(x, P, [observe(pose, wall, [[4.0, 9.0], [4.0, 12.0]])], extent, **kw)
+    assert far.gated[0, 0] and not far.compatible[0, 0]
+    assert far.rejected_extent == 1
+    assert far.matches.shape[0] == 0
+    np.testing.assert_array_equal(far.unmatched, [0])
+    near = run(x, P, [observe(pose, wall, [[4.0, 1.3], [4.0, 3.0]])], extent, **kw)
+    np.testing.assert_array_equal(near.matches, [[0, 0]])
+    assert near.rejected_extent == 0
+    overlap = run(x, P, [observe(pose, wall, [[4.0, -3.0], [4.0, 3.0]])], extent, **kw)
+    np.testing.assert_array_equal(overlap.matches, [[0, 0]])
+
+
+def test_extent_compatibility_uses_map_frame_projection():
+    pose = np.array([1.0, 2.0, 1.0])
+    seg_map = np.array([[[5.0, 0.0], [5.0, 2.0]]])
+    back = segments_to_map(pose, to_laser(pose, MOUNT, seg_map), MOUNT)
+    np.testing.assert_allclose(back, seg_map, atol=1e-12)
+    lines = np.array([[0.0, 5.0], [np.pi, 5.0]])     # same set of points, flipped direction
+    ok = extent_compatibility(seg_map, lines, np.array([[2.5, 3.0], [2.5, 3.0]]), 0.4)
+    # Along (0, 1) the segment covers [0, 2]; along (0, −1) it covers [−2, 0].
+    np.testing.assert_array_equal(ok, [[False, False]])
+    ok = extent_compatibility(seg_map, lines, np.array([[2.3, 3.0], [-3.0, -2.3]]), 0.4)
+    np.testing.assert_array_equal(ok, [[True, True]])
+
+
+@pytest.mark.parametrize('force_assignment', [False, True])
+def test_ambiguous_observation_between_parallel_landmarks_is_dropped(force_assignment):
+    pose = np.array([0.0, 0.0, 0.0])
+    a_line = np.array([0.0, 3.0])
+    b_line = np.array([0.0, 3.1])                    # parallel, 10 cm further
+    x, P = state(pose, [a_line, b_line], pose_std=(0.01, 0.01, 0.005), lm_std=(0.005, 0.01),
+                 correlated=False)
+    seg_a = [[3.0, -1.0], [3.0, 1.0]]
+    seg_b = [[3.1, -1.0], [3.1, 1.0]]
+    obs = [observe(pose, a_line, seg_a), observe(pose, b_line, seg_b),
+           observe(pose, [0.0, 3.05], [[3.05, -0.5], [3.05, 0.5]])]
+    a = run(x, P, obs, [[-2.0, 2.0], [-2.0, 2.0]],
+            jcbb_max_pairs=0 if force_assignment else 40)
+    assert a.compatible[2].all()                    # inside both gates
+    assert not a.compatible[0, 1] and not a.compatible[1, 0]
+    np.testing.assert_array_equal(a.matches, [[0, 0], [1, 1]])
+    np.testing.assert_array_equal(a.ambiguous, [2])
+    assert a.unmatched.size == 0
+
+
+def test_jcbb_rejects_individually_compatible_but_jointly_incompatible_pairs():
+    pose = np.array([0.0, 0.0, 0.0])
+    east = np.array([0.0, 2.0])                      # x = 2
+    west = np.array([np.pi, 2.0])                    # x = −2
+    north = np.array([np.pi / 2, 3.0])              # y = 3
+    x, P = state(pose, [east, west, north], pose_std=(0.15, 0.02, 0.002),
+                 lm_std=(0.002, 0.005), correlated=False)
+    seg_e = [[2.0, -1.0], [2.0, 1.0]]
+    seg_w = [[-2.0, -1.0], [-2.0, 1.0]]
+    seg_n = [[-1.0, 3.0], [1.0, 3.0]]
+    # Both side walls look 0.3 m closer: each alone is explained by an x error of the robot,
+    # together they contradict each other.
+    obs = [observe(pose, east, seg_e, dz=(0.0, -0.3)), observe(pose, west, seg_w, dz=(0.0, -0.3)),
+           observe(pose, north, seg_n)]
+    ext = [[-2.0, 2.0], [-2.0, 2.0], [-2.0, 2.0]]
+    for kw in ({}, {'jcbb_max_pairs': 0}):
+        a = run(x, P, obs, ext, **kw)
+        assert a.compatible[0, 0] and a.compatible[1, 1]
+        assert a.matches.shape[0] == 2
+        assert [2, 2] in a.matches.tolist()
+        assert a.nis <= chi2.ppf(0.99, a.dof)
+        assert a.ambiguous.size == 1
+
+
+def test_jcbb_node_budget_keeps_a_valid_hypothesis():
+    pose = np.zeros(3)
+    lines = np.array([[0.0, 3.0 + 0.02 * j] for j in range(5)])
+    x, P = state(pose, lines, pose_std=(0.2, 0.2, 0.01), lm_std=(0.01, 0.05),
+                 correlated=False)
+    seg = [[3.0, -1.0], [3.0, 1.0]]
+    obs = [observe(pose, lines[j], seg) for j in range(5)]
+    full = run(x, P, obs, np.tile([-2.0, 2.0], (5, 1)))
+    capped = run(x, P, obs, np.tile([-2.0, 2.0], (5, 1)), jcbb_max_nodes=8)
+    assert full.method == 'jcbb' and capped.method == 'jcbb_budget'
+    for a in (full, capped):
+        assert len(set(a.matches[:, 0])) == a.matches.shape[0]
+        assert len(set(a.matches[:, 1])) == a.matches.shape[0]
+        assert a.nis <= chi2.ppf(0.99, max(a.dof, 1))
+    assert full.matches.shape[0] == 5
+
+
+def test_empty_inputs():
+    pose = np.zeros(3)
+    x, P = state(pose, np.zeros((0, 2)))
+    a = run(x, P, [observe(pose, [0.0, 2.0], [[2.0, 0.0], [2.0, 1.0]])], np.zeros((0, 2)))
+    np.testing.assert_array_equal(a.unmatched, [0])
+    assert a.matches.shape == (0, 2) and a.method == 'none'
+    x, P = state(pose, [[0.0, 2.0]])
+    a = associate(x, P, np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros((0, 2, 2)),
+                  np.array([[0.0, 1.0]]), mount=MOUNT)
+    assert a.matches.shape == (0, 2) and a.d2.shape == (0, 1)
+
+
+def test_association_of_many_landmarks_is_vectorised_and_correct():
+    rng = np.random.default_rng(11)
+    m = 400
+    # A grid of short walls: many parallel lines with far-apart extents.
+    alpha = rng.choice([0.0, np.pi / 2], size=m)
+    r = rng.uniform(1.0, 50.0, size=m)
+    t0 = rng.uniform(-50.0, 50.0, size=m)
+    lines = np.column_stack([alpha, r])
+    extents = np.column_stack([t0, t0 + 2.0])
+    pose = np.array([0.0, 0.0, 0.1])
+    x, P = state(pose, lines, pose_std=(0.03, 0.03, 0.005), lm_std=(0.002, 0.01),
+                 correlated=False)
+    chosen = rng.choice(m, size=15, replace=False)
+    obs = []
+    for j in chosen:
+        n = np.array([np.cos(alpha[j]), np.sin(alpha[j])])
+        d = np.array([-n[1], n[0]])
+        seg = [n * r[j] + d * (t0[j] + 0.5), n * r[j] + d * (t0[j] + 1.5)]
+        obs.append(observe(pose, lines[j], seg, dz=rng.normal(0.0, [0.005, 0.01])))
+    a = run(x, P, obs, extents, extent_gap=0.2)
+    got = dict(a.matches.tolist())
+    # Every observation is matched to the landmark it came from unless that landmark has a
+    # compatible twin (then it is matched or ambiguous, never mapped as a new landmark).
+    for i, j in enumerate(chosen):
+        if a.compatible[i].sum() == 1:
+            assert got[i] == j
+        assert i not in a.unmatched
+
+
+def test_line_seen_edge_on_is_compared_in_its_flipped_form():
+    # The laser 1 cm in front of the line x = 3 (normal +x): the prediction is (α̂ ≈ 0, r̂ ≈ 0.01);
+    # noise puts the observation 1 cm behind it, which normalises to (α ≈ π, r ≈ 0.01).
+    wall = np.array([0.0, 3.0])
+    mount = np.zeros(3)
+    pose = np.array([2.99, 0.0, 0.0])
+    x, P = state(pose, [wall], correlated=False)
+    z_hat, _, _ = predict_lines(pose, wall[None], mount)
+    assert z_hat[0, 1] == pytest.approx(0.01)
+    z = np.array([[np.pi - 0.002, 0.008]])
+    R = np.repeat(R_LINE[None], 1, axis=0)
+    ep = np.array([to_laser(pose, mount, [[3.0, -1.0], [3.0, 1.0]])])
+    a = associate(x, P, z, R, ep, np.array([[-2.0, 2.0]]), mount=mount)
+    assert a.flipped[0, 0]
+    np.testing.assert_allclose(a.matched_v[0], [-0.002, -0.018], atol=1e-9)
+    np.testing.assert_allclose(a.matched_R[0], R_LINE * [[1, -1], [-1, 1]])
+    np.testing.assert_array_equal(a.matches, [[0, 0]])
+    # Far from the line the flipped form is far off in r and is rejected.
+    far = np.array([[np.pi - 0.002, 3.0]])
+    a = associate(x, P, far, R, ep, np.array([[-2.0, 2.0]]), mount=mount)
+    assert a.matches.shape[0] == 0 and not a.gated[0, 0]
+
+
+def test_observation_just_outside_the_gate_is_near_not_unmatched():
+    pose = np.zeros(3)
+    wall = np.array([0.0, 3.0])
+    x, P = state(pose, [wall], pose_std=(0.01, 0.01, 0.001), lm_std=(0.001, 0.01),
+                 correlated=False)
+    seg = [[3.0, -1.0], [3.0, 1.0]]
+    s_rr = 0.01 ** 2 + 0.01 ** 2 + R_LINE[1, 1]
+    # d² ≈ 12: outside the 99 % gate (9.2), inside the 99.99 % exclusion gate (18.4).
+    obs = [observe(pose, wall, seg, dz=(0.0, np.sqrt(12.0 * s_rr)))]
+    a = run(x, P, obs, [[-2.0, 2.0]], exclusion_confidence=0.9999)
+    assert not a.gated[0, 0]
+    np.testing.assert_array_equal(a.near, [0])
+    assert a.unmatched.size == 0 and a.ambiguous.size == 0
+    a = run(x, P, obs, [[-2.0, 2.0]])
+    np.testing.assert_array_equal(a.unmatched, [0])
+    # Far along the line (other room), the exclusion does not apply.
+    obs = [observe(pose, wall, [[3.0, 10.0], [3.0, 12.0]], dz=(0.0, np.sqrt(12.0 * s_rr)))]
+    a = run(x, P, obs, [[-2.0, 2.0]], exclusion_confidence=0.9999)
+    np.testing.assert_array_equal(a.unmatched, [0])
+
+
+def test_incremental_joint_d2_equals_direct_solve():
+    from ekf_slam_ros.core.association import _JointModel
+    rng = np.random.default_rng(21)
+    pose = np.array([0.3, -0.2, 0.1])
+    lines = np.column_stack([rng.uniform(-np.pi, np.pi, 6), rng.uniform(1.0, 6.0, 6)])
+    x, P = state(pose, lines, pose_std=(0.1, 0.1, 0.05), seed=3)
+    z_hat, H_pose, H_lm = predict_lines(pose, lines, MOUNT)
+    pairs = np.array([[i, j] for i in range(4) for j in range(6)])
+    v = rng.normal(0.0, 0.05, size=(4, 6, 2))
+    R_pairs = np.repeat(R_LINE[None], pairs.shape[0], axis=0)
+    model = _JointModel(pairs, v, R_pairs, P, H_pose, H_lm)
+    hyp = []
+    for a in (3, 8, 13, 22):           # obs 0..3 with distinct landmarks
+        d2 = model.extend(len(hyp), hyp, a)
+        hyp.append(a)
+        assert d2 == pytest.approx(model.d2(hyp), rel=1e-10)
+    # Backtrack one level and branch: the prefix factor is reused.
+    d2 = model.extend(3, hyp, 19)
+    assert d2 == pytest.approx(model.d2(hyp[:3] + [19]), rel=1e-10)

@@ -1,0 +1,772 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""The EKF-SLAM filter of ekf_slam_ros.core.ekf: update, initialisation, candidates, maps."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from ekf_slam_ros.core.association import associate
+from ekf_slam_ros.core.ekf import EkfConfig, EkfSlam, UpdateReport
+from ekf_slam_ros.core.lines import Lines
+from ekf_slam_ros.core.measurement import line_to_map, predict_lines
+from ekf_slam_ros.core.motion import predict_pose, wrap_angle
+import numpy as np
+import pytest
+from scipy.stats import chi2
+import yaml
+
+MOUNT = (0.15, 0.02, 0.03)
+B = 0.4
+R_LINE = np.diag([0.004 ** 2, 0.008 ** 2])
+
+# A 10 m × 8 m room with two inner walls, as map segments [[x0, y0], [x1, y1]].
+ROOM = np.array([
+    [[-5.0, -4.0], [5.0, -4.0]],
+    [[5.0, -4.0], [5.0, 4.0]],
+    [[5.0, 4.0], [-5.0, 4.0]],
+    [[-5.0, 4.0], [-5.0, -4.0]],
+    [[-2.0, 1.5], [2.0, 1.5]],
+    [[2.5, -3.0], [2.5, -1.0]],
+])
+
+
+def line_of(segment):
+    """Hessian normal form (α, r ≥ 0) of a map segment's line."""
+    p0, p1 = np.asarray(segment, dtype=float)
+    d = p1 - p0
+    alpha = np.arctan2(d[0], -d[1])
+    r = float(p0 @ [np.cos(alpha), np.sin(alpha)])
+    if r < 0:
+        alpha, r = alpha + np.pi, -r
+    return np.array([wrap_angle(alpha), r])
+
+
+LINES = np.array([line_of(s) for s in ROOM])
+
+
+def to_laser(pose, points, mount=MOUNT):
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    origin = pose[:2] + np.array([c * mount[0] - s * mount[1], s * mount[0] + c * mount[1]])
+    h = pose[2] + mount[2]
+    rot = np.array([[np.cos(h), -np.sin(h)], [np.sin(h), np.cos(h)]])
+    return (np.asarray(points, dtype=float) - origin) @ rot
+
+
+def scan(pose, segments=ROOM, rng=None, R=R_LINE, mount=MOUNT, n_points=40):
+    """Lines of the given map segments seen from a true pose (noise drawn from R)."""
+    lines = np.array([line_of(s) for s in segments])
+    z, _, _ = predict_lines(pose, lines, mount)
+    if rng is not None:
+        z = z + rng.multivariate_normal(np.zeros(2), R, size=z.shape[0])
+    k = z.shape[0]
+    return Lines(alpha=wrap_angle(z[:, 0]), r=np.abs(z[:, 1]), cov=np.repeat(R[None], k, 0),
+                 endpoints=np.array([to_laser(pose, s, mount) for s in segments]),
+                 n_points=np.full(k, n_points))
+
+
+def subset(lines, idx):
+    idx = np.asarray(idx, dtype=int)
+    return Lines(alpha=lines.alpha[idx], r=lines.r[idx], cov=lines.cov[idx],
+                 endpoints=lines.endpoints[idx], n_points=lines.n_points[idx])
+
+
+def config(**kw):
+    kw.setdefault('laser_mount', MOUNT)
+    kw.setdefault('wheel_separation', B)
+    kw.setdefault('motion_noise_k', 0.002)
+    return EkfConfig(**kw)
+
+
+def mapped_filter(confirmations=1, moves=3, **kw):
+    """Return a filter that has mapped the room and moved a bit (a correlated, realistic P)."""
+    ekf = EkfSlam(config(candidate_confirmations=confirmations, **kw),
+                  pose=[0.3, -0.2, 0.4], pose_cov=np.diag([1e-3, 2e-3, 1e-4]))
+    truth = np.array([0.3, -0.2, 0.4])
+    rng = np.random.default_rng(5)
+    for _ in range(confirmations):
+        ekf.update(scan(truth, rng=rng))
+    for _ in range(moves):
+        ekf.predict(0.2, 0.25)
+        truth = predict_pose(truth, 0.2, 0.25, B)
+    return ekf, truth, rng
+
+
+def snapshot(ekf):
+    return (ekf.x.copy(), ekf.P.copy(), ekf.landmark_ids.copy(), ekf.extents.copy(),
+            [dataclasses.astuple(c) for c in ekf.candidates], ekf.scan_index)
+
+
+def assert_same(a, b):
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    np.testing.assert_array_equal(a[2], b[2])
+    np.testing.assert_array_equal(a[3], b[3])
+    assert len(a[4]) == len(b[4])
+    for ca, cb in zip(a[4], b[4]):
+        for fa, fb in zip(ca, cb):
+            np.testing.assert_array_equal(fa, fb)
+    assert a[5] == b[5]
+
+
+def assert_psd(P):
+    np.testing.assert_array_equal(P, P.T)
+    assert np.linalg.eigvalsh(P).min() > -1e-12 * max(1.0, np.abs(P).max())
+
+
+# ------------------------------------------------------------------------------- config
+
+def test_config_field_names_are_stable():
+    names = [f.name for f in dataclasses.fields(EkfConfig)]
+    for name in ('wheel_separation', 'motion_noise_k', 'laser_mount', 'gate_confidence',
+                 'joint_confidence', 'extent_gap', 'candidate_confirmations',
+                 'candidate_max_age', 'candidate_gate_confidence', 'mode'):
+        assert name in names
+    c = EkfConfig(laser_mount=[0.1, 0, 0.2], candidate_max_age=np.int64(3))
+    assert c.laser_mount == (0.1, 0.0, 0.2) and c.candidate_max_age == 3
+
+
+@pytest.mark.parametrize('field, value', [
+    ('wheel_separation', 0.0), ('wheel_separation', float('nan')), ('motion_noise_k', -1e-3),
+    ('laser_mount', (0.0, 0.0)), ('laser_mount', (0.0, float('inf'), 0.0)),
+    ('laser_mount', 'abc'), ('gate_confidence', 1.0), ('joint_confidence', 0.0),
+    ('extent_gap', -0.1), ('candidate_confirmations', 0), ('candidate_confirmations', 2.5),
+    ('candidate_max_age', 0), ('candidate_gate_confidence', 1.5), ('mode', 'slam'),
+    ('min_init_points', -1), ('min_init_length', float('inf')), ('jcbb_max_nodes', 0),
+    ('initial_capacity', True), ('wheel_separation', '0.5'),
+])
+def test_config_rejects_bad_values_naming_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        EkfConfig(**{field: value})
+
+
+# ------------------------------------------------------------------------------- update
+
+def test_perfect_observation_shrinks_pose_variance_and_keeps_P_symmetric_psd():
+    ekf, truth, _ = mapped_filter()
+    before = np.diag(ekf.pose_cov).copy()
+    report = ekf.update(scan(truth))
+    assert isinstance(report, UpdateReport)
+    assert len(report.matched) == len(ROOM)
+    assert np.all(np.diag(ekf.pose_cov) < before)
+    assert_psd(ekf.P)
+    assert report.dof == 2 * len(ROOM) and report.nis >= 0.0
+
+
+@pytest.mark.parametrize('mode', ['mapping', 'localization'])
+def test_expanded_joseph_form_equals_textbook_update(mode):
+    ekf, truth, rng = mapped_filter()
+    if mode == 'localization':
+        d = ekf.to_map_dict()
+        pose, pose_cov = ekf.pose, ekf.pose_cov
+        ekf = EkfSlam(config(mode='localization'), pose=pose, pose_cov=pose_cov)
+        ekf.load_map_dict(d)
+        ekf.predict(0.1, 0.12)     # robot/landmark correlation builds up only in mapping
+        truth = predict_pose(truth, 0.1, 0.12, B)
+    x0, P0 = ekf.x.copy(), ekf.P.copy()
+    lines = scan(truth, rng=rng)
+    cfg = ekf.config
+    a = associate(x0, P0, lines.z(), lines.cov, lines.endpoints, ekf.extents,
+                  mount=np.array(MOUNT), gate_confidence=cfg.gate_confidence,
+                  joint_confidence=cfg.joint_confidence, extent_gap=cfg.extent_gap,
+                  linearisation=ekf.first_estimates)
+    n = x0.shape[0]
+    rows = []
+    for i, j in a.matches:
+        H = np.zeros((2, n))
+        H[:, :3] = a.H_pose[j]
+        H[:, 3 + 2 * j:5 + 2 * j] = a.H_landmark[j]
+        rows.append(H)
+    H = np.vstack(rows)
+    R = np.kron(np.eye(len(rows)), R_LINE)
+    v = np.concatenate([lines.z()[i] - a.z_hat[j] for i, j in a.matches])
+    v[0::2] = wrap_angle(v[0::2])
+    S = H @ P0 @ H.T + R
+    K = np.linalg.solve(S, H @ P0).T
+    if mode == 'localization':
+        K[3:] = 0.0
+    IKH = np.eye(n) - K @ H
+    P_expected = IKH @ P0 @ IKH.T + K @ R @ K.T
+    x_expected = x0 + K @ v
+    report = ekf.update(lines)
+    assert [i for i, _ in report.matched] == a.matches[:, 0].tolist()
+    dx = ekf.x - x_expected
+    dx[2::2] = wrap_angle(dx[2::2])
+    np.testing.assert_allclose(dx, 0.0, atol=1e-12)
+    np.testing.assert_allclose(ekf.P, P_expected, rtol=1e-9, atol=1e-14)
+    assert report.nis == pytest.approx(float(v @ np.linalg.solve(S, v)), rel=1e-9)
+    assert_psd(ekf.P)
+
+
+def test_localization_mode_keeps_the_map_fixed_and_adds_nothing():
+    ekf, truth, rng = mapped_filter()
+    loc = EkfSlam(config(mode='localization', candidate_confirmations=1), pose=ekf.pose,
+                  pose_cov=ekf.pose_cov)
+    loc.load_map_dict(ekf.to_map_dict())
+    lines0, P_ll0 = loc.landmarks, loc.P[3:, 3:].copy()
+    ids0, ext0 = loc.landmark_ids, loc.extents
+    stray = [[[-1.0, -2.5], [0.5, -2.0]]]            # a wall not in the map
+    for _ in range(5):
+        loc.predict(0.05, 0.1)
+        truth = predict_pose(truth, 0.05, 0.1, B)
+        report = loc.update(scan(truth, segments=np.concatenate([ROOM, stray]), rng=rng))
+        assert report.new_landmarks == [] and report.candidates_added == 0
+        assert len(report.matched) == len(ROOM)
+    np.testing.assert_array_equal(loc.landmarks, lines0)
+    np.testing.assert_array_equal(loc.P[3:, 3:], P_ll0)
+    np.testing.assert_array_equal(loc.landmark_ids, ids0)
+    np.testing.assert_array_equal(loc.extents, ext0)
+    assert loc.candidates == ()
+    err = loc.pose - truth
+    err[2] = wrap_angle(err[2])
+    assert float(err @ np.linalg.solve(loc.pose_cov, err)) < chi2.ppf(0.999, 3)
+
+
+def test_update_normalises_a_landmark_pushed_to_negative_r():
+    # A line 1 cm from the map origin with a loose r; the robot sees it 5 cm on the other side.
+    ekf = EkfSlam(config(), pose=[-3.0, 0.0, 0.0], pose_cov=np.diag([1e-6, 1e-6, 1e-8]))
+    ekf.load_map_dict({'version': 1, 'landmarks': [
+        {'id': 7, 'alpha': 0.0, 'r': 0.01, 'extent': [-2.0, 2.0],
+         'cov': [[1e-6, 0.0], [0.0, 0.04]]}]})
+    seg = np.array([[-0.05, -1.0], [-0.05, 1.0]])
+    truth = np.array([-3.0, 0.0, 0.0])
+    lines = scan(truth, segments=[seg], R=np.diag([1e-6, 1e-6]))
+    z_before = predict_lines(ekf.pose, ekf.landmarks, np.array(MOUNT))[0]
+    report = ekf.update(lines)
+    assert report.matched == [(0, 7)]
+    alpha, r = ekf.landmarks[0]
+    assert r >= 0.0 and abs(wrap_angle(alpha - np.pi)) < 1e-3 and r == pytest.approx(0.05, 1e-2)
+    # The same line, so the prediction from it is unchanged by the normalisation.
+    z_after = predict_lines(ekf.pose, ekf.landmarks, np.array(MOUNT))[0]
+    assert z_after[0, 1] == pytest.approx(lines.r[0], abs=2e-3)
+    assert abs(wrap_angle(z_after[0, 0] - z_before[0, 0])) < 1e-3
+    # Extent follows the reversed direction: the segment spans y ∈ [−1, 1] ∪ [−2, 2].
+    np.testing.assert_allclose(ekf.extents[0], [-2.0, 2.0], atol=1e-2)
+    seg_map = ekf.endpoints(7)
+    np.testing.assert_allclose(seg_map[:, 0], -0.05, atol=2e-3)
+    assert_psd(ekf.P)
+
+
+# ------------------------------------------------------------------------ initialisation
+
+def test_new_landmark_covariance_matches_augmented_state_jacobian():
+    ekf, truth, rng = mapped_filter()
+    x0, P0 = ekf.x.copy(), ekf.P.copy()
+    new_wall = np.array([[-3.0, -3.0], [-1.0, -2.2]])
+    lines = scan(truth, segments=[new_wall], rng=rng)
+    report = ekf.update(lines)
+    assert report.matched == [] and len(report.new_landmarks) == 1
+    n = x0.shape[0]
+    pose = x0[:3]
+    z = lines.z()[0]
+    m_w, J_pose, J_z = line_to_map(pose, z, np.array(MOUNT))
+    np.testing.assert_allclose(ekf.landmarks[-1], m_w, atol=1e-12)
+    # Seed formula for the diagonal block.
+    P_mm = J_z @ R_LINE @ J_z.T + J_pose @ P0[:3, :3] @ J_pose.T
+    np.testing.assert_allclose(ekf.P[n:, n:], P_mm, rtol=1e-12, atol=1e-18)
+    # The whole augmented covariance: G P Gᵀ + G_z R G_zᵀ with G = [I; J_pose 0].
+    G = np.zeros((n + 2, n))
+    G[:n] = np.eye(n)
+    G[n:, :3] = J_pose
+    G_z = np.zeros((n + 2, 2))
+    G_z[n:] = J_z
+    np.testing.assert_allclose(ekf.P, G @ P0 @ G.T + G_z @ R_LINE @ G_z.T, rtol=1e-12,
+                               atol=1e-18)
+    np.testing.assert_array_equal(ekf.x[:n], x0)
+    assert_psd(ekf.P)
+
+
+def test_new_landmark_cross_covariance_matches_sampling():
+    ekf, truth, rng = mapped_filter()
+    x0, P0 = ekf.x.copy(), ekf.P.copy()
+    lines = scan(truth, segments=[[[-3.0, -3.0], [-1.0, -2.2]]])
+    ekf.update(lines)
+    n = x0.shape[0]
+    samples = rng.multivariate_normal(x0, P0, size=20000)
+    zs = rng.multivariate_normal(lines.z()[0], R_LINE, size=20000)
+    m = np.array([line_to_map(s[:3], zz, np.array(MOUNT))[0] for s, zz in zip(samples, zs)])
+    joint = np.cov(np.column_stack([samples[:, :5], m]).T)
+    scale = np.sqrt(np.outer(np.diag(joint), np.diag(joint)))
+    got = ekf.P[np.ix_([0, 1, 2, 3, 4, n, n + 1], [0, 1, 2, 3, 4, n, n + 1])]
+    # Correlation coefficients agree to sampling error (~1/√N).
+    np.testing.assert_allclose(got / scale, joint / scale, atol=0.03)
+
+
+def test_spurious_single_line_never_enters_the_map():
+    ekf, truth, rng = mapped_filter(confirmations=2)
+    m0 = ekf.num_landmarks
+    ghost = [[[-1.0, -2.5], [0.5, -2.0]]]
+    report = ekf.update(scan(truth, segments=np.concatenate([ROOM, ghost]), rng=rng))
+    assert report.candidates_added == 1 and report.new_landmarks == []
+    for _ in range(ekf.config.candidate_max_age + 2):
+        report = ekf.update(scan(truth, rng=rng))
+        assert report.new_landmarks == []
+    assert ekf.num_landmarks == m0
+    assert ekf.candidates == ()
+
+
+@pytest.mark.parametrize('confirmations', [2, 4])
+def test_candidate_reobserved_enough_times_enters_the_map(confirmations):
+    ekf, truth, rng = mapped_filter(confirmations=confirmations)
+    m0 = ekf.num_landmarks
+    wall = np.array([[-1.0, -2.5], [0.5, -2.0]])
+    for k in range(confirmations):
+        ekf.predict(0.02, 0.02)
+        truth = predict_pose(truth, 0.02, 0.02, B)
+        report = ekf.update(scan(truth, segments=np.concatenate([ROOM, [wall]]), rng=rng))
+        if k < confirmations - 1:
+            assert report.new_landmarks == [] and len(ekf.candidates) == 1
+            assert ekf.candidates[0].count == k + 1
+        else:
+            assert len(report.new_landmarks) == 1 and report.candidates_confirmed == 1
+    assert ekf.num_landmarks == m0 + 1 and ekf.candidates == ()
+    line = ekf.landmarks[-1]
+    expected = line_of(wall)
+    assert abs(wrap_angle(line[0] - expected[0])) < 0.02 and abs(line[1] - expected[1]) < 0.05
+    # The new landmark's segment is the observed wall.
+    np.testing.assert_allclose(np.sort(ekf.endpoints(report.new_landmarks[0]), axis=0),
+                               np.sort(wall, axis=0), atol=0.08)
+    # Seen again, it is matched rather than mapped twice.
+    report = ekf.update(scan(truth, segments=np.concatenate([ROOM, [wall]]), rng=rng))
+    assert report.new_landmarks == [] and len(report.matched) == len(ROOM) + 1
+
+
+def test_candidates_expire_and_small_lines_are_ignored():
+    ekf, truth, rng = mapped_filter(confirmations=3, candidate_max_age=3, min_init_points=10,
+                                    min_init_length=0.5)
+    wall = np.array([[-1.0, -2.5], [0.5, -2.0]])
+    ekf.update(scan(truth, segments=np.concatenate([ROOM, [wall]]), rng=rng))
+    assert len(ekf.candidates) == 1
+    expired = 0
+    for _ in range(3):
+        expired += ekf.update(scan(truth, rng=rng)).candidates_expired
+    assert expired == 1 and ekf.candidates == ()
+    # Seen again after expiry: a fresh candidate, not a landmark.
+    report = ekf.update(scan(truth, segments=np.concatenate([ROOM, [wall]]), rng=rng))
+    assert report.candidates_added == 1 and ekf.candidates[0].count == 1
+    few = scan(truth, segments=[[[-1.0, -2.8], [0.5, -3.3]]], n_points=5)
+    short = scan(truth, segments=[[[-1.0, 0.0], [-0.8, 0.0]]])
+    for lines in (few, short):
+        report = ekf.update(lines)
+        assert report.ignored_small == [0] and report.candidates_added == 0
+
+
+def test_capacity_growth_gives_the_same_filter():
+    results = []
+    for capacity in (1, 64):
+        ekf = EkfSlam(config(candidate_confirmations=1, initial_capacity=capacity),
+                      pose_cov=np.diag([1e-4, 1e-4, 1e-5]))
+        rng = np.random.default_rng(2)
+        truth = np.zeros(3)
+        for k in range(len(ROOM)):
+            ekf.update(scan(truth, segments=ROOM[:k + 1], rng=rng))
+            ekf.predict(0.05, 0.07)
+            truth = predict_pose(truth, 0.05, 0.07, B)
+        results.append(snapshot(ekf))
+    assert results[0][0].shape == (3 + 2 * len(ROOM),)
+    np.testing.assert_allclose(results[0][0], results[1][0], atol=0, rtol=0)
+    np.testing.assert_allclose(results[0][1], results[1][1], atol=0, rtol=0)
+    np.testing.assert_array_equal(results[0][2], np.arange(len(ROOM)))
+
+
+# ------------------------------------------------------------------------- bad numbers
+
+@pytest.mark.parametrize('field, index', [('alpha', (1,)), ('r', (0,)), ('cov', (2, 1, 1)),
+                                          ('endpoints', (3, 0, 1))])
+@pytest.mark.parametrize('bad', [float('nan'), float('inf')])
+def test_bad_numbers_in_lines_raise_and_leave_state_unchanged(field, index, bad):
+    ekf, truth, rng = mapped_filter(confirmations=2)
+    ekf.update(scan(truth, segments=np.concatenate([ROOM, [[[-1, -2.5], [0.5, -2]]]]), rng=rng))
+    assert len(ekf.candidates) == 1
+    before = snapshot(ekf)
+    lines = scan(truth, rng=rng)
+    arr = getattr(lines, field).astype(float)
+    arr[index] = bad
+    lines = dataclasses.replace(lines, **{field: arr})
+    with pytest.raises(ValueError, match=f'lines.{field}'):
+        ekf.update(lines)
+    assert_same(snapshot(ekf), before)
+
+
+@pytest.mark.parametrize('u', [(float('nan'), 0.1), (0.1, float('inf')), (0.1, None)])
+def test_bad_wheel_travel_raises_and_leaves_state_unchanged(u):
+    ekf, _, _ = mapped_filter()
+    before = snapshot(ekf)
+    with pytest.raises(ValueError, match='ds_l' if u[0] != 0.1 else 'ds_r'):
+        ekf.predict(*u)
+    assert_same(snapshot(ekf), before)
+
+
+def test_malformed_covariance_and_shapes_raise():
+    ekf, truth, _ = mapped_filter()
+    before = snapshot(ekf)
+    lines = scan(truth)
+    cov = lines.cov.copy()
+    cov[0] = [[1e-4, 0.0], [0.0, -1e-4]]
+    with pytest.raises(ValueError, match=r'lines.cov\[0\]'):
+        ekf.update(dataclasses.replace(lines, cov=cov))
+    with pytest.raises(ValueError, match='lines.r'):
+        ekf.update(dataclasses.replace(lines, r=lines.r[:-1]))
+    assert_same(snapshot(ekf), before)
+
+
+# ------------------------------------------------------------------------------- maps
+
+def test_map_dict_round_trip_through_yaml():
+    ekf, truth, rng = mapped_filter()
+    ekf.update(scan(truth, rng=rng))
+    d = yaml.safe_load(yaml.safe_dump(ekf.to_map_dict()))
+    assert d['version'] == 1 and len(d['landmarks']) == len(ROOM)
+    other = EkfSlam(config(), pose=[1.0, 2.0, 0.5], pose_cov=np.eye(3) * 1e-3)
+    other.load_map_dict(d)
+    np.testing.assert_array_equal(other.landmark_ids, ekf.landmark_ids)
+    np.testing.assert_allclose(other.landmarks, ekf.landmarks, rtol=0, atol=0)
+    np.testing.assert_allclose(other.extents, ekf.extents, rtol=0, atol=0)
+    np.testing.assert_allclose(other.P[3:, 3:], ekf.P[3:, 3:], rtol=0, atol=0)
+    np.testing.assert_array_equal(other.P[:3, 3:], 0.0)
+    np.testing.assert_array_equal(other.pose, [1.0, 2.0, 0.5])
+    # Without the full block, the per-landmark blocks are used.
+    small = ekf.to_map_dict(full_covariance=False)
+    assert 'covariance' not in small
+    other.load_map_dict(small)
+    j = 2 * 2 + 3
+    np.testing.assert_allclose(other.P[j:j + 2, j:j + 2], ekf.P[j:j + 2, j:j + 2])
+    assert other.P[3, 5] == 0.0
+    # New ids continue after the loaded ones.
+    new = EkfSlam(config(candidate_confirmations=1))
+    new.load_map_dict(d)
+    report = new.update(scan(np.zeros(3), segments=[[[-1.0, -2.5], [0.5, -2.0]]]))
+    assert report.new_landmarks == [max(ekf.landmark_ids) + 1]
+
+
+def _mutations():
+    base = {'version': 1, 'landmarks': [
+        {'id': 3, 'alpha': 0.5, 'r': 2.0, 'extent': [-1.0, 1.0],
+         'cov': [[1e-4, 0.0], [0.0, 1e-3]]},
+        {'id': 4, 'alpha': -1.0, 'r': 3.0, 'extent': [0.0, 2.0],
+         'cov': [[1e-4, 1e-5], [1e-5, 1e-3]]}]}
+
+    def edit(fn):
+        d = yaml.safe_load(yaml.safe_dump(base))
+        fn(d)
+        return d
+    return base, [
+        ('version', edit(lambda d: d.update(version=2))),
+        ('list', edit(lambda d: d.update(landmarks={'a': 1}))),
+        ('lacks', edit(lambda d: d['landmarks'][0].pop('r'))),
+        ('id', edit(lambda d: d['landmarks'][0].update(id=-1))),
+        ('unique', edit(lambda d: d['landmarks'][1].update(id=3))),
+        ('alpha', edit(lambda d: d['landmarks'][0].update(alpha=float('nan')))),
+        ('r must be', edit(lambda d: d['landmarks'][0].update(r=-1.0))),
+        ('extent', edit(lambda d: d['landmarks'][0].update(extent=[2.0, 1.0]))),
+        ('extent', edit(lambda d: d['landmarks'][0].update(extent=[1.0]))),
+        ('cov', edit(lambda d: d['landmarks'][0].update(cov='x'))),
+        ('positive', edit(lambda d: d['landmarks'][0].update(cov=[[1e-4, 0], [0, -1e-3]]))),
+        ('symmetric', edit(lambda d: d['landmarks'][1].update(cov=[[1e-4, 0], [1e-5, 1e-3]]))),
+        ('covariance', edit(lambda d: d.update(covariance=[[1.0]]))),
+        ('next_id', edit(lambda d: d.update(next_id='7'))),
+    ]
+
+
+def test_load_map_dict_rejects_malformed_maps_and_leaves_state_untouched():
+    ekf, truth, rng = mapped_filter(confirmations=2)
+    ekf.update(scan(truth, segments=np.concatenate([ROOM, [[[-1, -2.5], [0.5, -2]]]]), rng=rng))
+    before = snapshot(ekf)
+    base, bad = _mutations()
+    for needle, d in bad:
+        with pytest.raises(ValueError, match=needle):
+            ekf.load_map_dict(d)
+        assert_same(snapshot(ekf), before)
+    with pytest.raises(ValueError, match='dict'):
+        ekf.load_map_dict([1, 2])
+    ekf.load_map_dict(base)
+    np.testing.assert_array_equal(ekf.landmark_ids, [3, 4])
+
+
+def test_reset_clears_the_map_and_ids_are_never_reused():
+    ekf, truth, _ = mapped_filter()
+    ids = set(ekf.landmark_ids.tolist())
+    ekf.reset(pose=[1.0, 1.0, 0.0])
+    assert ekf.num_landmarks == 0 and ekf.x.shape == (3,) and ekf.scan_index == 0
+    np.testing.assert_array_equal(ekf.pose, [1.0, 1.0, 0.0])
+    np.testing.assert_array_equal(ekf.pose_cov, 0.0)
+    report = ekf.update(scan(np.array([1.0, 1.0, 0.0])))
+    assert len(report.new_landmarks) == len(ROOM)
+    assert not ids & set(report.new_landmarks)
+    kept = ekf.landmarks
+    ekf.reset(pose=[0.0, 0.0, 0.1], pose_cov=np.eye(3) * 1e-4, keep_map=True)
+    np.testing.assert_array_equal(ekf.landmarks, kept)
+    np.testing.assert_array_equal(ekf.P[:3, 3:], 0.0)
+    with pytest.raises(ValueError, match='pose_cov'):
+        ekf.reset(pose_cov=-np.eye(3))
+
+
+def test_state_views_are_read_only_and_segments_lie_on_their_lines():
+    ekf, truth, _ = mapped_filter()
+    with pytest.raises(ValueError):
+        ekf.x[0] = 1.0
+    with pytest.raises(ValueError):
+        ekf.P[0, 0] = 1.0
+    seg = ekf.segments()
+    assert seg.shape == (len(ROOM), 2, 2)
+    lines = ekf.landmarks
+    normal = np.stack([np.cos(lines[:, 0]), np.sin(lines[:, 0])], axis=1)
+    np.testing.assert_allclose(np.einsum('kij,kj->ki', seg, normal), lines[:, 1:2] * [1, 1],
+                               atol=1e-12)
+    # Each landmark's segment covers the wall it came from.
+    for j, wall in enumerate(ROOM):
+        lengths = np.linalg.norm(seg[j, 1] - seg[j, 0])
+        assert lengths == pytest.approx(np.linalg.norm(wall[1] - wall[0]), abs=0.1)
+    with pytest.raises(ValueError, match='unknown landmark id'):
+        ekf.endpoints(999)
+
+
+# ------------------------------------------------------------------------- consistency
+
+def test_pose_nees_on_a_toy_world_is_consistent():
+    # Wheel noise and step length of a real robot at 10 Hz (heading σ ≈ 0.01 rad per step): in
+    # that regime the linearised filter is consistent. (With much larger heading noise per step
+    # EKF-SLAM is known to turn overconfident; that is the filter, not these checks.) The path
+    # is a 1.8 m-radius circle that passes through the inner wall's line, so the laser also sees
+    # a line from both sides and edge-on.
+    runs, steps = 20, 150
+    k_noise = 2e-4
+    u_true = np.array([0.04, 0.05])
+    nees = np.zeros((runs, steps))
+    for run in range(runs):
+        rng = np.random.default_rng(100 + run)
+        P0 = np.diag([1e-4, 1e-4, 2e-5])
+        truth = rng.multivariate_normal([0.0, 0.0, 0.0], P0)
+        ekf = EkfSlam(config(motion_noise_k=k_noise), pose=np.zeros(3), pose_cov=P0)
+        for t in range(steps):
+            truth = predict_pose(truth, *u_true, B)
+            u = u_true + rng.normal(0.0, np.sqrt(k_noise * np.abs(u_true)))
+            ekf.predict(*u)
+            ekf.update(scan(truth, rng=rng))
+            e = ekf.pose - truth
+            e[2] = wrap_angle(e[2])
+            nees[run, t] = e @ np.linalg.solve(ekf.pose_cov, e)
+        assert ekf.num_landmarks == len(ROOM)
+    # Average NEES over the runs inside its two-sided 95 % band at most steps.
+    lo, hi = chi2.ppf([0.025, 0.975], 3 * runs) / runs
+    anees = nees.mean(axis=0)
+    assert np.mean((anees >= lo) & (anees <= hi)) >= 0.85, anees
+    # Single-run NEES below the 95 % bound about 95 % of the time.
+    assert np.mean(nees <= chi2.ppf(0.95, 3)) >= 0.88
+
+
+def test_outlier_of_a_known_line_does_not_start_a_candidate():
+    ekf, truth, rng = mapped_filter(confirmations=2)
+    lines = scan(truth)
+    # Push one line outside its association gate but inside the exclusion gate.
+    a = associate(ekf.x.copy(), ekf.P.copy(), lines.z(), lines.cov, lines.endpoints,
+                  ekf.extents, mount=np.array(MOUNT))
+    j = a.matches[0, 1]
+    H = np.zeros((2, ekf.x.shape[0]))
+    H[:, :3] = a.H_pose[j]
+    H[:, 3 + 2 * j:5 + 2 * j] = a.H_landmark[j]
+    assert a.matches[0, 0] == 0
+    S = H @ ekf.P @ H.T + R_LINE
+    alpha, r = lines.alpha.copy(), lines.r.copy()
+    alpha[0] = a.z_hat[j, 0]
+    cfg = ekf.config
+    d2 = 0.5 * (chi2.ppf(cfg.gate_confidence, 2) + chi2.ppf(cfg.new_landmark_confidence, 2))
+    r[0] = a.z_hat[j, 1] + np.sqrt(d2 / np.linalg.solve(S, [0.0, 1.0])[1])
+    report = ekf.update(dataclasses.replace(lines, alpha=alpha, r=r))
+    assert report.dropped_near == [0]
+    assert report.candidates_added == 0 and ekf.candidates == ()
+    assert len(report.matched) == len(ROOM) - 1
+
+
+def test_empty_scan_only_ages_candidates():
+    ekf, truth, rng = mapped_filter(confirmations=2, candidate_max_age=2)
+    ekf.update(scan(truth, segments=np.concatenate([ROOM, [[[-1, -2.5], [0.5, -2]]]]), rng=rng))
+    x0 = ekf.x.copy()
+    r1 = ekf.update(Lines())
+    assert r1.matched == [] and r1.nis == 0.0 and r1.dof == 0
+    np.testing.assert_array_equal(ekf.x, x0)
+    assert ekf.update(Lines()).candidates_expired == 1
+
+
+@pytest.mark.parametrize('confirmations', [1, 2])
+def test_a_new_wall_split_in_two_pieces_becomes_one_landmark(confirmations):
+    ekf, truth, rng = mapped_filter(confirmations=confirmations)
+    m0 = ekf.num_landmarks
+    pieces = np.array([[[-1.0, -2.5], [-0.4, -2.3]], [[0.0, -2.1667], [0.5, -2.0]]])
+    for _ in range(confirmations):
+        report = ekf.update(scan(truth, segments=np.concatenate([ROOM, pieces]), rng=rng))
+    assert len(report.new_landmarks) == 1 and ekf.num_landmarks == m0 + 1
+    t = ekf.extents[-1]
+    assert t[1] - t[0] == pytest.approx(np.linalg.norm(pieces[1, 1] - pieces[0, 0]), abs=0.05)
+    report = ekf.update(scan(truth, segments=np.concatenate([ROOM, pieces]), rng=rng))
+    assert report.new_landmarks == [] and report.candidates_added == 0
+    # The pieces are fused into one observation of the landmark, never mapped twice.
+    new_id = int(ekf.landmark_ids[-1])
+    piece_obs = [len(ROOM), len(ROOM) + 1]
+    assert piece_obs in report.merged_observations
+    assert sorted(i for i, j in report.matched if j == new_id) == piece_obs
+    assert not set(piece_obs) & set(report.dropped_ambiguous)
+
+
+def test_in_place_product_and_tiled_symmetrisation():
+    from ekf_slam_ros.core.ekf import _subtract_product, _symmetrise_in_place
+    rng = np.random.default_rng(9)
+    n = 301
+    X = rng.normal(size=(n, n))
+    P = X @ X.T
+    A, Bm = rng.normal(size=(n, 8)), rng.normal(size=(n, 8))
+    expected = P - A @ Bm.T
+    work = P.copy()
+    _subtract_product(work, A, Bm)
+    np.testing.assert_allclose(work, expected, rtol=1e-12, atol=1e-10)
+    asym = rng.normal(size=(n, n))
+    sym = asym.copy()
+    _symmetrise_in_place(sym, tile=64)
+    np.testing.assert_array_equal(sym, sym.T)
+    np.testing.assert_allclose(sym, 0.5 * (asym + asym.T), rtol=1e-15, atol=1e-15)
+
+
+def test_large_map_update_matches_textbook_and_stays_symmetric():
+    # 80 landmarks (n = 163): past the size where P is re-symmetrised only every 16th update.
+    rng = np.random.default_rng(4)
+    m = 80
+    alpha = rng.uniform(-np.pi, np.pi, m)
+    r = rng.uniform(1.0, 8.0, m)
+    d = {'version': 1, 'landmarks': [
+        {'id': j, 'alpha': float(alpha[j]), 'r': float(r[j]), 'extent': [-50.0, 50.0],
+         'cov': [[1e-5, 0.0], [0.0, 1e-4]]} for j in range(m)]}
+    ekf = EkfSlam(config(), pose_cov=np.diag([1e-3, 1e-3, 1e-4]))
+    ekf.load_map_dict(d)
+    truth = np.zeros(3)
+    lines_true = np.column_stack([alpha, r])
+    for step in range(20):
+        ekf.predict(0.02, 0.03)
+        truth = predict_pose(truth, 0.02, 0.03, B)
+        pick = rng.choice(m, size=10, replace=False)
+        z, _, _ = predict_lines(truth, lines_true[pick], np.array(MOUNT))
+        z = z + rng.multivariate_normal(np.zeros(2), R_LINE, size=10)
+        ends = np.zeros((10, 2, 2))
+        ends[:, 1, 0] = 0.01          # extents are huge, so any short segment will do
+        lines = Lines(alpha=wrap_angle(z[:, 0]), r=z[:, 1], cov=np.repeat(R_LINE[None], 10, 0),
+                      endpoints=ends, n_points=np.full(10, 30))
+        x0, P0 = ekf.x.copy(), ekf.P.copy()
+        a = associate(x0, P0, lines.z(), lines.cov, lines.endpoints, ekf.extents,
+                      mount=np.array(MOUNT), exclusion_confidence=0.9999,
+                      linearisation=ekf.first_estimates)
+        ekf.update(lines)
+        if a.matches.shape[0] == 0:
+            continue
+        n = x0.shape[0]
+        H = np.zeros((2 * a.matches.shape[0], n))
+        for row, (_, j) in enumerate(a.matches):
+            H[2 * row:2 * row + 2, :3] = a.H_pose[j]
+            H[2 * row:2 * row + 2, 3 + 2 * j:5 + 2 * j] = a.H_landmark[j]
+        R = np.zeros((H.shape[0], H.shape[0]))
+        for row in range(a.matches.shape[0]):
+            R[2 * row:2 * row + 2, 2 * row:2 * row + 2] = a.matched_R[row]
+        S = H @ P0 @ H.T + R
+        K = np.linalg.solve(S, H @ P0).T
+        IKH = np.eye(n) - K @ H
+        np.testing.assert_allclose(ekf.P, IKH @ P0 @ IKH.T + K @ R @ K.T, rtol=1e-8,
+                                   atol=1e-13)
+        P = ekf.P
+        assert np.abs(P - P.T).max() <= 1e-12 * np.abs(P).max()
+    assert_psd(0.5 * (ekf.P + ekf.P.T))
+
+
+def test_two_landmarks_of_one_wall_are_fused_when_their_extents_meet():
+    ekf, truth, rng = mapped_filter(confirmations=1)
+    m0 = ekf.num_landmarks
+    low = np.array([[-3.5, -3.0], [-3.5, -2.0]])     # two far-apart parts of the line x = −3.5
+    high = np.array([[-3.5, 1.5], [-3.5, 3.0]])
+    report = ekf.update(scan(truth, segments=np.concatenate([ROOM, [low, high]]), rng=rng))
+    assert len(report.new_landmarks) == 2 and ekf.num_landmarks == m0 + 2
+    first, second = report.new_landmarks
+    whole = np.array([[-3.5, -3.0], [-3.5, 3.0]])
+    report = ekf.update(scan(truth, segments=np.concatenate([ROOM, [whole]]), rng=rng))
+    assert report.merged == [(first, second)]
+    assert ekf.num_landmarks == m0 + 1 and second not in ekf.landmark_ids
+    seg = ekf.endpoints(first)
+    assert np.ptp(seg[:, 1]) == pytest.approx(6.0, abs=0.05)
+    assert_psd(ekf.P)
+    # Seen again: one landmark, matched, nothing new.
+    report = ekf.update(scan(truth, segments=np.concatenate([ROOM, [whole]]), rng=rng))
+    assert report.new_landmarks == [] and report.merged == []
+    assert (len(ROOM), first) in report.matched
+
+
+def test_fusion_is_the_exact_constraint_update_then_marginalisation():
+    ekf, truth, rng = mapped_filter(confirmations=1)
+    low = np.array([[-3.5, -3.0], [-3.5, -2.0]])
+    high = np.array([[-3.5, 1.5], [-3.5, 3.0]])
+    ekf.update(scan(truth, segments=np.concatenate([ROOM, [low, high]]), rng=rng))
+    m = ekf.num_landmarks
+    keep, drop = m - 2, m - 1
+    x0, P0 = ekf.x.copy(), ekf.P.copy()
+    n = x0.shape[0]
+    H = np.zeros((2, n))
+    H[:, 3 + 2 * keep:5 + 2 * keep] = np.eye(2)
+    H[:, 3 + 2 * drop:5 + 2 * drop] = -np.eye(2)
+    v = -(H @ x0)
+    v[0] = wrap_angle(v[0])
+    S = H @ P0 @ H.T
+    K = np.linalg.solve(S, H @ P0).T
+    IKH = np.eye(n) - K @ H
+    x1 = x0 + K @ v
+    P1 = IKH @ P0 @ IKH.T
+    rest = np.r_[0:3 + 2 * drop, 5 + 2 * drop:n]
+    ekf._fuse(keep, drop)
+    dx = ekf.x - x1[rest]
+    dx[2::2] = wrap_angle(dx[2::2])
+    np.testing.assert_allclose(dx, 0.0, atol=1e-10)
+    np.testing.assert_allclose(ekf.P, P1[np.ix_(rest, rest)], rtol=1e-7, atol=1e-12)
+    assert ekf.num_landmarks == m - 1
+
+
+def test_first_estimate_jacobians_keep_a_noisy_run_consistent():
+    # Heading noise of ≈ 0.05 rad per step with lines known to a few mrad: the textbook EKF
+    # grows overconfident (its average NEES climbs past 10 within 100 steps here), the FEJ
+    # filter stays near the χ²(3) mean.
+    runs, steps = 20, 100
+    k_noise = 0.002
+    u_true = np.array([0.08, 0.11])
+    nees = np.zeros((runs, steps))
+    for run in range(runs):
+        rng = np.random.default_rng(300 + run)
+        P0 = np.diag([1e-4, 1e-4, 2e-5])
+        truth = rng.multivariate_normal([0.0, 0.0, 0.0], P0)
+        ekf = EkfSlam(config(motion_noise_k=k_noise), pose=np.zeros(3), pose_cov=P0)
+        assert ekf.config.first_estimate_jacobians
+        for t in range(steps):
+            truth = predict_pose(truth, *u_true, B)
+            u = u_true + rng.normal(0.0, np.sqrt(k_noise * np.abs(u_true)))
+            ekf.predict(*u)
+            ekf.update(scan(truth, rng=rng))
+            e = ekf.pose - truth
+            e[2] = wrap_angle(e[2])
+            nees[run, t] = e @ np.linalg.solve(ekf.pose_cov, e)
+    anees = nees.mean(axis=0)
+    assert anees.mean() < 5.0 and anees.max() < 8.0, np.round(anees[::10], 2)
+
+
+def test_pieces_of_one_line_are_fused_by_information_weighting():
+    from ekf_slam_ros.core.ekf import _merge_collinear
+    R1 = np.array([[4e-6, 1e-6], [1e-6, 9e-6]])
+    R2 = np.array([[1e-6, -2e-7], [-2e-7, 4e-6]])
+    z = np.array([[0.30, 2.000], [0.301, 2.002], [0.30, 2.0]])
+    R = np.stack([R1, R2, R1])
+    # Pieces along the line α = 0.3, r = 2: t ∈ [0, 1], [1.5, 2.5] and far away [9, 10].
+    n = np.array([np.cos(0.3), np.sin(0.3)])
+    tan = np.array([-n[1], n[0]])
+    ends = np.array([[n * 2 + tan * a, n * 2 + tan * b] for a, b in ((0, 1), (1.5, 2.5), (9, 10))])
+    fz, fR, fe, fn, groups = _merge_collinear(z, R, ends, np.array([10, 20, 30]),
+                                              gate=chi2.ppf(0.999, 2), gap=1.0)
+    assert groups == [[0, 1], [2]]
+    info = np.linalg.solve(R1, np.eye(2)) + np.linalg.solve(R2, np.eye(2))
+    R_expected = np.linalg.solve(info, np.eye(2))
+    z_expected = R_expected @ (np.linalg.solve(R1, z[0]) + np.linalg.solve(R2, z[1]))
+    np.testing.assert_allclose(fR[0], R_expected, rtol=1e-9)
+    np.testing.assert_allclose(fz[0], z_expected, rtol=1e-9)
+    assert fn.tolist() == [30, 30]
+    t = fe[0] @ np.array([-np.sin(fz[0, 0]), np.cos(fz[0, 0])])
+    assert t.min() == pytest.approx(0.0, abs=0.01) and t.max() == pytest.approx(2.5, abs=0.01)

@@ -1,0 +1,169 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""Finite-difference checks of the motion and measurement Jacobians (seed §1, §2, §5)."""
+
+from __future__ import annotations
+
+from ekf_slam_ros.core.measurement import line_to_map, predict_lines
+from ekf_slam_ros.core.motion import (
+    compose_pose, motion_jacobians, motion_noise, predict_pose, propagate_covariance,
+    relative_pose, wheel_travel_from_pose_delta, wrap_angle)
+import numpy as np
+import pytest
+
+EPS = 1e-6
+B = 0.45
+MOUNTS = [np.zeros(3), np.array([0.2, -0.05, 0.3]), np.array([-0.15, 0.1, np.pi])]
+
+
+def numeric_jacobian(f, x0, angle_rows=()):
+    """Central differences of f at x0; rows in angle_rows are wrapped differences."""
+    x0 = np.asarray(x0, dtype=float)
+    cols = []
+    for i in range(x0.shape[0]):
+        dx = np.zeros_like(x0)
+        dx[i] = EPS
+        d = np.asarray(f(x0 + dx), dtype=float) - np.asarray(f(x0 - dx), dtype=float)
+        for r in angle_rows:
+            d[r] = wrap_angle(d[r])
+        cols.append(d / (2.0 * EPS))
+    return np.column_stack(cols)
+
+
+@pytest.mark.parametrize('pose, u', [
+    (np.array([1.0, -2.0, 0.3]), (0.10, 0.12)),
+    (np.array([0.0, 0.0, 3.1]), (-0.05, 0.07)),      # spin, heading across ±π
+    (np.array([-4.0, 2.0, -1.2]), (-0.2, -0.18)),    # backwards
+    (np.array([0.5, 0.5, 2.0]), (0.0, 0.0)),         # standstill
+])
+def test_motion_jacobians_match_finite_differences(pose, u):
+    F_x, F_u = motion_jacobians(pose, *u, B)
+    num_x = numeric_jacobian(lambda p: predict_pose(p, *u, B), pose, angle_rows=(2,))
+    num_u = numeric_jacobian(lambda uu: predict_pose(pose, uu[0], uu[1], B), np.array(u),
+                             angle_rows=(2,))
+    np.testing.assert_allclose(F_x, num_x, atol=1e-7)
+    np.testing.assert_allclose(F_u, num_u, atol=1e-7)
+
+
+def test_predict_pose_straight_and_arc():
+    straight = predict_pose(np.array([1.0, 1.0, np.pi / 2]), 0.5, 0.5, B)
+    np.testing.assert_allclose(straight, [1.0, 1.5, np.pi / 2], atol=1e-12)
+    # A spin in place changes only the heading, by (Δs_r − Δs_l)/b.
+    spin = predict_pose(np.zeros(3), -0.1, 0.1, B)
+    np.testing.assert_allclose(spin, [0.0, 0.0, 0.2 / B], atol=1e-12)
+
+
+def test_motion_noise_and_covariance_propagation_match_dense_form():
+    rng = np.random.default_rng(3)
+    Q = motion_noise(-0.3, 0.2, 0.01)
+    np.testing.assert_allclose(Q, np.diag([0.003, 0.002]))
+    n = 3 + 2 * 4
+    A = rng.normal(size=(n, n))
+    P = A @ A.T
+    pose = np.array([0.3, -0.2, 0.7])
+    F_x, F_u = motion_jacobians(pose, 0.1, 0.15, B)
+    F = np.eye(n)
+    F[:3, :3] = F_x
+    G = np.zeros((n, 2))
+    G[:3] = F_u
+    expected = F @ P @ F.T + G @ Q @ G.T
+    propagate_covariance(P, F_x, F_u, Q)
+    np.testing.assert_allclose(P, expected, rtol=1e-12, atol=1e-12)
+    assert np.array_equal(P, P.T)
+
+
+@pytest.mark.parametrize('delta', [np.array([0.3, 0.02, 0.1]), np.array([-0.2, 0.01, -0.05]),
+                                   np.array([0.0, 0.0, 0.4])])
+def test_wheel_travel_inverts_prediction(delta):
+    # Build a delta the midpoint model can produce exactly, then recover the wheel travel.
+    ds_l, ds_r = wheel_travel_from_pose_delta(delta, B)
+    moved = predict_pose(np.zeros(3), ds_l, ds_r, B)
+    again = wheel_travel_from_pose_delta(moved, B)
+    np.testing.assert_allclose(again, (ds_l, ds_r), atol=1e-12)
+    a = np.array([1.0, 2.0, 2.5])
+    np.testing.assert_allclose(relative_pose(a, compose_pose(a, moved)), moved, atol=1e-12)
+
+
+def _laser(pose, mount):
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return (np.array([pose[0] + c * mount[0] - s * mount[1],
+                      pose[1] + s * mount[0] + c * mount[1]]), pose[2] + mount[2])
+
+
+def _landmark_for_sign(pose, mount, sign):
+    """Return a map line (r_w ≥ 0) whose predicted r̂ before normalisation has the given sign."""
+    # r̂ = r_w − n·p_s: positive when the laser is on the map origin's side of the line,
+    # negative when the line lies between the origin and the laser.
+    ps, _ = _laser(pose, mount)
+    alpha = np.arctan2(ps[1], ps[0]) + 0.3
+    proj = float(ps @ [np.cos(alpha), np.sin(alpha)])
+    assert proj > 1.2
+    line = np.array([wrap_angle(alpha), proj + sign * 1.0])
+    return line, float(line[1] - proj)
+
+
+@pytest.mark.parametrize('mount', MOUNTS)
+@pytest.mark.parametrize('sign', [1, -1])
+@pytest.mark.parametrize('pose', [np.array([2.4, -1.3, 0.6]), np.array([-6.0, 4.0, -2.8])])
+def test_measurement_jacobians_match_finite_differences(mount, sign, pose):
+    line, r_hat = _landmark_for_sign(pose, mount, sign)
+    assert np.sign(r_hat) == sign
+    z_hat, H_pose, H_lm = predict_lines(pose, line[None], mount)
+    assert z_hat[0, 1] >= 0.0
+    assert -np.pi < z_hat[0, 0] <= np.pi
+    # The normalised prediction is the same line in the laser frame.
+    back, _, _ = line_to_map(pose, z_hat[0], mount)
+    np.testing.assert_allclose([wrap_angle(back[0] - line[0]), back[1] - line[1]], 0.0,
+                               atol=1e-12)
+    num_pose = numeric_jacobian(lambda p: predict_lines(p, line[None], mount)[0][0], pose,
+                                angle_rows=(0,))
+    num_lm = numeric_jacobian(lambda m: predict_lines(pose, m[None], mount)[0][0], line,
+                              angle_rows=(0,))
+    np.testing.assert_allclose(H_pose[0], num_pose, atol=1e-6)
+    np.testing.assert_allclose(H_lm[0], num_lm, atol=1e-6)
+
+
+def test_predict_lines_is_vectorised_and_handles_no_landmarks():
+    pose = np.array([2.1, 2.2, 0.3])
+    mount = MOUNTS[1]
+    lines = np.array([_landmark_for_sign(pose, mount, s)[0] for s in (1, -1, 1)])
+    lines[2, 1] += 1.0
+    z_hat, H_pose, H_lm = predict_lines(pose, lines, mount)
+    for j in range(3):
+        zj, hp, hl = predict_lines(pose, lines[j:j + 1], mount)
+        np.testing.assert_allclose(z_hat[j], zj[0])
+        np.testing.assert_allclose(H_pose[j], hp[0])
+        np.testing.assert_allclose(H_lm[j], hl[0])
+    z0, hp0, hl0 = predict_lines(pose, np.zeros((0, 2)), mount)
+    assert z0.shape == (0, 2) and hp0.shape == (0, 2, 3) and hl0.shape == (0, 2, 2)
+
+
+@pytest.mark.parametrize('mount', MOUNTS)
+@pytest.mark.parametrize('expect_flip', [False, True])
+@pytest.mark.parametrize('pose', [np.array([3.0, -2.0, 0.2]), np.array([-4.0, 1.0, -2.9])])
+def test_line_to_map_jacobians_match_finite_differences(mount, expect_flip, pose):
+    ps, heading = _laser(pose, mount)
+    # Normal pointing away from (no flip) or back towards (flip) the map origin.
+    a_w = np.arctan2(ps[1], ps[0]) + 0.2 + (np.pi if expect_flip else 0.0)
+    z = np.array([wrap_angle(a_w - heading), 1.0])
+    raw_r = z[1] + ps @ [np.cos(a_w), np.sin(a_w)]
+    assert (raw_r < 0.0) == expect_flip
+    line, J_pose, J_z = line_to_map(pose, z, mount)
+    assert line[1] >= 0.0
+    num_pose = numeric_jacobian(lambda p: line_to_map(p, z, mount)[0], pose, angle_rows=(0,))
+    num_z = numeric_jacobian(lambda zz: line_to_map(pose, zz, mount)[0], z, angle_rows=(0,))
+    np.testing.assert_allclose(J_pose, num_pose, atol=1e-6)
+    np.testing.assert_allclose(J_z, num_z, atol=1e-6)
+    # Round trip: predicting the mapped line gives the observation back.
+    z_hat, _, _ = predict_lines(pose, line[None], mount)
+    np.testing.assert_allclose([wrap_angle(z_hat[0, 0] - z[0]), z_hat[0, 1] - z[1]], 0.0,
+                               atol=1e-12)
+
+
+def test_wrap_angle_range():
+    a = np.array([-3 * np.pi, -np.pi, -1e-12, 0.0, np.pi, 3 * np.pi + 0.1, 7.0])
+    w = wrap_angle(a)
+    assert np.all(w > -np.pi) and np.all(w <= np.pi)
+    np.testing.assert_allclose(np.cos(w), np.cos(a), atol=1e-12)
+    np.testing.assert_allclose(np.sin(w), np.sin(a), atol=1e-12)
+    assert wrap_angle(-np.pi) == pytest.approx(np.pi)
