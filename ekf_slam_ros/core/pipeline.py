@@ -1,0 +1,479 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+The one code path from raw inputs to filter steps, shared by the node and the replay.
+
+Control samples (cumulative wheel angles, wheel velocities or odometry poses) are buffered and
+integrated up to each scan's stamp, interpolating inside the last interval, so that a scan sees
+the pose at its own time. A scan is then turned into lines and fed to the filter.
+
+Bad input never raises out of this module's ``add_*`` and :meth:`SlamPipeline.process_scan`
+methods: it is skipped, counted, and a :class:`PipelineWarning` is queued for the caller (the
+node logs through rclpy, the replay through :mod:`logging`).
+"""
+
+from __future__ import annotations
+
+from collections import Counter, deque
+from dataclasses import dataclass, field
+import math
+import time
+
+from ekf_slam_ros.core.ekf import EkfConfig, EkfSlam, UpdateReport
+from ekf_slam_ros.core.lines import extract_lines, LineExtractionConfig, Lines
+from ekf_slam_ros.core.motion import (compose_pose, predict_pose, relative_pose,
+                                      wheel_travel_from_pose_delta, wrap_angle)
+import numpy as np
+
+CONTROL_SOURCES = ('joint_states', 'odom')
+"""Accepted values of :attr:`SlamConfig.control_source`."""
+
+
+@dataclass(frozen=True)
+class SlamConfig:
+    """
+    Everything the pipeline needs besides the ROS wiring.
+
+    Attributes
+    ----------
+    ekf : EkfConfig
+        Filter configuration (wheel separation, noise, gates, laser mount, mode).
+    lines : LineExtractionConfig
+        Split-and-merge configuration.
+    control_source : str
+        'joint_states' (wheel angles or velocities) or 'odom' (pose increments).
+    wheel_radius : float
+        Wheel radius (m), used for wheel angles and velocities.
+    max_wheel_speed : float
+        Largest plausible wheel rim speed (m/s); a faster jump is an encoder reset, a wrap or
+        a teleport and is skipped with a warning instead of moving the robot.
+    max_stamp_regression : float
+        A scan or control stamp at most this far (s) before the newest one is accepted with a
+        warning and processed at the newest time; an older one means the clock jumped back (a
+        bag played in a loop) and resets the filter.
+    laser_frame : str
+        Expected frame_id of the scans; '' accepts any. Another frame gives a warning.
+
+    """
+
+    ekf: EkfConfig = field(default_factory=EkfConfig)
+    lines: LineExtractionConfig = field(default_factory=LineExtractionConfig)
+    control_source: str = 'joint_states'
+    wheel_radius: float = 0.033
+    max_wheel_speed: float = 5.0
+    max_stamp_regression: float = 1.0
+    laser_frame: str = ''
+
+    def __post_init__(self) -> None:
+        """Validate the values, naming the bad one."""
+        if self.control_source not in CONTROL_SOURCES:
+            raise ValueError(f'control_source must be one of {CONTROL_SOURCES}, '
+                             f'got {self.control_source!r}')
+        for name in ('wheel_radius', 'max_wheel_speed', 'max_stamp_regression'):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f'{name} must be a finite number > 0, got {value!r}')
+
+
+@dataclass(frozen=True)
+class ScanInput:
+    """
+    One laser scan as the pipeline consumes it (raw values, not yet validated).
+
+    Attributes
+    ----------
+    stamp : float
+        Acquisition time (s).
+    ranges : (n,) ndarray
+        Ranges (m) in beam order; NaN, ±inf and out-of-limit values are no returns.
+    angle_min : float
+        Angle (rad) of the first beam in the laser frame.
+    angle_increment : float
+        Angle step (rad) between beams; negative for an upside-down laser.
+    range_min, range_max : float
+        Valid range limits (m).
+    frame_id : str
+        The scan's frame.
+
+    """
+
+    stamp: float
+    ranges: np.ndarray
+    angle_min: float
+    angle_increment: float
+    range_min: float
+    range_max: float
+    frame_id: str = ''
+
+
+@dataclass(frozen=True)
+class PipelineWarning:
+    """A problem with an input: a stable ``kind`` key and a message for people."""
+
+    kind: str
+    message: str
+
+
+@dataclass(frozen=True)
+class ScanResult:
+    """
+    What one processed scan produced.
+
+    Attributes
+    ----------
+    stamp : float
+        The scan's own stamp (s), as received.
+    pose : (3,) ndarray
+        Robot [x m, y m, θ rad] in the map frame after the update.
+    pose_cov : (3, 3) ndarray
+        Its covariance.
+    odom_pose : (3,) ndarray
+        Control-only dead reckoning [x m, y m, θ rad] in the odom frame at the same time.
+    lines : Lines
+        Lines extracted from this scan (laser frame).
+    report : UpdateReport
+        What the update did (matches, new landmarks, candidates, drops).
+    extract_ms : float
+        Line-extraction wall time (ms).
+    step_ms : float
+        Whole-scan wall time (ms): integration, extraction, association and update.
+
+    """
+
+    stamp: float
+    pose: np.ndarray
+    pose_cov: np.ndarray
+    odom_pose: np.ndarray
+    lines: Lines
+    report: UpdateReport
+    extract_ms: float
+    step_ms: float
+
+
+class _ControlTrack:
+    """
+    Buffered control samples: stamps and a cumulative control value, in arrival order.
+
+    The value is the pair of cumulative wheel travels (m) for wheel inputs, or the odometry pose
+    (x m, y m, θ rad) for odometry input. Stamps are kept non-decreasing (a small regression is
+    clamped by the caller), so interpolation is well defined.
+    """
+
+    def __init__(self) -> None:
+        self.samples: deque[tuple[float, np.ndarray]] = deque()
+
+    def clear(self) -> None:
+        self.samples.clear()
+
+    @property
+    def last(self) -> tuple[float, np.ndarray] | None:
+        return self.samples[-1] if self.samples else None
+
+    def append(self, stamp: float, value: np.ndarray) -> None:
+        self.samples.append((stamp, value))
+
+    def take_until(self, stamp: float, interpolate) -> list[tuple[float, np.ndarray]]:
+        """
+        Pop the samples up to ``stamp`` and return them with a final sample at ``stamp``.
+
+        The first retained sample is the state consumed by the previous scan; the return value
+        starts with it. Samples after ``stamp`` stay buffered, and the interpolated sample at
+        ``stamp`` becomes the new head.
+        """
+        if not self.samples:
+            return []
+        out = [self.samples.popleft()]
+        while self.samples and self.samples[0][0] <= stamp:
+            out.append(self.samples.popleft())
+        if self.samples and out[-1][0] < stamp:
+            t0, v0 = out[-1]
+            t1, v1 = self.samples[0]
+            weight = (stamp - t0) / (t1 - t0)
+            out.append((stamp, interpolate(v0, v1, weight)))
+        self.samples.appendleft(out[-1])
+        return out
+
+
+_NOMINAL_JUMP_DT = 0.1
+"""Interval (s) assumed between two control samples whose own stamps give none."""
+
+
+def _lerp(v0: np.ndarray, v1: np.ndarray, weight: float) -> np.ndarray:
+    return v0 + weight * (v1 - v0)
+
+
+def _lerp_pose(v0: np.ndarray, v1: np.ndarray, weight: float) -> np.ndarray:
+    return compose_pose(v0, weight * relative_pose(v0, v1))
+
+
+class SlamPipeline:
+    """Raw inputs in, filter steps out: the single path of the node and the replay."""
+
+    def __init__(self, config: SlamConfig) -> None:
+        """Create the pipeline and its filter from ``config``."""
+        self.config = config
+        self.filter = EkfSlam(config.ekf)
+        self.skipped: Counter[str] = Counter()
+        self.warning_counts: Counter[str] = Counter()
+        self.scans_processed = 0
+        self._warnings: list[PipelineWarning] = []
+        self._track = _ControlTrack()
+        self._velocity: tuple[float, np.ndarray] | None = None
+        self._odom_pose = np.zeros(3)
+        self._wheel_offset = np.zeros(2)
+        self._odom_offset = np.zeros(3)
+        self._last_scan_stamp: float | None = None
+        self._last_control_stamp: float | None = None
+        self._last_raw_control_stamp = 0.0
+        self._jump_dt = _NOMINAL_JUMP_DT
+
+    # -- bookkeeping -------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        """Forget the map, the pose and all buffered control; counters are kept."""
+        self.filter.reset()
+        self._track.clear()
+        self._velocity = None
+        self._odom_pose = np.zeros(3)
+        self._wheel_offset = np.zeros(2)
+        self._odom_offset = np.zeros(3)
+        self._last_scan_stamp = None
+        self._last_control_stamp = None
+
+    def drain_warnings(self) -> list[PipelineWarning]:
+        """Return and forget the warnings queued since the last call."""
+        out, self._warnings = self._warnings, []
+        return out
+
+    def _warn(self, kind: str, message: str) -> None:
+        self.warning_counts[kind] += 1
+        self._warnings.append(PipelineWarning(kind, message))
+
+    def _skip_scan(self, kind: str, message: str) -> None:
+        self.skipped[kind] += 1
+        self._warn(kind, message)
+
+    def _check_clock(self, stamp: float, last: float | None, what: str) -> float | None:
+        """Return the stamp to use, clamping a small regression; None after a reset."""
+        if last is None or stamp >= last:
+            return stamp
+        back = last - stamp
+        if back <= self.config.max_stamp_regression:
+            self._warn(f'{what}_stamp_backwards',
+                       f'{what} stamp {stamp:.6f} s is {back:.3f} s older than the newest '
+                       f'({last:.6f} s); processed as if at the newest time')
+            return last
+        self._warn('clock_jump_back',
+                   f'{what} stamp {stamp:.6f} s jumped back {back:.3f} s (more than '
+                   f'max_stamp_regression = {self.config.max_stamp_regression} s): the clock '
+                   'restarted (bag loop?); the filter was reset')
+        self.reset()
+        return None
+
+    def _accept_control(self, stamp: float, what: str) -> float | None:
+        if not math.isfinite(stamp) or stamp <= 0.0:
+            self._warn(f'{what}_bad_stamp', f'{what} stamp {stamp!r} is not a positive time; '
+                       'sample skipped')
+            return None
+        previous = self._last_control_stamp
+        used = self._check_clock(stamp, previous, what)
+        if used is None:
+            used = stamp
+        # The motion allowed before a sample counts as a jump is measured on the samples' own
+        # stamps: a clamped stamp says nothing of the time that passed.
+        raw_dt = stamp - self._last_raw_control_stamp if previous is not None else 0.0
+        self._jump_dt = raw_dt if raw_dt > 0.0 else _NOMINAL_JUMP_DT
+        self._last_control_stamp = used
+        self._last_raw_control_stamp = stamp
+        return used
+
+    # -- control inputs ----------------------------------------------------------------------
+
+    def add_wheel_positions(self, stamp: float, left: float, right: float) -> None:
+        """Buffer cumulative wheel angles (rad) measured at ``stamp`` (s)."""
+        if self.config.control_source != 'joint_states':
+            return
+        if not (math.isfinite(left) and math.isfinite(right)):
+            self._warn('wheel_nan', f'wheel positions ({left!r}, {right!r}) are not finite; '
+                       'sample skipped')
+            return
+        used = self._accept_control(stamp, 'wheel')
+        if used is None:
+            return
+        travel = self.config.wheel_radius * np.array([left, right], dtype=float)
+        last = self._track.last
+        if last is not None:
+            dt = self._jump_dt
+            jump = float(np.max(np.abs(travel + self._wheel_offset - last[1])))
+            if jump > self.config.max_wheel_speed * dt + 0.05:
+                # An encoder reset or wrap: continue from the last reading without moving.
+                self._warn('wheel_jump',
+                           f'wheel travel jumped {jump:.3f} m in {dt:.3f} s (more than '
+                           f'max_wheel_speed = {self.config.max_wheel_speed} m/s): encoder '
+                           'reset or wrap; the jump is ignored')
+                self._wheel_offset = last[1] - travel
+        self._track.append(used, travel + self._wheel_offset)
+
+    def add_wheel_velocities(self, stamp: float, left: float, right: float) -> None:
+        """Integrate wheel angular velocities (rad/s) measured at ``stamp`` (s)."""
+        if self.config.control_source != 'joint_states':
+            return
+        if not (math.isfinite(left) and math.isfinite(right)):
+            self._warn('wheel_nan', f'wheel velocities ({left!r}, {right!r}) are not finite; '
+                       'sample skipped')
+            return
+        used = self._accept_control(stamp, 'wheel')
+        if used is None:
+            return
+        speed = self.config.wheel_radius * np.array([left, right], dtype=float)
+        if float(np.max(np.abs(speed))) > self.config.max_wheel_speed:
+            self._warn('wheel_jump', f'wheel speeds {speed.tolist()} m/s exceed '
+                       f'max_wheel_speed = {self.config.max_wheel_speed} m/s; sample skipped')
+            return
+        last = self._track.last
+        if last is None or self._velocity is None:
+            travel = np.zeros(2) if last is None else last[1]
+        else:
+            # Trapezoidal integration between the two velocity samples.
+            t0, v0 = self._velocity
+            travel = last[1] + 0.5 * (used - t0) * (v0 + speed)
+        self._velocity = (used, speed)
+        self._track.append(used, travel)
+
+    def add_odometry(self, stamp: float, pose: np.ndarray) -> None:
+        """Buffer an odometry pose [x m, y m, θ rad] (odom frame) measured at ``stamp`` (s)."""
+        if self.config.control_source != 'odom':
+            return
+        pose = np.asarray(pose, dtype=float)
+        if pose.shape != (3,) or not np.all(np.isfinite(pose)):
+            self._warn('odom_nan', f'odometry pose {pose.tolist()!r} is not a finite (x, y, θ); '
+                       'sample skipped')
+            return
+        used = self._accept_control(stamp, 'odom')
+        if used is None:
+            return
+        pose = compose_pose(self._odom_offset, pose)
+        last = self._track.last
+        if last is not None:
+            dt = self._jump_dt
+            delta = relative_pose(last[1], pose)
+            step = max(math.hypot(delta[0], delta[1]),
+                       abs(delta[2]) * 0.5 * self.config.ekf.wheel_separation)
+            if step > self.config.max_wheel_speed * dt + 0.05:
+                self._warn('odom_jump',
+                           f'odometry moved {math.hypot(delta[0], delta[1]):.3f} m / '
+                           f'{math.degrees(delta[2]):.1f} deg in {dt:.3f} s (faster than '
+                           f'max_wheel_speed = {self.config.max_wheel_speed} m/s): teleport; '
+                           'the jump is ignored')
+                # Continue from the last pose: offset ⊕ new raw pose = last pose.
+                self._odom_offset = compose_pose(last[1], relative_pose(pose, self._odom_offset))
+                pose = last[1].copy()
+        self._track.append(used, pose)
+
+    # -- scans -------------------------------------------------------------------------------
+
+    def _integrate_to(self, stamp: float) -> None:
+        """Predict the filter through the buffered control up to ``stamp``."""
+        odom = self.config.control_source == 'odom'
+        samples = self._track.take_until(stamp, _lerp_pose if odom else _lerp)
+        b = self.config.ekf.wheel_separation
+        for (_, v0), (_, v1) in zip(samples[:-1], samples[1:]):
+            if odom:
+                ds_l, ds_r = wheel_travel_from_pose_delta(relative_pose(v0, v1), b)
+            else:
+                ds_l, ds_r = float(v1[0] - v0[0]), float(v1[1] - v0[1])
+            if ds_l == 0.0 and ds_r == 0.0:
+                continue
+            self.filter.predict(ds_l, ds_r)
+            if not odom:
+                self._odom_pose = predict_pose(self._odom_pose, ds_l, ds_r, b)
+        if odom and samples:
+            # The robot's own odom frame: the (interpolated) odometry pose itself.
+            self._odom_pose = samples[-1][1].copy()
+
+    def _validate_scan(self, scan: ScanInput) -> str | None:
+        """Return why a scan cannot be used, or None."""
+        values = (scan.angle_min, scan.angle_increment, scan.range_min, scan.range_max)
+        if not all(math.isfinite(v) for v in values):
+            return f'non-finite scan geometry {values!r}'
+        if scan.angle_increment == 0.0:
+            return 'angle_increment is 0'
+        ranges = np.asarray(scan.ranges)
+        if ranges.ndim != 1 or ranges.size < 2:
+            return f'{ranges.size} ranges (need at least 2)'
+        span = abs(scan.angle_increment) * (ranges.size - 1)
+        if span > 2.0 * math.pi + abs(scan.angle_increment) + 1e-6:
+            return (f'{ranges.size} beams of {scan.angle_increment!r} rad span '
+                    f'{math.degrees(span):.1f} deg, more than a full turn')
+        if abs(scan.angle_min) > 2.0 * math.pi:
+            return f'angle_min {scan.angle_min!r} rad is outside [-2π, 2π]'
+        if not (0.0 <= scan.range_min < scan.range_max):
+            return f'range limits [{scan.range_min!r}, {scan.range_max!r}] m are not ordered'
+        return None
+
+    def process_scan(self, scan: ScanInput) -> ScanResult | None:
+        """
+        Integrate control to the scan's stamp, extract its lines and update the filter.
+
+        Parameters
+        ----------
+        scan : ScanInput
+            The scan, raw.
+
+        Returns
+        -------
+        ScanResult or None
+            None when the scan was skipped (the reason is in :attr:`skipped` and a warning).
+
+        """
+        start = time.perf_counter()
+        stamp = float(scan.stamp)
+        if not math.isfinite(stamp) or stamp <= 0.0:
+            self._skip_scan('scan_bad_stamp', f'scan stamp {stamp!r} is not a positive time; '
+                            'scan skipped')
+            return None
+        problem = self._validate_scan(scan)
+        if problem is not None:
+            self._skip_scan('scan_malformed', f'scan skipped: {problem}')
+            return None
+        if self.config.laser_frame and scan.frame_id != self.config.laser_frame:
+            self._warn('scan_frame', f'scan frame_id {scan.frame_id!r} is not the expected '
+                       f'{self.config.laser_frame!r}; used with the configured laser mount')
+        used = self._check_clock(stamp, self._last_scan_stamp, 'scan')
+        if used is None:
+            used = stamp
+        self._last_scan_stamp = used
+        self._integrate_to(used)
+        t0 = time.perf_counter()
+        lines = extract_lines(np.asarray(scan.ranges, dtype=float), scan.angle_min,
+                              scan.angle_increment, scan.range_min, scan.range_max,
+                              config=self.config.lines)
+        extract_ms = 1e3 * (time.perf_counter() - t0)
+        try:
+            report = self.filter.update(lines)
+        except ValueError as err:
+            self._skip_scan('scan_bad_lines', f'scan skipped: {err}')
+            return None
+        self.scans_processed += 1
+        return ScanResult(stamp=stamp, pose=self.filter.pose.copy(),
+                          pose_cov=self.filter.pose_cov.copy(),
+                          odom_pose=self._odom_pose.copy(), lines=lines, report=report,
+                          extract_ms=extract_ms,
+                          step_ms=1e3 * (time.perf_counter() - start))
+
+    def map_to_odom(self) -> np.ndarray:
+        """
+        Transform map→odom (REP-105) implied by the estimate and the dead reckoning.
+
+        Returns
+        -------
+        (3,) ndarray
+            [x m, y m, θ rad] of the odom frame in the map frame, so that
+            map→odom ⊕ odom→base = map→base.
+
+        """
+        base_in_map = self.filter.pose
+        inv_odom = relative_pose(self._odom_pose, np.zeros(3))
+        out = compose_pose(base_in_map, inv_odom)
+        out[2] = wrap_angle(out[2])
+        return out

@@ -1,0 +1,421 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+The one table of ekf_slam_ros parameters, and the configs built from it.
+
+The node declares every entry of :data:`PARAMETERS` (with a ParameterDescriptor), the replay
+reads the same names from a params file and ``-p name:=value`` overrides, ``config/ekf_slam.yaml``
+lists them all, and the README shows the table; a test checks that the four agree. This module
+imports no ROS package.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+import math
+from pathlib import Path
+from typing import Any
+
+from ekf_slam_ros.core.ekf import EkfConfig
+from ekf_slam_ros.core.lines import LineExtractionConfig
+from ekf_slam_ros.core.pipeline import CONTROL_SOURCES, SlamConfig
+import yaml
+
+NODE_NAME = 'ekf_slam'
+"""Default node name: the key of the params file section."""
+
+MODES = ('mapping', 'localization')
+
+
+class ParameterError(ValueError):
+    """A parameter has a value the node cannot run with; the message names it."""
+
+
+@dataclass(frozen=True)
+class Param:
+    """
+    One parameter: its ROS name, type, default, unit, meaning and allowed values.
+
+    ``target`` says where the value goes: ``node.<field>`` (:class:`NodeConfig`),
+    ``slam.<field>`` (:class:`SlamConfig`), ``ekf.<field>`` (:class:`EkfConfig`),
+    ``ekf.laser_mount[i]`` or ``lines.<field>`` (:class:`LineExtractionConfig`).
+    """
+
+    name: str
+    value_type: type
+    default: Any
+    unit: str
+    description: str
+    target: str
+    choices: tuple = ()
+    minimum: float | None = None
+    maximum: float | None = None
+    read_only: bool = True
+
+    def check(self, value: Any) -> Any:
+        """Return ``value`` converted to this parameter's type, or raise ParameterError."""
+        if self.value_type is bool:
+            if not isinstance(value, bool):
+                raise ParameterError(f'parameter {self.name!r} must be a bool, got {value!r}')
+            return value
+        if self.value_type is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ParameterError(f'parameter {self.name!r} must be an integer, '
+                                     f'got {value!r}')
+        elif self.value_type is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ParameterError(f'parameter {self.name!r} must be a number, '
+                                     f'got {value!r}')
+            value = float(value)
+            if not math.isfinite(value):
+                raise ParameterError(f'parameter {self.name!r} must be finite, got {value!r}')
+        elif self.value_type is str:
+            if not isinstance(value, str):
+                raise ParameterError(f'parameter {self.name!r} must be a string, '
+                                     f'got {value!r}')
+        if self.choices and value not in self.choices:
+            raise ParameterError(f'parameter {self.name!r} must be one of '
+                                 f'{list(self.choices)}, got {value!r}')
+        if self.minimum is not None and value < self.minimum:
+            raise ParameterError(f'parameter {self.name!r} must be >= {self.minimum} '
+                                 f'{self.unit}, got {value!r}'.replace('  ', ' '))
+        if self.maximum is not None and value > self.maximum:
+            raise ParameterError(f'parameter {self.name!r} must be <= {self.maximum} '
+                                 f'{self.unit}, got {value!r}'.replace('  ', ' '))
+        return value
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    """
+    ROS wiring of the node and the replay, with the pipeline's :class:`SlamConfig`.
+
+    Frames follow REP-105; topics are absolute names; periods are in seconds.
+    """
+
+    slam: SlamConfig
+    map_frame: str = 'map'
+    odom_frame: str = 'odom'
+    base_frame: str = 'base_link'
+    laser_frame: str = ''
+    scan_topic: str = '/scan'
+    joint_states_topic: str = '/joint_states'
+    odom_topic: str = '/odom'
+    ground_truth_topic: str = '/ground_truth'
+    control_source: str = 'joint_states'
+    left_wheel_joint: str = 'wheel_left_joint'
+    right_wheel_joint: str = 'wheel_right_joint'
+    publish_tf: bool = True
+    path_max_length: int = 10000
+    state_publish_period: float = 1.0
+    landmarks_publish_period: float = 0.5
+    diagnostics_period: float = 1.0
+    map_file: str = ''
+    mode: str = 'mapping'
+
+
+def _p(name, type_, default, unit, description, target, **kw) -> Param:
+    return Param(name=name, value_type=type_, default=default, unit=unit, description=description,
+                 target=target, **kw)
+
+
+_EKF = EkfConfig()
+_LINES = LineExtractionConfig()
+
+PARAMETERS: tuple[Param, ...] = (
+    # Frames (REP-105).
+    _p('map_frame', str, 'map', '', 'Fixed world frame of the estimate and the map.',
+       'node.map_frame'),
+    _p('odom_frame', str, 'odom', '', 'Odometry frame; TF map→odom is published. Empty: '
+       'publish map→base_frame instead.', 'node.odom_frame'),
+    _p('base_frame', str, 'base_link', '', 'Robot body frame (child of the odometry output).',
+       'node.base_frame'),
+    _p('laser_frame', str, '', '', 'Expected frame_id of the scans; a different one is '
+       'warned about. Empty: accept any.', 'node.laser_frame'),
+    # Topics.
+    _p('scan_topic', str, '/scan', '', 'sensor_msgs/LaserScan input (sensor-data QoS).',
+       'node.scan_topic'),
+    _p('control_source', str, 'joint_states', '', 'Control input: joint_states (wheel '
+       'angles or velocities) or odom (pose increments).', 'node.control_source',
+       choices=CONTROL_SOURCES),
+    _p('joint_states_topic', str, '/joint_states', '', 'sensor_msgs/JointState input.',
+       'node.joint_states_topic'),
+    _p('odom_topic', str, '/odom', '', 'nav_msgs/Odometry input.', 'node.odom_topic'),
+    _p('ground_truth_topic', str, '/ground_truth', '', 'nav_msgs/Odometry ground truth '
+       '(replay only: scored as ATE when the bag has it).', 'node.ground_truth_topic'),
+    _p('left_wheel_joint', str, 'wheel_left_joint', '', 'Name of the left wheel joint in '
+       'JointState.', 'node.left_wheel_joint'),
+    _p('right_wheel_joint', str, 'wheel_right_joint', '', 'Name of the right wheel joint in '
+       'JointState.', 'node.right_wheel_joint'),
+    # Robot.
+    _p('wheel_radius', float, SlamConfig.wheel_radius, 'm', 'Wheel radius (TurtleBot3: '
+       '0.033).', 'slam.wheel_radius', minimum=1e-4),
+    _p('wheel_separation', float, _EKF.wheel_separation, 'm', 'Distance between the wheel '
+       'contact points, b.', 'ekf.wheel_separation', minimum=1e-3),
+    _p('motion_noise_k', float, _EKF.motion_noise_k, 'm', 'Wheel travel variance per metre '
+       'travelled: Q = diag(k|Δs_l|, k|Δs_r|).', 'ekf.motion_noise_k', minimum=0.0),
+    _p('max_wheel_speed', float, SlamConfig.max_wheel_speed, 'm/s', 'Fastest plausible wheel '
+       'speed; faster jumps are encoder resets or teleports and are ignored.',
+       'slam.max_wheel_speed', minimum=1e-3),
+    _p('max_stamp_regression', float, SlamConfig.max_stamp_regression, 's', 'A stamp at most '
+       'this much older than the newest is processed at the newest time; older resets the '
+       'filter (clock jumped back).', 'slam.max_stamp_regression', minimum=1e-6),
+    _p('laser_x', float, 0.0, 'm', 'Laser position along the robot x axis.',
+       'ekf.laser_mount[0]'),
+    _p('laser_y', float, 0.0, 'm', 'Laser position along the robot y axis.',
+       'ekf.laser_mount[1]'),
+    _p('laser_yaw', float, 0.0, 'rad', 'Laser yaw in the robot frame.', 'ekf.laser_mount[2]',
+       minimum=-math.pi, maximum=math.pi),
+    # Mode and map.
+    _p('mode', str, 'mapping', '', 'mapping: build the map; localization: the loaded map is '
+       'fixed and no landmark is added.', 'node.mode', choices=MODES),
+    _p('map_file', str, '', '', 'Map YAML loaded at start when present and written by '
+       '~/save_map. Empty: no file.', 'node.map_file'),
+    # Outputs.
+    _p('publish_tf', bool, True, '', 'Publish TF map→odom (needs tf2_ros).', 'node.publish_tf',
+       read_only=False),
+    _p('path_max_length', int, 10000, 'poses', 'Longest ~/path kept (oldest poses dropped).',
+       'node.path_max_length', minimum=1),
+    _p('state_publish_period', float, 1.0, 's', 'Period of ~/state (full state and '
+       'covariance).', 'node.state_publish_period', minimum=1e-3, read_only=False),
+    _p('landmarks_publish_period', float, 0.5, 's', 'Period of ~/landmarks markers.',
+       'node.landmarks_publish_period', minimum=1e-3, read_only=False),
+    _p('diagnostics_period', float, 1.0, 's', 'Period of /diagnostics.',
+       'node.diagnostics_period', minimum=1e-3, read_only=False),
+)
+"""Every parameter of the node and the replay. Filter and extraction entries are appended."""
+
+
+def _dataclass_params(prefix: str, target: str, instance: Any, meta_defaults: dict) -> list:
+    """Parameters for the fields of a config dataclass, from each field's metadata."""
+    out = []
+    for f in fields(instance):
+        if f.name in meta_defaults.get('skip', ()):
+            continue
+        meta = f.metadata
+        value = getattr(instance, f.name)
+        type_ = type(value) if type(value) in (bool, int, float, str) else float
+        out.append(Param(name=f'{prefix}.{f.name}', value_type=type_, default=value,
+                         unit=meta.get('unit', ''), description=meta.get('description', ''),
+                         target=f'{target}.{f.name}', choices=tuple(meta.get('choices', ())),
+                         minimum=meta.get('min'), maximum=meta.get('max')))
+    return out
+
+
+# Filter entries that have a flat name above are skipped here.
+_FLAT_EKF = ('wheel_separation', 'motion_noise_k', 'laser_mount', 'mode')
+PARAMETERS = PARAMETERS + tuple(
+    _dataclass_params('ekf', 'ekf', _EKF, {'skip': _FLAT_EKF})
+    + _dataclass_params('lines', 'lines', _LINES, {}))
+
+_BY_NAME = {p.name: p for p in PARAMETERS}
+
+
+def defaults() -> dict[str, Any]:
+    """Return {name: default} for every parameter."""
+    return {p.name: p.default for p in PARAMETERS}
+
+
+def load_params_file(path: str | Path, *, node_name: str = NODE_NAME) -> dict[str, Any]:
+    """
+    Read a ROS 2 params file and return the flat {name: value} of one node.
+
+    Both ``<node_name>: ros__parameters:`` and ``/**: ros__parameters:`` sections are read
+    (the node's own section wins); nested keys are joined with dots as ROS does.
+
+    Parameters
+    ----------
+    path : str or Path
+        The YAML file.
+    node_name : str
+        The node's name (a leading slash is ignored).
+
+    Returns
+    -------
+    dict
+        Parameter values by name.
+
+    """
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as err:
+        raise ParameterError(f'cannot read params file {str(path)!r}: {err}') from err
+    if not isinstance(data, dict):
+        raise ParameterError(f'params file {str(path)!r} holds no node sections')
+    out: dict[str, Any] = {}
+    for key in ('/**', node_name.lstrip('/'), '/' + node_name.lstrip('/')):
+        section = data.get(key)
+        if section is None:
+            continue
+        if not isinstance(section, dict) or not isinstance(
+                section.get('ros__parameters'), dict):
+            raise ParameterError(f'params file {str(path)!r}: section {key!r} has no '
+                                 'ros__parameters mapping')
+        out.update(_flatten(section['ros__parameters']))
+    return out
+
+
+def _flatten(tree: Mapping, prefix: str = '') -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        name = f'{prefix}{key}'
+        if isinstance(value, Mapping):
+            out.update(_flatten(value, name + '.'))
+        else:
+            out[name] = value
+    return out
+
+
+def build_config(values: Mapping[str, Any], *, strict: bool = True) -> NodeConfig:
+    """
+    Validate parameter values and build the node's configuration.
+
+    Parameters
+    ----------
+    values : Mapping
+        {name: value}; missing names take their defaults.
+    strict : bool
+        Reject names that are not parameters (a typo in a params file).
+
+    Returns
+    -------
+    NodeConfig
+        The validated configuration.
+
+    Raises
+    ------
+    ParameterError
+        A value has the wrong type, is out of range, or is rejected by a config class; the
+        message names the parameter.
+
+    """
+    unknown = sorted(set(values) - set(_BY_NAME) - {'use_sim_time'})
+    if strict and unknown:
+        raise ParameterError(f'unknown parameter(s) {unknown}; known: see the README table')
+    groups: dict[str, dict[str, Any]] = {'node': {}, 'slam': {}, 'ekf': {}, 'lines': {}}
+    mount = list(_EKF.laser_mount)
+    for param in PARAMETERS:
+        value = param.check(values.get(param.name, param.default))
+        group, _, attr = param.target.partition('.')
+        if attr.startswith('laser_mount['):
+            mount[int(attr[len('laser_mount['):-1])] = value
+        else:
+            groups[group][attr] = value
+    node = groups['node']
+    groups['ekf']['laser_mount'] = tuple(mount)
+    groups['ekf']['mode'] = node['mode']
+    try:
+        ekf = replace(_EKF, **groups['ekf'])
+    except ValueError as err:
+        raise ParameterError(f'filter parameter: {err}') from err
+    try:
+        lines = replace(_LINES, **groups['lines'])
+    except ValueError as err:
+        raise ParameterError(f'line extraction parameter (lines.*): {err}') from err
+    try:
+        slam = SlamConfig(ekf=ekf, lines=lines, control_source=node['control_source'],
+                          laser_frame=node['laser_frame'], **groups['slam'])
+    except ValueError as err:
+        raise ParameterError(str(err)) from err
+    return NodeConfig(slam=slam, **node)
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """
+    Parse one ``name:=value`` override; the value is read as YAML (as ros2 run does).
+
+    Parameters
+    ----------
+    text : str
+        E.g. ``wheel_radius:=0.05``.
+
+    Returns
+    -------
+    tuple
+        (name, value).
+
+    """
+    name, sep, raw = text.partition(':=')
+    if not sep or not name:
+        raise ParameterError(f'override {text!r} is not of the form name:=value')
+    try:
+        value = yaml.safe_load(raw) if raw else ''
+    except yaml.YAMLError as err:
+        raise ParameterError(f'override {text!r}: bad value: {err}') from err
+    return name, value
+
+
+def _yaml_value(value: Any) -> str:
+    if isinstance(value, str):
+        return "''" if value == '' else yaml.safe_dump(value, default_style="'").strip()
+    return yaml.safe_dump(value, default_flow_style=True).strip().removesuffix('...').strip()
+
+
+def render_yaml(*, node_name: str = NODE_NAME, values: Mapping[str, Any] | None = None) -> str:
+    """
+    Render a params file with every parameter, each with a comment (unit, default, meaning).
+
+    Parameters
+    ----------
+    node_name : str
+        Section name.
+    values : Mapping, optional
+        Values to write instead of the defaults.
+
+    Returns
+    -------
+    str
+        The YAML text.
+
+    """
+    values = dict(values or {})
+    lines = [f'{node_name}:', '  ros__parameters:']
+    for param in PARAMETERS:
+        value = values.get(param.name, param.default)
+        unit = f' [{param.unit}]' if param.unit else ''
+        lines.append(f'    # {param.description}{unit} (default: {_yaml_value(param.default)})')
+        lines.append(f'    {param.name}: {_yaml_value(value)}')
+    return '\n'.join(lines) + '\n'
+
+
+def render_markdown() -> str:
+    """
+    Render the README parameter table (name, type, default, unit, range, description).
+
+    Returns
+    -------
+    str
+        A Markdown table.
+
+    """
+    rows = ['| name | type | default | unit | range | description |',
+            '|---|---|---|---|---|---|']
+    for p in PARAMETERS:
+        if p.choices:
+            allowed = ', '.join(f'`{c}`' for c in p.choices)
+        elif p.minimum is not None or p.maximum is not None:
+            lo = '' if p.minimum is None else f'{p.minimum:g}'
+            hi = '' if p.maximum is None else f'{p.maximum:g}'
+            allowed = f'[{lo}, {hi}]'
+        else:
+            allowed = ''
+        default = _yaml_value(p.default).replace('|', '\\|')
+        rows.append(f'| `{p.name}` | {p.value_type.__name__} | `{default}` | {p.unit} | {allowed} '
+                    f'| {p.description} |')
+    return '\n'.join(rows) + '\n'
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Print the params file (``--yaml``) or the README table (``--markdown``)."""
+    import argparse
+    parser = argparse.ArgumentParser(description='Render the ekf_slam_ros parameter table.')
+    parser.add_argument('format', choices=('yaml', 'markdown'))
+    args = parser.parse_args(argv)
+    print(render_yaml() if args.format == 'yaml' else render_markdown(), end='')
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

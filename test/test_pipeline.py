@@ -1,0 +1,200 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""The shared input path: control integration to scan stamps, time and input faults."""
+
+from __future__ import annotations
+
+import math
+
+from ekf_slam_ros.core.ekf import EkfConfig
+from ekf_slam_ros.core.motion import wrap_angle
+from ekf_slam_ros.core.pipeline import ScanInput, SlamConfig, SlamPipeline
+from ekf_slam_ros.core.sim import default_world, LaserConfig, simulate_scan
+import numpy as np
+import pytest
+
+WHEEL_RADIUS = 0.05
+SEPARATION = 0.4
+
+
+def _config(**kw) -> SlamConfig:
+    ekf = EkfConfig(wheel_separation=SEPARATION, motion_noise_k=1e-4)
+    return SlamConfig(ekf=ekf, wheel_radius=WHEEL_RADIUS, **kw)
+
+
+def _scan(stamp: float, pose=(0.0, 0.0, 0.0), **kw) -> ScanInput:
+    laser = LaserConfig()
+    ranges, _ = simulate_scan(np.asarray(pose, dtype=float), default_world(), laser,
+                              np.random.default_rng(0))
+    base = {'stamp': stamp, 'ranges': ranges, 'angle_min': laser.angle_min,
+            'angle_increment': laser.angle_increment, 'range_min': laser.range_min,
+            'range_max': laser.range_max, 'frame_id': 'laser'}
+    base.update(kw)
+    return ScanInput(**base)
+
+
+def _straight_wheels(pipe: SlamPipeline, t0: float, t1: float, speed: float,
+                     rate: float = 100.0) -> None:
+    """Feed wheel angles of a robot driving straight at ``speed`` m/s from t0 to t1."""
+    for t in np.arange(t0, t1 + 1e-9, 1.0 / rate):
+        angle = speed * (t - t0) / WHEEL_RADIUS
+        pipe.add_wheel_positions(float(t), angle, angle)
+
+
+def test_scan_sees_the_pose_interpolated_at_its_own_stamp():
+    """A scan between two wheel samples gets the motion up to its stamp, no more."""
+    pipe = SlamPipeline(_config())
+    pipe.process_scan(_scan(1.0))
+    _straight_wheels(pipe, 1.0, 3.0, speed=0.2, rate=10.0)
+    result = pipe.process_scan(_scan(2.05, pose=(0.21, 0.0, 0.0)))
+    assert result is not None
+    # The dead reckoning is exact for straight motion: 0.2 m/s * 1.05 s.
+    assert result.odom_pose[0] == pytest.approx(0.21, abs=1e-9)
+    assert abs(result.pose[0] - 0.21) < 0.05
+    # What is left after the scan is applied at the next scan.
+    result = pipe.process_scan(_scan(3.0, pose=(0.4, 0.0, 0.0)))
+    assert result.odom_pose[0] == pytest.approx(0.4, abs=1e-9)
+    assert not pipe.skipped
+
+
+def test_odometry_source_moves_through_the_same_kinematics():
+    """Odometry poses are turned into wheel travel and give the same motion."""
+    pipe = SlamPipeline(_config(control_source='odom'))
+    pipe.process_scan(_scan(1.0))
+    for i in range(11):
+        theta = 0.05 * i
+        pipe.add_odometry(1.0 + 0.1 * i, np.array([0.3 * math.sin(theta), 0.3 * (
+            1.0 - math.cos(theta)), theta]))
+    result = pipe.process_scan(_scan(2.0))
+    assert result.odom_pose == pytest.approx([0.3 * math.sin(0.5),
+                                              0.3 * (1 - math.cos(0.5)), 0.5], abs=1e-9)
+    # The filter followed the arc (the scan anchors it but cannot undo the motion).
+    assert result.pose[2] == pytest.approx(0.5, abs=0.1)
+    # Wheel input is ignored in odometry mode.
+    pipe.add_wheel_positions(2.1, 100.0, 100.0)
+    assert pipe.process_scan(_scan(2.2)).odom_pose[0] == pytest.approx(result.odom_pose[0])
+
+
+def test_velocity_only_joint_states_are_integrated():
+    """Without positions, wheel velocities are integrated (trapezoid)."""
+    pipe = SlamPipeline(_config())
+    pipe.process_scan(_scan(1.0))
+    for t in np.arange(1.0, 2.0001, 0.01):
+        pipe.add_wheel_velocities(float(t), 0.3 / WHEEL_RADIUS, 0.3 / WHEEL_RADIUS)
+    result = pipe.process_scan(_scan(2.0))
+    assert result.odom_pose[0] == pytest.approx(0.3, abs=1e-6)
+
+
+def test_small_stamp_regression_is_processed_at_the_newest_time():
+    """A scan slightly older than the last one is used, with a warning, not dropped."""
+    pipe = SlamPipeline(_config())
+    assert pipe.process_scan(_scan(5.0)) is not None
+    result = pipe.process_scan(_scan(4.7))
+    assert result is not None and result.stamp == 4.7
+    kinds = [w.kind for w in pipe.drain_warnings()]
+    assert 'scan_stamp_backwards' in kinds
+    assert pipe.drain_warnings() == []
+
+
+def test_clock_jump_back_resets_instead_of_corrupting():
+    """A bag played in a loop: the clock jumps back far, the filter restarts cleanly."""
+    pipe = SlamPipeline(_config())
+    pipe.process_scan(_scan(100.0))
+    _straight_wheels(pipe, 100.0, 101.0, speed=0.3)
+    pipe.process_scan(_scan(101.0, pose=(0.3, 0.0, 0.0)))
+    assert pipe.filter.pose[0] > 0.2
+    assert pipe.process_scan(_scan(1.0)) is not None
+    assert pipe.warning_counts['clock_jump_back'] == 1
+    assert pipe.filter.pose == pytest.approx([0.0, 0.0, 0.0], abs=1e-9)
+
+
+def test_encoder_reset_is_ignored_with_a_warning():
+    """A wheel position jumping back to zero (encoder reset) moves nothing."""
+    pipe = SlamPipeline(_config())
+    pipe.process_scan(_scan(1.0))
+    _straight_wheels(pipe, 1.0, 2.0, speed=0.2)
+    pipe.add_wheel_positions(2.01, 0.0, 0.0)          # reset
+    pipe.add_wheel_positions(2.02, 0.002 / WHEEL_RADIUS, 0.002 / WHEEL_RADIUS)
+    result = pipe.process_scan(_scan(2.02, pose=(0.202, 0.0, 0.0)))
+    assert pipe.warning_counts['wheel_jump'] == 1
+    assert result.odom_pose[0] == pytest.approx(0.202, abs=1e-9)
+
+
+def test_odometry_teleport_is_ignored_with_a_warning():
+    """An odometry jump of metres in one message does not move the robot."""
+    pipe = SlamPipeline(_config(control_source='odom'))
+    pipe.process_scan(_scan(1.0))
+    pipe.add_odometry(1.0, np.zeros(3))
+    pipe.add_odometry(1.1, np.array([0.02, 0.0, 0.0]))
+    pipe.add_odometry(1.2, np.array([5.02, 3.0, 1.0]))   # teleport
+    pipe.add_odometry(1.3, np.array([5.02 + 0.02 * math.cos(1.0),
+                                     3.0 + 0.02 * math.sin(1.0), 1.0]))
+    result = pipe.process_scan(_scan(1.3, pose=(0.04, 0.0, 0.0)))
+    assert pipe.warning_counts['odom_jump'] == 1
+    assert result.odom_pose[:2] == pytest.approx([0.04, 0.0], abs=1e-9)
+    assert wrap_angle(result.odom_pose[2]) == pytest.approx(0.0, abs=1e-9)
+
+
+@pytest.mark.parametrize('change, kind', [
+    ({'angle_increment': 0.0}, 'scan_malformed'),
+    ({'angle_increment': float('nan')}, 'scan_malformed'),
+    ({'ranges': np.array([1.0])}, 'scan_malformed'),
+    ({'range_min': 5.0, 'range_max': 1.0}, 'scan_malformed'),
+    ({'angle_min': 100.0}, 'scan_malformed'),
+    ({'stamp': 0.0}, 'scan_bad_stamp'),
+    ({'stamp': float('nan')}, 'scan_bad_stamp'),
+])
+def test_malformed_scans_are_skipped_and_counted(change, kind):
+    """Each malformed scan is skipped with a reason; the state is untouched; the next works."""
+    pipe = SlamPipeline(_config())
+    pipe.process_scan(_scan(1.0))
+    x_before, p_before = pipe.filter.x.copy(), pipe.filter.P.copy()
+    change = dict(change)
+    assert pipe.process_scan(_scan(change.pop('stamp', 2.0), **change)) is None
+    assert pipe.skipped[kind] == 1
+    assert np.array_equal(pipe.filter.x, x_before) and np.array_equal(pipe.filter.P, p_before)
+    assert pipe.process_scan(_scan(2.5)) is not None
+
+
+def test_all_no_return_scan_is_processed_with_no_lines():
+    """A scan with only NaN/inf is a valid scan that sees nothing."""
+    pipe = SlamPipeline(_config())
+    ranges = np.full(360, np.inf)
+    ranges[::3] = np.nan
+    result = pipe.process_scan(_scan(1.0, ranges=ranges))
+    assert result is not None and len(result.lines) == 0
+
+
+def test_bad_control_values_are_skipped():
+    """Skip NaN wheel angles or odometry and a zero stamp: give warnings and no motion."""
+    pipe = SlamPipeline(_config())
+    pipe.add_wheel_positions(1.0, 0.0, 0.0)
+    pipe.add_wheel_positions(1.1, float('nan'), 1.0)
+    pipe.add_wheel_positions(0.0, 1.0, 1.0)
+    assert pipe.warning_counts['wheel_nan'] == 1
+    assert pipe.warning_counts['wheel_bad_stamp'] == 1
+    result = pipe.process_scan(_scan(1.2))
+    assert result.odom_pose == pytest.approx([0.0, 0.0, 0.0])
+    odom = SlamPipeline(_config(control_source='odom'))
+    odom.add_odometry(1.0, np.array([np.nan, 0.0, 0.0]))
+    assert odom.warning_counts['odom_nan'] == 1
+
+
+def test_expected_laser_frame_mismatch_warns_but_processes():
+    """A scan in another frame than configured is still used, with a warning."""
+    pipe = SlamPipeline(_config(laser_frame='base_scan'))
+    assert pipe.process_scan(_scan(1.0, frame_id='laser')) is not None
+    assert pipe.warning_counts['scan_frame'] == 1
+
+
+def test_map_to_odom_composes_to_the_estimate():
+    """map→odom ⊕ odom→base equals the map-frame pose (REP-105)."""
+    from ekf_slam_ros.core.motion import compose_pose
+    pipe = SlamPipeline(_config())
+    pipe.process_scan(_scan(1.0))
+    for i, t in enumerate(np.arange(1.0, 2.0001, 0.01)):
+        pipe.add_wheel_positions(float(t), 0.2 * i * 0.01 / WHEEL_RADIUS,
+                                 0.3 * i * 0.01 / WHEEL_RADIUS)
+    result = pipe.process_scan(_scan(2.0, pose=(0.25, 0.0, 0.25)))
+    composed = compose_pose(pipe.map_to_odom(), result.odom_pose)
+    assert composed == pytest.approx(result.pose, abs=1e-9)
