@@ -112,12 +112,12 @@ def test_encoder_reset_is_ignored_with_a_warning():
     """A wheel position jumping back to zero (encoder reset) moves nothing."""
     pipe = SlamPipeline(_config())
     pipe.process_scan(_scan(1.0))
-    _straight_wheels(pipe, 1.0, 2.0, speed=0.2)
-    pipe.add_wheel_positions(2.01, 0.0, 0.0)          # reset
-    pipe.add_wheel_positions(2.02, 0.002 / WHEEL_RADIUS, 0.002 / WHEEL_RADIUS)
-    result = pipe.process_scan(_scan(2.02, pose=(0.202, 0.0, 0.0)))
+    _straight_wheels(pipe, 1.0, 3.0, speed=0.5)
+    pipe.add_wheel_positions(3.01, 0.0, 0.0)          # reset after 1 m
+    pipe.add_wheel_positions(3.02, 0.005 / WHEEL_RADIUS, 0.005 / WHEEL_RADIUS)
+    result = pipe.process_scan(_scan(3.02, pose=(1.005, 0.0, 0.0)))
     assert pipe.warning_counts['wheel_jump'] == 1
-    assert result.odom_pose[0] == pytest.approx(0.202, abs=1e-9)
+    assert result.odom_pose[0] == pytest.approx(1.005, abs=1e-9)
 
 
 def test_odometry_teleport_is_ignored_with_a_warning():

@@ -195,7 +195,7 @@ class _ControlTrack:
 
 
 _NOMINAL_JUMP_DT = 0.1
-"""Interval (s) assumed between two control samples whose own stamps give none."""
+"""Shortest interval (s) assumed between two control samples when checking for jumps."""
 
 
 def _lerp(v0: np.ndarray, v1: np.ndarray, weight: float) -> np.ndarray:
@@ -280,9 +280,10 @@ class SlamPipeline:
         if used is None:
             used = stamp
         # The motion allowed before a sample counts as a jump is measured on the samples' own
-        # stamps: a clamped stamp says nothing of the time that passed.
+        # stamps, never less than a nominal interval: real logs have stamps 1 ms apart for
+        # samples 0.2 s apart, and a clamped stamp says nothing of the time that passed.
         raw_dt = stamp - self._last_raw_control_stamp if previous is not None else 0.0
-        self._jump_dt = raw_dt if raw_dt > 0.0 else _NOMINAL_JUMP_DT
+        self._jump_dt = max(raw_dt, _NOMINAL_JUMP_DT)
         self._last_control_stamp = used
         self._last_raw_control_stamp = stamp
         return used

@@ -1,0 +1,100 @@
+# ekf_slam_ros default parameters: every parameter of the node, with its unit and default.
+# Regenerate with: python -m ekf_slam_ros.params yaml  (test/test_params.py checks they agree)
+ekf_slam:
+  ros__parameters:
+    # Fixed world frame of the estimate and the map. (default: 'map')
+    map_frame: 'map'
+    # Odometry frame; TF map→odom is published. Empty: publish map→base_frame instead. (default: 'odom')
+    odom_frame: 'odom'
+    # Robot body frame (child of the odometry output). (default: 'base_link')
+    base_frame: 'base_link'
+    # Expected frame_id of the scans; a different one is warned about. Empty: accept any. (default: '')
+    laser_frame: ''
+    # sensor_msgs/LaserScan input (sensor-data QoS). (default: '/scan')
+    scan_topic: '/scan'
+    # Control input: joint_states (wheel angles or velocities) or odom (pose increments). (default: 'joint_states')
+    control_source: 'joint_states'
+    # sensor_msgs/JointState input. (default: '/joint_states')
+    joint_states_topic: '/joint_states'
+    # nav_msgs/Odometry input. (default: '/odom')
+    odom_topic: '/odom'
+    # nav_msgs/Odometry ground truth (replay only: scored as ATE when the bag has it). (default: '/ground_truth')
+    ground_truth_topic: '/ground_truth'
+    # Name of the left wheel joint in JointState. (default: 'wheel_left_joint')
+    left_wheel_joint: 'wheel_left_joint'
+    # Name of the right wheel joint in JointState. (default: 'wheel_right_joint')
+    right_wheel_joint: 'wheel_right_joint'
+    # Wheel radius (TurtleBot3: 0.033). [m] (default: 0.033)
+    wheel_radius: 0.033
+    # Distance between the wheel contact points, b. [m] (default: 0.16)
+    wheel_separation: 0.16
+    # Wheel travel variance per metre travelled: Q = diag(k|Δs_l|, k|Δs_r|). [m] (default: 0.001)
+    motion_noise_k: 0.001
+    # Fastest plausible wheel speed; faster jumps are encoder resets or teleports and are ignored. [m/s] (default: 5.0)
+    max_wheel_speed: 5.0
+    # A stamp at most this much older than the newest is processed at the newest time; older resets the filter (clock jumped back). [s] (default: 1.0)
+    max_stamp_regression: 1.0
+    # Laser position along the robot x axis. [m] (default: 0.0)
+    laser_x: 0.0
+    # Laser position along the robot y axis. [m] (default: 0.0)
+    laser_y: 0.0
+    # Laser yaw in the robot frame. [rad] (default: 0.0)
+    laser_yaw: 0.0
+    # mapping: build the map; localization: the loaded map is fixed and no landmark is added. (default: 'mapping')
+    mode: 'mapping'
+    # Map YAML loaded at start when present and written by ~/save_map. Empty: no file. (default: '')
+    map_file: ''
+    # Publish TF map→odom (needs tf2_ros). (default: true)
+    publish_tf: true
+    # Longest ~/path kept (oldest poses dropped). [poses] (default: 10000)
+    path_max_length: 10000
+    # Period of ~/state (full state and covariance). [s] (default: 1.0)
+    state_publish_period: 1.0
+    # Period of ~/landmarks markers. [s] (default: 0.5)
+    landmarks_publish_period: 0.5
+    # Period of /diagnostics. [s] (default: 1.0)
+    diagnostics_period: 1.0
+    # probability of the individual χ²(2) association gate (default: 0.999)
+    ekf.gate_confidence: 0.999
+    # probability of the joint-compatibility χ²(2n) test of a whole assignment (default: 0.999)
+    ekf.joint_confidence: 0.999
+    # largest gap between an observed segment and a landmark's known extent along the line for them to match (another room on the same line does not) [m] (default: 1.0)
+    ekf.extent_gap: 1.0
+    # consistent sightings in distinct scans before a new line enters the map (1: at once) [scans] (default: 2)
+    ekf.candidate_confirmations: 2
+    # scans after its first sighting within which a candidate must be confirmed, else it expires [scans] (default: 10)
+    ekf.candidate_max_age: 10
+    # probability of the χ²(2) gate between a new line and a candidate (map frame) (default: 0.99)
+    ekf.candidate_gate_confidence: 0.99
+    # a line inside this χ²(2) gate of a known landmark but outside its association gate is dropped, not mapped (≥ gate_confidence) (default: 0.99999)
+    ekf.new_landmark_confidence: 0.99999
+    # scan points a line needs to start or confirm a candidate [points] (default: 5)
+    ekf.min_init_points: 5
+    # segment length a line needs to start or confirm a candidate [m] (default: 0.3)
+    ekf.min_init_length: 0.3
+    # compatible pairs above which optimal assignment + joint test replaces the JCBB search [pairs] (default: 40)
+    ekf.jcbb_max_pairs: 40
+    # node budget of the JCBB search [nodes] (default: 500)
+    ekf.jcbb_max_nodes: 500
+    # landmarks the state buffers hold before their first growth [landmarks] (default: 64)
+    ekf.initial_capacity: 64
+    # evaluate each landmark's measurement Jacobian at its first estimate (FEJ: keeps the filter consistent) (default: true)
+    ekf.first_estimate_jacobians: true
+    # range noise standard deviation at zero range [m] (default: 0.01)
+    lines.range_std: 0.01
+    # growth of the range standard deviation with range [m/m] (default: 0.0)
+    lines.range_std_per_m: 0.0
+    # bearing noise standard deviation [rad] (default: 0.001)
+    lines.bearing_std: 0.001
+    # consecutive points farther apart than this never share a line [m] (default: 0.3)
+    lines.max_line_gap: 0.3
+    # split a piece while its farthest point from the chord is farther than this [m] (default: 0.05)
+    lines.min_split_dist: 0.05
+    # chi-square confidence (2 dof) under which adjacent collinear pieces merge (default: 0.99)
+    lines.merge_confidence: 0.99
+    # lines with fewer points are dropped (default: 6)
+    lines.min_line_points: 6
+    # lines shorter than this are dropped [m] (default: 0.3)
+    lines.min_line_length: 0.3
+    # scale each line covariance by max(1, chi2/(n - 2)) of its point residuals (default: true)
+    lines.scale_by_residual: true
