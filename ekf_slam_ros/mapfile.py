@@ -1,0 +1,179 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+Line maps on disk: a versioned YAML file, written atomically.
+
+The file holds ``version`` (:data:`MAP_FORMAT_VERSION`), ``format`` (:data:`MAP_FORMAT`) and
+``map``, the dict of the filter's ``to_map_dict()``, which ``load_map_dict()`` takes back. A save
+writes a temporary file in the target's folder and renames it over the target, so a reader (or a
+crash) never sees half a map.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+import os
+from pathlib import Path
+import tempfile
+from typing import Any
+
+import numpy as np
+import yaml
+
+# libyaml's safe loader and dumper when present (30x faster on large maps), else pure Python.
+_DUMPER = getattr(yaml, 'CSafeDumper', yaml.SafeDumper)
+_LOADER = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+
+FULL_COVARIANCE_MAX_LANDMARKS = 200
+"""Above this many landmarks a map file keeps each landmark's 2×2 covariance, not the full
+block (1000 landmarks would be 4 million numbers)."""
+
+MAP_FORMAT = 'ekf_slam_ros line map'
+"""Value of the ``format`` key."""
+
+MAP_FORMAT_VERSION = 1
+"""Version written by :func:`save_map` and the only one :func:`load_map` accepts."""
+
+
+def _plain(value: Any) -> Any:
+    """Convert numpy arrays and scalars (recursively) to plain lists, floats and ints."""
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def dump_map(map_dict: Mapping[str, Any]) -> str:
+    """
+    Render a map dict as the YAML text of a map file.
+
+    Parameters
+    ----------
+    map_dict : Mapping
+        The filter's ``to_map_dict()``; numpy arrays are written as nested lists.
+
+    Returns
+    -------
+    str
+        The YAML text.
+
+    """
+    document = {'version': MAP_FORMAT_VERSION, 'format': MAP_FORMAT, 'map': _plain(map_dict)}
+    return yaml.dump(document, Dumper=_DUMPER, sort_keys=False, default_flow_style=None,
+                     allow_unicode=True)
+
+
+def save_map(path: str | os.PathLike, map_dict: Mapping[str, Any]) -> Path:
+    """
+    Write a map file atomically (temporary file in the same folder, then ``os.replace``).
+
+    Parameters
+    ----------
+    path : str or PathLike
+        Target file; its folder is created when missing.
+    map_dict : Mapping
+        The filter's ``to_map_dict()``.
+
+    Returns
+    -------
+    Path
+        The written file.
+
+    Raises
+    ------
+    OSError
+        The folder cannot be created or written; the target is left untouched.
+
+    """
+    target = Path(path).expanduser()
+    text = dump_map(map_dict)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f'.{target.name}.', suffix='.tmp',
+                                    dir=str(target.parent))
+    try:
+        with os.fdopen(fd, 'w', encoding='utf-8') as stream:
+            stream.write(text)
+            stream.flush()
+            os.fsync(stream.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp_name, 0o666 & ~umask)
+        os.replace(tmp_name, target)
+    except BaseException:
+        try:
+            os.unlink(tmp_name)
+        except FileNotFoundError:
+            pass
+        raise
+    return target
+
+
+def load_map(path: str | os.PathLike) -> dict[str, Any]:
+    """
+    Read a map file written by :func:`save_map`.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        The file.
+
+    Returns
+    -------
+    dict
+        The map dict, for the filter's ``load_map_dict()``.
+
+    Raises
+    ------
+    FileNotFoundError
+        No such file.
+    ValueError
+        The file is not valid YAML, is not a map file, or has another format version; the
+        message names the file and what was expected.
+
+    """
+    source = Path(path).expanduser()
+    text = source.read_text(encoding='utf-8')
+    try:
+        document = yaml.load(text, Loader=_LOADER)  # safe loader: plain data only
+    except yaml.YAMLError as err:
+        raise ValueError(f'map file {str(source)!r} is not valid YAML: {err}') from err
+    if not isinstance(document, dict) or 'version' not in document:
+        raise ValueError(f'map file {str(source)!r} is not an ekf_slam_ros map (expected a '
+                         f'mapping with a version key, version {MAP_FORMAT_VERSION})')
+    version = document['version']
+    if version != MAP_FORMAT_VERSION:
+        raise ValueError(f'map file {str(source)!r} has format version {version!r}; this '
+                         f'ekf_slam_ros reads version {MAP_FORMAT_VERSION} only')
+    if document.get('format', MAP_FORMAT) != MAP_FORMAT:
+        raise ValueError(f'map file {str(source)!r} has format {document.get("format")!r}, '
+                         f'expected {MAP_FORMAT!r}')
+    content = document.get('map')
+    if not isinstance(content, dict):
+        raise ValueError(f'map file {str(source)!r} has no map mapping (got '
+                         f'{type(content).__name__})')
+    return content
+
+
+def filter_map_dict(filt: Any) -> dict[str, Any]:
+    """
+    Return the map dict of a filter as it goes into a map file.
+
+    Parameters
+    ----------
+    filt : EkfSlam
+        The filter.
+
+    Returns
+    -------
+    dict
+        ``filt.to_map_dict()``, with the full landmark covariance only up to
+        :data:`FULL_COVARIANCE_MAX_LANDMARKS` landmarks.
+
+    """
+    return filt.to_map_dict(
+        full_covariance=filt.num_landmarks <= FULL_COVARIANCE_MAX_LANDMARKS)

@@ -1,0 +1,576 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+The ``ekf_slam`` rclpy node: parameters, subscriptions, publishers, services and TF.
+
+Wiring only: every callback converts its message with :mod:`ekf_slam_ros.adapters` and calls
+the same :class:`~ekf_slam_ros.core.pipeline.SlamPipeline` method the bag replay calls.
+
+Subscribed: ``scan_topic`` (sensor_msgs/LaserScan, sensor-data QoS) and, per
+``control_source``, ``joint_states_topic`` (sensor_msgs/JointState) or ``odom_topic``
+(nav_msgs/Odometry).
+
+Published (stamped with the scan time): ``~/pose`` (PoseWithCovarianceStamped, map frame),
+``~/odometry`` (nav_msgs/Odometry, map → base frame), ``~/path`` (nav_msgs/Path),
+``~/scan_lines`` (MarkerArray, laser frame), ``~/landmarks`` (MarkerArray, every
+``landmarks_publish_period``), ``~/state`` (Float64MultiArray, every ``state_publish_period``,
+layout in :func:`ekf_slam_ros.adapters.state_msg`), ``/diagnostics`` (every
+``diagnostics_period``) and TF ``map → odom`` (REP-105; ``map → base`` when ``odom_frame`` is
+empty) when ``publish_tf`` is set and tf2_ros is importable.
+
+Services: ``~/reset`` and ``~/save_map`` (std_srvs/Trigger).
+"""
+
+from __future__ import annotations
+
+from collections import Counter, deque
+from dataclasses import replace
+import math
+from pathlib import Path
+import time
+from typing import Any, Callable
+
+from diagnostic_msgs.msg import DiagnosticArray
+from ekf_slam_ros import adapters, mapfile, params
+from ekf_slam_ros.core.motion import relative_pose
+from ekf_slam_ros.core.pipeline import SlamPipeline
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+from nav_msgs.msg import Odometry, Path as PathMsg
+import numpy as np
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                ParameterType, SetParametersResult)
+import rclpy
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.executors import ExternalShutdownException
+from rclpy.logging import get_logger
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import (HistoryPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy)
+from sensor_msgs.msg import JointState, LaserScan
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
+
+try:  # tf2_ros is not on PyPI: a pip-only install runs without TF.
+    from tf2_ros import TransformBroadcaster
+except ImportError:  # pragma: no cover - depends on the installation
+    TransformBroadcaster = None
+
+WARNING_THROTTLE_PERIOD = 5.0
+"""Shortest wall time (s) between two log lines of the same warning kind."""
+
+PATH_POSES_PER_SCAN = 1000
+"""Path poses sent per scan on average; longer paths are published every k-th scan."""
+
+SCAN_STALE_AFTER = 5.0
+"""Wall time (s) without a scan after which diagnostics report WARN."""
+
+_ROS_TYPES = {
+    bool: ParameterType.PARAMETER_BOOL,
+    int: ParameterType.PARAMETER_INTEGER,
+    float: ParameterType.PARAMETER_DOUBLE,
+    str: ParameterType.PARAMETER_STRING,
+}
+
+# Parameters that may change at runtime, and the NodeConfig field each sets.
+_RUNTIME = ('publish_tf', 'state_publish_period', 'landmarks_publish_period',
+            'diagnostics_period')
+
+# Control input QoS: best effort matches reliable and best-effort publishers; a deep queue
+# keeps 50-100 Hz encoder streams intact while a scan is being processed.
+_CONTROL_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200,
+                          reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+class StartupError(RuntimeError):
+    """The node cannot start (bad parameters, unreadable map file); the message says why."""
+
+
+def parameter_descriptor(param: params.Param) -> ParameterDescriptor:
+    """
+    Build the ParameterDescriptor of one entry of :data:`ekf_slam_ros.params.PARAMETERS`.
+
+    Parameters
+    ----------
+    param : Param
+        The table entry.
+
+    Returns
+    -------
+    ParameterDescriptor
+        Type, description with unit and default, read-only flag, allowed values and the
+        integer or floating-point range when the entry has a min or max.
+
+    """
+    unit = f' [{param.unit}]' if param.unit else ''
+    descriptor = ParameterDescriptor(
+        name=param.name, type=_ROS_TYPES[param.value_type],
+        description=f'{param.description}{unit} (default: {param.default!r})',
+        read_only=param.read_only)
+    if param.choices:
+        descriptor.additional_constraints = 'one of: ' + ', '.join(map(str, param.choices))
+    if param.minimum is not None or param.maximum is not None:
+        if param.value_type is int:
+            lo = -(2 ** 63) if param.minimum is None else int(math.ceil(param.minimum))
+            hi = 2 ** 63 - 1 if param.maximum is None else int(math.floor(param.maximum))
+            descriptor.integer_range = [IntegerRange(from_value=lo, to_value=hi, step=0)]
+        elif param.value_type is float:
+            lo = -math.inf if param.minimum is None else float(param.minimum)
+            hi = math.inf if param.maximum is None else float(param.maximum)
+            descriptor.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi,
+                                                                  step=0.0)]
+    return descriptor
+
+
+class _WarningThrottle:
+    """Logs each warning kind at most once per period, with the number suppressed meanwhile."""
+
+    def __init__(self, log: Callable[[str], None], period: float) -> None:
+        self._log = log
+        self._period = period
+        self._last: dict[str, float] = {}
+        self._suppressed: Counter[str] = Counter()
+
+    def __call__(self, kind: str, message: str) -> None:
+        now = time.monotonic()
+        last = self._last.get(kind)
+        if last is not None and now - last < self._period:
+            self._suppressed[kind] += 1
+            return
+        extra = self._suppressed.pop(kind, 0)
+        suffix = f' ({extra} more like this since the last report)' if extra else ''
+        self._last[kind] = now
+        self._log(f'[{kind}] {message}{suffix}')
+
+
+class EkfSlamNode(Node):
+    """Line-landmark EKF SLAM as a ROS 2 node (name ``ekf_slam``)."""
+
+    def __init__(self, **node_kwargs: Any) -> None:
+        """
+        Create the node, declare its parameters and wire it up.
+
+        Parameters
+        ----------
+        **node_kwargs
+            Passed to :class:`rclpy.node.Node` (``context``, ``parameter_overrides``,
+            ``cli_args``, ``namespace``...).
+
+        Raises
+        ------
+        StartupError
+            A parameter is invalid or the map file cannot be read; the node is destroyed.
+
+        """
+        super().__init__(params.NODE_NAME, **node_kwargs)
+        try:
+            self.config = self._declare_table_parameters()
+            self.pipeline = SlamPipeline(self.config.slam)
+            self._loaded_map: dict | None = None
+            self._load_map_file()
+        except StartupError:
+            self.destroy_node()
+            raise
+        self._throttle = _WarningThrottle(self.get_logger().warning, WARNING_THROTTLE_PERIOD)
+        self._input_problems: Counter[str] = Counter()
+        # The path keeps ready-made messages: a 10 000-pose path is not rebuilt for every scan.
+        self._path: deque[tuple[float, PoseStamped]] = deque(maxlen=self.config.path_max_length)
+        self._markers = adapters.LandmarkMarkers()
+        self._scans_since_path = 0
+        self._last_result = None
+        self._last_scan_wall: float | None = None
+        self._scan_walls: deque[float] = deque(maxlen=50)
+        self._step_ms: deque[float] = deque(maxlen=50)
+        self._totals: Counter[str] = Counter()
+        self._warned_tf = False
+
+        cfg = self.config
+        self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, '~/pose', 10)
+        self._odom_pub = self.create_publisher(Odometry, '~/odometry', 10)
+        self._path_pub = self.create_publisher(PathMsg, '~/path', 10)
+        self._landmark_pub = self.create_publisher(MarkerArray, '~/landmarks', 10)
+        self._scan_line_pub = self.create_publisher(MarkerArray, '~/scan_lines', 10)
+        self._state_pub = self.create_publisher(Float64MultiArray, '~/state', 10)
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._tf = None
+        self._setup_tf()
+
+        self.create_subscription(LaserScan, cfg.scan_topic, self._guarded(self._on_scan),
+                                 qos_profile_sensor_data)
+        if cfg.control_source == 'odom':
+            self.create_subscription(Odometry, cfg.odom_topic, self._guarded(self._on_odom),
+                                     _CONTROL_QOS)
+            control_topic = cfg.odom_topic
+        else:
+            self.create_subscription(JointState, cfg.joint_states_topic,
+                                     self._guarded(self._on_joint_state), _CONTROL_QOS)
+            control_topic = cfg.joint_states_topic
+
+        self.create_service(Trigger, '~/reset', self._on_reset)
+        self.create_service(Trigger, '~/save_map', self._on_save_map)
+
+        self._periodic_timers: dict[str, Any] = {}
+        self._make_timers()
+        self.add_on_set_parameters_callback(self._check_runtime_parameters)
+        self.add_post_set_parameters_callback(self._apply_runtime_parameters)
+
+        self.get_logger().info(
+            f'ekf_slam started: mode {cfg.mode}, scans on '
+            f'{self.resolve_topic_name(cfg.scan_topic)}, control ({cfg.control_source}) on '
+            f'{self.resolve_topic_name(control_topic)}, '
+            f'frames {cfg.map_frame} → {cfg.odom_frame or cfg.base_frame}, '
+            f'{self.pipeline.filter.num_landmarks} landmarks loaded')
+
+    # -- parameters --------------------------------------------------------------------------
+
+    def _declare_table_parameters(self) -> params.NodeConfig:
+        """Declare every parameter of the table and build the validated configuration."""
+        # The overrides (params file, -p, parameter_overrides) are checked here first, so a
+        # wrong value gets our message naming the parameter and its unit and range, and an
+        # integer given for a floating-point parameter (-p wheel_radius:=1) is accepted.
+        overrides = dict(getattr(self, '_parameter_overrides', {}))
+        values: dict[str, Any] = {}
+        for param in params.PARAMETERS:
+            value = param.default
+            if param.name in overrides:
+                value = overrides[param.name].value
+                is_int = isinstance(value, int) and not isinstance(value, bool)
+                if param.value_type is float and is_int:
+                    value = float(value)
+                try:
+                    value = param.check(value)
+                except params.ParameterError as err:
+                    raise StartupError(f'invalid parameter: {err}') from err
+            try:
+                declared = self.declare_parameter(param.name, value, parameter_descriptor(param),
+                                                  ignore_override=True)
+            except (InvalidParameterTypeException, InvalidParameterValueException) as err:
+                # rclpy's own type and range checks, as a second line.
+                raise StartupError(f'invalid parameter {param.name!r}: {err}') from err
+            values[param.name] = declared.value
+        known = {p.name for p in params.PARAMETERS} | {'use_sim_time'}
+        unknown = sorted(n for n in overrides if n not in known
+                         and not n.startswith('qos_overrides.'))
+        if unknown:
+            self.get_logger().warning(f'ignoring unknown parameter(s) {unknown}')
+        try:
+            return params.build_config(values)
+        except params.ParameterError as err:
+            raise StartupError(f'invalid parameter: {err}') from err
+
+    def _check_runtime_parameters(self, changes: list[Parameter]) -> SetParametersResult:
+        by_name = {p.name: p for p in params.PARAMETERS}
+        for change in changes:
+            param = by_name.get(change.name)
+            if param is None or change.name not in _RUNTIME:
+                continue
+            try:
+                param.check(change.value)
+            except params.ParameterError as err:
+                return SetParametersResult(successful=False, reason=str(err))
+        return SetParametersResult(successful=True)
+
+    def _apply_runtime_parameters(self, changes: list[Parameter]) -> None:
+        updates = {c.name: c.value for c in changes if c.name in _RUNTIME}
+        if not updates:
+            return
+        self.config = replace(self.config, **updates)
+        if 'publish_tf' in updates:
+            self._setup_tf()
+        self._make_timers()
+        self.get_logger().info(f'parameters changed: {updates}')
+
+    # -- setup helpers -----------------------------------------------------------------------
+
+    def _setup_tf(self) -> None:
+        if not self.config.publish_tf:
+            self._tf = None
+            return
+        if TransformBroadcaster is None:
+            if not self._warned_tf:
+                self._warned_tf = True
+                self.get_logger().warning(
+                    'TF is not published: tf2_ros is not importable (install ros-jazzy-tf2-ros '
+                    'or source a ROS 2 Jazzy installation); ~/odometry carries the same pose. '
+                    'Set publish_tf:=false to silence this warning.')
+            return
+        if self._tf is None:
+            self._tf = TransformBroadcaster(self)
+
+    def _make_timers(self) -> None:
+        for timer in self._periodic_timers.values():
+            self.destroy_timer(timer)
+        cfg = self.config
+        self._periodic_timers = {
+            'state': self.create_timer(cfg.state_publish_period,
+                                       self._guarded(self._publish_state)),
+            'landmarks': self.create_timer(cfg.landmarks_publish_period,
+                                           self._guarded(self._publish_landmarks)),
+            'diagnostics': self.create_timer(cfg.diagnostics_period,
+                                             self._guarded(self._publish_diagnostics)),
+        }
+
+    def _load_map_file(self) -> None:
+        cfg = self.config
+        if not cfg.map_file:
+            if cfg.mode == 'localization':
+                self.get_logger().warning('localization mode without map_file: no map to '
+                                          'localize in, and none will be built')
+            return
+        path = Path(cfg.map_file).expanduser()
+        if not path.exists():
+            level = self.get_logger().warning if cfg.mode == 'localization' else \
+                self.get_logger().info
+            level(f'map_file {str(path)!r} does not exist yet: starting with an empty map')
+            return
+        try:
+            content = mapfile.load_map(path)
+            if not content.get('landmarks'):
+                # An empty map's 0 × 0 covariance reads back from YAML as [], which the
+                # filter's shape check refuses; with no landmarks there is nothing to restore.
+                content.pop('covariance', None)
+            self.pipeline.filter.load_map_dict(content)
+        except (OSError, ValueError) as err:
+            raise StartupError(f'cannot load map_file {str(path)!r}: {err}') from err
+        self._loaded_map = content
+        self.get_logger().info(f'loaded {self.pipeline.filter.num_landmarks} landmarks from '
+                               f'{str(path)!r}' + (' (fixed: localization mode)'
+                                                   if cfg.mode == 'localization' else ''))
+
+    def _guarded(self, callback: Callable[..., None]) -> Callable[..., None]:
+        """Wrap a callback so that an unexpected error is logged, never kills the node."""
+        def run(*args: Any) -> None:
+            try:
+                callback(*args)
+            except Exception as err:  # a node must outlive one bad message
+                self._input_problems['internal_error'] += 1
+                self._throttle('internal_error',
+                               f'{callback.__name__} failed: {type(err).__name__}: {err}')
+        run.__name__ = callback.__name__
+        return run
+
+    def _drain(self) -> None:
+        for warning in self.pipeline.drain_warnings():
+            self._throttle(warning.kind, warning.message)
+
+    def _problem(self, kind: str, message: str) -> None:
+        self._input_problems[kind] += 1
+        self._throttle(kind, message)
+
+    # -- inputs ------------------------------------------------------------------------------
+
+    def _on_joint_state(self, msg: JointState) -> None:
+        try:
+            reading = adapters.wheel_sample(msg, self.config.left_wheel_joint,
+                                            self.config.right_wheel_joint)
+        except (AttributeError, TypeError, ValueError) as err:
+            self._problem('joint_state_unreadable', f'joint state skipped: {err}')
+            return
+        if reading.sample is None:
+            self._problem(reading.kind, f'joint state skipped: {reading.problem}')
+            return
+        adapters.feed_wheels(self.pipeline, reading.sample)
+        self._drain()
+
+    def _on_odom(self, msg: Odometry) -> None:
+        try:
+            stamp, pose = adapters.odom_pose(msg)
+        except (AttributeError, TypeError, ValueError) as err:
+            self._problem('odom_unreadable', f'odometry skipped: {err}')
+            return
+        self.pipeline.add_odometry(stamp, pose)
+        self._drain()
+
+    def _on_scan(self, msg: LaserScan) -> None:
+        try:
+            scan = adapters.scan_input(msg)
+        except (AttributeError, TypeError, ValueError) as err:
+            self._problem('scan_unreadable', f'scan skipped: {err}')
+            return
+        result = self.pipeline.process_scan(scan)
+        self._drain()
+        if result is None:
+            return
+        now = time.monotonic()
+        self._last_scan_wall = now
+        self._scan_walls.append(now)
+        self._step_ms.append(result.step_ms)
+        self._count_report(result.report)
+        self._publish_scan_result(result, scan.frame_id)
+
+    def _count_report(self, report: Any) -> None:
+        self._totals['matched'] += len(report.matched)
+        self._totals['new_landmarks'] += len(report.new_landmarks)
+        self._totals['dropped_ambiguous'] += len(report.dropped_ambiguous)
+        self._totals['rejected_extent'] += int(report.rejected_extent)
+        self._totals['candidates_expired'] += int(report.candidates_expired)
+
+    # -- outputs -----------------------------------------------------------------------------
+
+    def _publish_scan_result(self, result: Any, scan_frame: str) -> None:
+        cfg = self.config
+        twist = None
+        previous = self._last_result
+        if previous is not None and result.stamp > previous.stamp:
+            # Body-frame velocity from the dead reckoning, not from the corrected pose, so
+            # filter corrections do not show up as speed.
+            delta = relative_pose(previous.odom_pose, result.odom_pose)
+            twist = delta / (result.stamp - previous.stamp)
+        self._last_result = result
+        self._path.append((result.stamp,
+                           adapters.pose_stamped(result.stamp, result.pose, cfg.map_frame)))
+        self._pose_pub.publish(adapters.pose_msg(result, cfg.map_frame))
+        self._odom_pub.publish(adapters.odometry_msg(result, cfg.map_frame, cfg.base_frame,
+                                                     twist=twist))
+        self._publish_path(result.stamp)
+        laser_frame = cfg.laser_frame or scan_frame or 'laser'
+        self._scan_line_pub.publish(adapters.scan_line_markers(result.lines, laser_frame,
+                                                               result.stamp))
+        if self._tf is not None:
+            if cfg.odom_frame:
+                transform = adapters.map_to_odom_transform(self.pipeline.map_to_odom(),
+                                                           result.stamp, cfg.map_frame,
+                                                           cfg.odom_frame)
+            else:
+                transform = adapters.map_to_odom_transform(result.pose, result.stamp,
+                                                           cfg.map_frame, cfg.base_frame)
+            self._tf.sendTransform(transform)
+
+    def _publish_path(self, stamp: float) -> None:
+        # Converting a pose for DDS costs ~15 µs: a long path is sent every k-th scan so that
+        # at most PATH_POSES_PER_SCAN poses are converted per scan on average, and not at all
+        # while nobody listens.
+        if self._path_pub.get_subscription_count() == 0:
+            return
+        self._scans_since_path += 1
+        if self._scans_since_path < max(1, len(self._path) // PATH_POSES_PER_SCAN):
+            return
+        self._scans_since_path = 0
+        self._path_pub.publish(adapters.path_msg([stamp], (), self.config.map_frame,
+                                                 prebuilt=[p[1] for p in self._path]))
+
+    def _output_stamp(self) -> float:
+        if self._last_result is not None:
+            return float(self._last_result.stamp)
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _publish_state(self) -> None:
+        if self._state_pub.get_subscription_count() == 0:
+            return
+        self._state_pub.publish(adapters.state_msg(self.pipeline.filter))
+
+    def _publish_landmarks(self) -> None:
+        if self._landmark_pub.get_subscription_count() == 0:
+            return
+        self._landmark_pub.publish(self._markers.build(self.pipeline.filter,
+                                                       self.config.map_frame,
+                                                       self._output_stamp()))
+
+    def _diagnostic_values(self) -> dict[str, object]:
+        walls = list(self._scan_walls)
+        rate = (len(walls) - 1) / (walls[-1] - walls[0]) if len(walls) > 1 and \
+            walls[-1] > walls[0] else 0.0
+        steps = list(self._step_ms)
+        report = None if self._last_result is None else self._last_result.report
+        skipped = sum(self.pipeline.skipped.values())
+        problems = dict(self._input_problems)
+        problems.update(self.pipeline.warning_counts)
+        values: dict[str, object] = {
+            'mode': self.config.mode,
+            'scans processed': self.pipeline.scans_processed,
+            'scans skipped': skipped,
+            'scan rate (Hz)': float(rate),
+            'step time mean (ms)': float(np.mean(steps)) if steps else 0.0,
+            'step time max (ms)': float(np.max(steps)) if steps else 0.0,
+            'landmarks': self.pipeline.filter.num_landmarks,
+            'candidates': 0 if report is None else report.candidates_pending,
+            'matched (total)': self._totals['matched'],
+            'new landmarks (total)': self._totals['new_landmarks'],
+            'dropped ambiguous (total)': self._totals['dropped_ambiguous'],
+            'rejected by extent (total)': self._totals['rejected_extent'],
+            'candidates expired (total)': self._totals['candidates_expired'],
+            'input problems (total)': sum(problems.values()),
+        }
+        for kind, count in sorted(problems.items()):
+            values[f'problem: {kind}'] = count
+        for kind, count in sorted(self.pipeline.skipped.items()):
+            values[f'skipped: {kind}'] = count
+        return values
+
+    def _publish_diagnostics(self) -> None:
+        values = self._diagnostic_values()
+        level, message = adapters.DIAG_OK, 'running'
+        if self._last_scan_wall is None:
+            level, message = adapters.DIAG_WARN, 'no scan processed yet'
+        elif time.monotonic() - self._last_scan_wall > SCAN_STALE_AFTER:
+            level, message = adapters.DIAG_WARN, (f'no scan processed for more than '
+                                                  f'{SCAN_STALE_AFTER:g} s')
+        self._diag_pub.publish(adapters.diagnostics_msg(
+            self.get_clock().now().nanoseconds * 1e-9, values,
+            name=f'{self.get_name()}: EKF SLAM', hardware_id=self.get_fully_qualified_name(),
+            level=level, message=message))
+
+    # -- services ----------------------------------------------------------------------------
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response
+                  ) -> Trigger.Response:
+        self.pipeline.reset()
+        restored = ''
+        if self._loaded_map is not None and self.config.mode == 'localization':
+            # The map is fixed in localization: a reset restarts the pose only.
+            self.pipeline.filter.load_map_dict(self._loaded_map)
+            restored = f'; the fixed map ({self.pipeline.filter.num_landmarks} landmarks) kept'
+        self._path.clear()
+        self._last_result = None
+        self._markers.reset()
+        stamp = self.get_clock().now().nanoseconds * 1e-9
+        self._landmark_pub.publish(adapters.delete_all_markers(self.config.map_frame, stamp))
+        response.success = True
+        response.message = 'filter reset to the origin' + restored
+        self.get_logger().info(response.message)
+        return response
+
+    def _on_save_map(self, request: Trigger.Request, response: Trigger.Response
+                     ) -> Trigger.Response:
+        if not self.config.map_file:
+            response.success = False
+            response.message = 'map_file parameter is empty: nowhere to save the map'
+            return response
+        try:
+            path = mapfile.save_map(self.config.map_file,
+                                    mapfile.filter_map_dict(self.pipeline.filter))
+        except (OSError, ValueError) as err:
+            response.success = False
+            response.message = f'cannot save map to {self.config.map_file!r}: {err}'
+            self.get_logger().error(response.message)
+            return response
+        response.success = True
+        response.message = (f'saved {self.pipeline.filter.num_landmarks} landmarks to '
+                            f'{str(path)!r}')
+        self.get_logger().info(response.message)
+        return response
+
+
+def main(args: list[str] | None = None) -> None:
+    """Run the node until shutdown (``ros2 run ekf_slam_ros ekf_slam_node``)."""
+    rclpy.init(args=args)
+    node = None
+    failure = None
+    try:
+        node = EkfSlamNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except StartupError as err:
+        failure = err
+        get_logger(params.NODE_NAME).error(str(err))
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    if failure is not None:
+        raise SystemExit(2)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,101 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""Tests of the map file: round trip, atomic replacement, refusal of corrupt or foreign files."""
+
+from __future__ import annotations
+
+import os
+
+from ekf_slam_ros import mapfile
+import numpy as np
+import pytest
+import yaml
+
+
+def sample_map() -> dict:
+    return {
+        'landmarks': np.array([[0.1, 2.0], [1.6, 3.5]]),
+        'covariance': np.eye(4) * 0.01,
+        'ids': np.array([3, 8]),
+        'next_id': np.int64(9),
+        'extents': [(-1.0, 2.0), (0.5, 1.5)],
+        'mode': 'mapping',
+    }
+
+
+def test_round_trip_plain_values(tmp_path):
+    path = tmp_path / 'maps' / 'room.yaml'
+    written = mapfile.save_map(path, sample_map())
+    assert written == path and path.is_file()
+    document = yaml.safe_load(path.read_text())
+    assert document['version'] == mapfile.MAP_FORMAT_VERSION
+    back = mapfile.load_map(path)
+    assert back['landmarks'] == [[0.1, 2.0], [1.6, 3.5]]
+    np.testing.assert_allclose(back['covariance'], np.eye(4) * 0.01)
+    assert back['ids'] == [3, 8] and back['next_id'] == 9 and isinstance(back['next_id'], int)
+    assert back['extents'] == [[-1.0, 2.0], [0.5, 1.5]]
+    assert back['mode'] == 'mapping'
+    assert [p.name for p in path.parent.iterdir()] == ['room.yaml']
+
+
+def test_failed_replace_leaves_old_file_and_no_temp(tmp_path, monkeypatch):
+    path = tmp_path / 'map.yaml'
+    mapfile.save_map(path, {'landmarks': [[0.0, 1.0]]})
+    before = path.read_text()
+
+    def broken_replace(src, dst):
+        raise OSError('disk full')
+
+    monkeypatch.setattr(os, 'replace', broken_replace)
+    with pytest.raises(OSError, match='disk full'):
+        mapfile.save_map(path, {'landmarks': [[0.5, 2.0]]})
+    assert path.read_text() == before
+    assert [p.name for p in tmp_path.iterdir()] == ['map.yaml']
+
+
+def test_saved_file_is_world_readable_per_umask(tmp_path):
+    path = mapfile.save_map(tmp_path / 'm.yaml', {'a': 1})
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (path.stat().st_mode & 0o777) == (0o666 & ~umask)
+
+
+@pytest.mark.parametrize('text, words', [
+    ('version: 1\nmap: [unclosed\n', 'not valid YAML'),
+    ('- just\n- a list\n', 'not an ekf_slam_ros map'),
+    ('landmarks: []\n', 'version key'),
+    ('version: 2\nformat: ekf_slam_ros line map\nmap: {}\n', 'format version 2'),
+    ('version: 1\nformat: something else\nmap: {}\n', "expected 'ekf_slam_ros line map'"),
+    ('version: 1\nformat: ekf_slam_ros line map\nmap: 3\n', 'no map mapping'),
+])
+def test_refuses_bad_files(tmp_path, text, words):
+    path = tmp_path / 'bad.yaml'
+    path.write_text(text)
+    with pytest.raises(ValueError, match=words) as info:
+        mapfile.load_map(path)
+    assert str(path) in str(info.value)
+
+
+def test_missing_file():
+    with pytest.raises(FileNotFoundError):
+        mapfile.load_map('/nonexistent/dir/map.yaml')
+
+
+def test_filter_map_round_trip(tmp_path):
+    ekf = pytest.importorskip('ekf_slam_ros.core.ekf')
+    source = ekf.EkfSlam(ekf.EkfConfig())
+    cov = [[1e-4, 2e-5], [2e-5, 4e-4]]
+    source.load_map_dict({
+        'version': 1, 'frame': 'map', 'next_id': 12,
+        'landmarks': [{'id': 4, 'alpha': 0.1, 'r': 2.0, 'extent': [-1.0, 2.5], 'cov': cov},
+                      {'id': 11, 'alpha': -1.5, 'r': 1.5, 'extent': [0.0, 3.0], 'cov': cov}]})
+    original = source.to_map_dict()
+    path = mapfile.save_map(tmp_path / 'f.yaml', original)
+    restored = ekf.EkfSlam(ekf.EkfConfig())
+    restored.load_map_dict(mapfile.load_map(path))
+    assert restored.landmark_ids.tolist() == [4, 11]
+    np.testing.assert_allclose(restored.landmarks, source.landmarks)
+    np.testing.assert_allclose(restored.extents, source.extents)
+    again = restored.to_map_dict()
+    assert again['next_id'] == original['next_id'] == 12
+    np.testing.assert_allclose(again['covariance'], original['covariance'])

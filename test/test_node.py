@@ -1,0 +1,487 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+The ekf_slam node over real DDS, in an isolated rclpy Context.
+
+A driver node publishes LaserScan and JointState (or Odometry) messages of a simulated run
+(core/sim.py: the robot drives 1 m forward in the default world) and listens to everything the
+node publishes. Each scan is sent only after the node has taken the control samples before it,
+so the test is deterministic although the messages go through DDS.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+import subprocess
+import sys
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray
+from ekf_slam_ros import adapters, mapfile
+from ekf_slam_ros.core.pipeline import ScanInput
+from ekf_slam_ros.core.sim import SimConfig, simulate
+from ekf_slam_ros.node import EkfSlamNode, StartupError
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from nav_msgs.msg import Odometry, Path as PathMsg
+import numpy as np
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import JointState, LaserScan
+from std_msgs.msg import Float64MultiArray
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import Marker, MarkerArray
+
+pytestmark = pytest.mark.ros
+
+LEFT, RIGHT = 'wheel_left_joint', 'wheel_right_joint'
+
+
+@pytest.fixture(scope='module')
+def run():
+    """Drive 1 m forward from the origin of the default world (5 scans/s, 50 Hz encoders)."""
+    return simulate(SimConfig(waypoints=((1.2, 0.0),), loop=False, duration=10.0,
+                              start_time=100.0), seed=3)
+
+
+def robot_parameters(run) -> dict:
+    """Node parameters matching the simulated robot."""
+    robot = run.config.robot
+    return {
+        'wheel_radius': robot.wheel_radius,
+        'wheel_separation': robot.wheel_separation,
+        'motion_noise_k': run.config.encoder.k,
+        'state_publish_period': 0.1,
+        'landmarks_publish_period': 0.1,
+        'diagnostics_period': 0.1,
+        'ekf.candidate_confirmations': 2,
+    }
+
+
+def write_params_file(path: Path, values: dict) -> Path:
+    lines = ['ekf_slam:', '  ros__parameters:']
+    for name, value in values.items():
+        lines.append(f'    {name}: {value!r}' if not isinstance(value, str)
+                     else f"    {name}: '{value}'")
+    path.write_text('\n'.join(lines) + '\n')
+    return path
+
+
+class Harness:
+    """An isolated context, an executor, and a driver node recording the node's outputs."""
+
+    def __init__(self) -> None:
+        self.context = Context()
+        rclpy.init(context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.driver = rclpy.create_node('test_driver', context=self.context)
+        self.executor.add_node(self.driver)
+        self.scan_pub = self.driver.create_publisher(LaserScan, '/scan', 10)
+        self.joint_pub = self.driver.create_publisher(JointState, '/joint_states', 100)
+        self.odom_pub = self.driver.create_publisher(Odometry, '/odom', 100)
+        self.got: dict[str, list] = {k: [] for k in (
+            'pose', 'odometry', 'path', 'landmarks', 'scan_lines', 'state', 'diagnostics')}
+        for key, msg_type, topic in (
+                ('pose', PoseWithCovarianceStamped, '/ekf_slam/pose'),
+                ('odometry', Odometry, '/ekf_slam/odometry'),
+                ('path', PathMsg, '/ekf_slam/path'),
+                ('landmarks', MarkerArray, '/ekf_slam/landmarks'),
+                ('scan_lines', MarkerArray, '/ekf_slam/scan_lines'),
+                ('state', Float64MultiArray, '/ekf_slam/state'),
+                ('diagnostics', DiagnosticArray, '/diagnostics')):
+            self.driver.create_subscription(msg_type, topic,
+                                            lambda m, k=key: self.got[k].append(m), 50)
+        self.node: EkfSlamNode | None = None
+        self.control_calls = 0
+
+    def start(self, **node_kwargs) -> EkfSlamNode:
+        self.node = EkfSlamNode(context=self.context, **node_kwargs)
+        self.executor.add_node(self.node)
+        # Count the control samples the pipeline takes, to pace the scans.
+        pipeline = self.node.pipeline
+        for name in ('add_wheel_positions', 'add_wheel_velocities', 'add_odometry'):
+            original = getattr(pipeline, name)
+
+            def spy(*args, _original=original):
+                self.control_calls += 1
+                return _original(*args)
+            setattr(pipeline, name, spy)
+        self.spin_until(lambda: self.scan_pub.get_subscription_count() > 0
+                        and self.joint_pub.get_subscription_count() + self.odom_pub
+                        .get_subscription_count() > 0
+                        and self.driver.count_publishers('/ekf_slam/pose') > 0, timeout=10.0)
+        return self.node
+
+    def stop_node(self) -> None:
+        if self.node is not None:
+            self.executor.remove_node(self.node)
+            self.node.destroy_node()
+            self.node = None
+
+    def close(self) -> None:
+        self.stop_node()
+        self.executor.shutdown()
+        self.driver.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+    def spin_until(self, predicate, timeout: float = 5.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.02)
+        return True
+
+    def spin_for(self, seconds: float) -> None:
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=0.02)
+
+    def call(self, service: str, timeout: float = 5.0) -> Trigger.Response:
+        client = self.driver.create_client(Trigger, service)
+        assert self.spin_until(client.service_is_ready, timeout), f'{service} not available'
+        future = client.call_async(Trigger.Request())
+        assert self.spin_until(future.done, timeout), f'{service} did not answer'
+        self.driver.destroy_client(client)
+        return future.result()
+
+    def scan_msg(self, stamp: float, ranges, run) -> LaserScan:
+        return adapters.laser_scan_msg(ScanInput(
+            stamp=stamp, ranges=np.asarray(ranges, dtype=float), angle_min=run.angle_min,
+            angle_increment=run.angle_increment, range_min=run.range_min,
+            range_max=run.range_max, frame_id='laser'))
+
+    def drive(self, run, *, control: str = 'joint_states', stamp_offset: float = 0.0) -> int:
+        """Publish the run, pacing each scan after its control; return the scans sent."""
+        sent = 0
+        scans = 0
+        per_scan = ('pose', 'odometry', 'path', 'scan_lines')
+        before = {k: len(self.got[k]) for k in per_scan}
+        start_calls = self.control_calls
+        for step in run.steps():
+            stamp = step.stamp + stamp_offset
+            if control == 'odom':
+                msg = Odometry()
+                msg.header.stamp.sec, msg.header.stamp.nanosec = adapters.sec_to_stamp(stamp)
+                msg.header.frame_id, msg.child_frame_id = 'odom', 'base_link'
+                msg.pose.pose.position.x = float(step.true_pose[0])
+                msg.pose.pose.position.y = float(step.true_pose[1])
+                msg.pose.pose.orientation = adapters.quaternion_from_yaw(step.true_pose[2])
+                self.odom_pub.publish(msg)
+            else:
+                self.joint_pub.publish(adapters.joint_state_msg(
+                    stamp, ['caster', RIGHT, LEFT],
+                    position=[0.0, step.wheel_angles[1], step.wheel_angles[0]]))
+            sent += 1
+            if step.ranges is None:
+                continue
+            assert self.spin_until(lambda: self.control_calls - start_calls >= sent), \
+                'the node did not take the control samples'
+            self.scan_pub.publish(self.scan_msg(stamp, step.ranges, run))
+            scans += 1
+
+            def arrived() -> bool:
+                return all(len(self.got[k]) - before[k] >= scans for k in per_scan)
+            assert self.spin_until(arrived), f'missing outputs for scan {scans}'
+        return scans
+
+
+@pytest.fixture
+def harness():
+    h = Harness()
+    yield h
+    h.close()
+
+
+def final_pose(msg: PoseWithCovarianceStamped) -> np.ndarray:
+    p = msg.pose.pose
+    return np.array([p.position.x, p.position.y, adapters.yaw_from_quaternion(p.orientation)])
+
+
+def diag_values(msg: DiagnosticArray) -> dict:
+    return {kv.key: kv.value for kv in msg.status[0].values}
+
+
+def test_drives_forward_with_joint_states_and_params_file(harness, run, tmp_path):
+    params_file = write_params_file(tmp_path / 'params.yaml', robot_parameters(run))
+    node = harness.start(cli_args=['--ros-args', '--params-file', str(params_file)])
+    assert node.get_parameter('wheel_separation').value == pytest.approx(0.16)
+    assert node.config.slam.ekf.wheel_separation == pytest.approx(0.16)
+    assert node.config.state_publish_period == pytest.approx(0.1)
+
+    n_scans = harness.drive(run)
+    assert n_scans == len(run.scan_stamps)
+
+    # Pose: stamped with the scan time, in the map frame, about 1 m ahead like the robot.
+    poses = harness.got['pose']
+    assert len(poses) == n_scans
+    last = poses[-1]
+    assert last.header.frame_id == 'map'
+    assert adapters.stamp_to_sec(last.header.stamp) == pytest.approx(run.scan_stamps[-1])
+    truth = run.scan_poses[-1]
+    assert truth[0] > 0.9
+    np.testing.assert_allclose(final_pose(last)[:2], truth[:2], atol=0.05)
+    assert abs(final_pose(last)[2] - truth[2]) < 0.05
+    xs = [final_pose(p)[0] for p in poses]
+    assert xs[0] == pytest.approx(0.0, abs=0.02)
+    assert np.all(np.diff(xs) > -0.02)
+    cov = np.asarray(last.pose.covariance).reshape(6, 6)
+    assert cov[0, 0] > 0.0 and cov[5, 5] > 0.0
+
+    # Odometry: same pose, child base_link; path: one pose per scan.
+    odom = harness.got['odometry'][-1]
+    assert odom.child_frame_id == 'base_link'
+    assert odom.pose.pose.position.x == pytest.approx(last.pose.pose.position.x)
+    assert odom.twist.twist.linear.x == pytest.approx(run.config.robot.speed, rel=0.5)
+    path = harness.got['path'][-1]
+    assert len(path.poses) == n_scans and path.header.frame_id == 'map'
+    assert path.poses[-1].pose.position.x == pytest.approx(last.pose.pose.position.x)
+
+    # Scan lines in the laser frame: the corridor walls at least.
+    lines = harness.got['scan_lines'][-1].markers[0]
+    assert lines.header.frame_id == 'laser' and lines.type == Marker.LINE_LIST
+    assert len(lines.points) >= 4
+
+    # Landmarks, state and diagnostics come on timers: wait for ones taken after the drive.
+    harness.got['landmarks'].clear()
+    harness.got['state'].clear()
+    harness.got['diagnostics'].clear()
+    assert harness.spin_until(lambda: harness.got['landmarks'] and harness.got['state']
+                              and harness.got['diagnostics'])
+    segments = [m for m in harness.got['landmarks'][-1].markers
+                if m.ns == adapters.LANDMARK_NAMESPACE and m.action == Marker.ADD]
+    assert len(segments) >= 3
+    x, P, ids = adapters.parse_state_msg(harness.got['state'][-1])
+    assert x.size == 3 + 2 * ids.size and ids.size == len(segments)
+    assert sorted(ids.tolist()) == sorted(m.id for m in segments)
+    assert x[0] == pytest.approx(last.pose.pose.position.x, abs=1e-9)
+    np.testing.assert_allclose(P, P.T, atol=1e-12)
+    # The corridor walls y = −1.5 and y = 1.5 are in the map (α = ∓π/2, r = 1.5).
+    lm = x[3:].reshape(-1, 2)
+    for alpha in (-math.pi / 2, math.pi / 2):
+        d = np.abs(np.angle(np.exp(1j * (lm[:, 0] - alpha)))) + np.abs(lm[:, 1] - 1.5)
+        assert d.min() < 0.1
+    values = diag_values(harness.got['diagnostics'][-1])
+    assert values['scans processed'] == str(n_scans)
+    assert values['landmarks'] == str(ids.size)
+    assert harness.got['diagnostics'][-1].status[0].level == adapters.DIAG_OK
+
+
+def test_drives_forward_with_odometry(harness, run):
+    overrides = [Parameter(k, value=v) for k, v in robot_parameters(run).items()]
+    overrides.append(Parameter('control_source', value='odom'))
+    overrides.append(Parameter('path_max_length', value=5))
+    node = harness.start(parameter_overrides=overrides)
+    assert node.config.control_source == 'odom'
+    n_scans = harness.drive(run, control='odom')
+    last = harness.got['pose'][-1]
+    assert len(harness.got['pose']) == n_scans
+    # The path keeps the newest path_max_length poses.
+    path = harness.got['path'][-1]
+    assert len(path.poses) == 5 < n_scans
+    assert path.poses[-1].pose.position.x == pytest.approx(last.pose.pose.position.x)
+    np.testing.assert_allclose(final_pose(last)[:2], run.scan_poses[-1][:2], atol=0.05)
+
+
+def test_bad_messages_are_skipped_and_the_node_keeps_running(harness, run, capfd):
+    node = harness.start(parameter_overrides=[Parameter(k, value=v)
+                                              for k, v in robot_parameters(run).items()])
+    t0 = 50.0
+    # Missing wheel names, lengths that do not match, no positions or velocities at all.
+    harness.joint_pub.publish(adapters.joint_state_msg(t0, ['left', 'right'],
+                                                       position=[0.0, 0.0]))
+    harness.joint_pub.publish(adapters.joint_state_msg(t0, [LEFT, RIGHT], position=[0.0]))
+    harness.joint_pub.publish(adapters.joint_state_msg(t0, [LEFT, RIGHT]))
+    # NaN wheel angles reach the pipeline, which refuses them.
+    harness.joint_pub.publish(adapters.joint_state_msg(t0, [LEFT, RIGHT],
+                                                       position=[math.nan, 0.0]))
+    # A scan of one beam (malformed) and a scan with a zero stamp.
+    harness.scan_pub.publish(harness.scan_msg(t0, [1.0], run))
+    harness.scan_pub.publish(harness.scan_msg(0.0, run.ranges[0], run))
+
+    def problems():
+        msgs = harness.got['diagnostics']
+        return diag_values(msgs[-1]) if msgs else {}
+
+    wanted = ('problem: wheel_joint_missing', 'problem: joint_state_lengths',
+              'problem: joint_state_empty', 'problem: wheel_nan', 'skipped: scan_malformed',
+              'skipped: scan_bad_stamp')
+    assert harness.spin_until(lambda: all(k in problems() for k in wanted)), problems()
+    assert not harness.got['pose']
+
+    # An all-NaN scan is no error: no returns, no lines, the pose is still published.
+    harness.joint_pub.publish(adapters.joint_state_msg(t0 + 1.0, [LEFT, RIGHT],
+                                                       position=[0.0, 0.0]))
+    harness.scan_pub.publish(harness.scan_msg(t0 + 1.0, np.full(run.ranges.shape[1], np.nan),
+                                              run))
+    assert harness.spin_until(lambda: len(harness.got['pose']) == 1
+                              and len(harness.got['scan_lines']) == 1)
+    assert harness.got['scan_lines'][-1].markers[0].action == Marker.DELETE
+
+    # The node still works: the whole run goes through.
+    n_scans = harness.drive(run)
+    assert n_scans == len(run.scan_stamps)
+    np.testing.assert_allclose(final_pose(harness.got['pose'][-1])[:2],
+                               run.scan_poses[-1][:2], atol=0.05)
+    assert node.context.ok()
+    err = capfd.readouterr().err
+    assert 'wheel_joint_missing' in err and "'wheel_left_joint'" in err
+    assert 'joint_state_lengths' in err
+    assert 'TF is not published' in err
+
+
+def test_reset_save_map_and_localization(harness, run, tmp_path):
+    map_file = tmp_path / 'maps' / 'corridor.yaml'
+    values = dict(robot_parameters(run), map_file=str(map_file))
+    harness.start(parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
+    harness.drive(run)
+    n_landmarks = harness.node.pipeline.filter.num_landmarks
+    assert n_landmarks >= 3
+
+    response = harness.call('/ekf_slam/save_map')
+    assert response.success, response.message
+    assert str(map_file) in response.message
+    saved = mapfile.load_map(map_file)
+    assert len(saved['landmarks']) == n_landmarks
+
+    harness.got['landmarks'].clear()
+    harness.got['state'].clear()
+    response = harness.call('/ekf_slam/reset')
+    assert response.success
+    assert harness.spin_until(lambda: any(
+        m.action == Marker.DELETEALL for a in harness.got['landmarks'] for m in a.markers))
+    assert harness.spin_until(lambda: harness.got['state'] and adapters.parse_state_msg(
+        harness.got['state'][-1])[0].size == 3)
+
+    # A new node in localization mode starts with the saved map, fixed.
+    harness.stop_node()
+    harness.got['pose'].clear()
+    values['mode'] = 'localization'
+    node = harness.start(parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
+    assert node.pipeline.filter.num_landmarks == n_landmarks
+    harness.drive(run, stamp_offset=100.0)
+    assert node.pipeline.filter.num_landmarks == n_landmarks
+    np.testing.assert_allclose(final_pose(harness.got['pose'][-1])[:2],
+                               run.scan_poses[-1][:2], atol=0.05)
+    response = harness.call('/ekf_slam/reset')
+    assert response.success and 'kept' in response.message
+    assert node.pipeline.filter.num_landmarks == n_landmarks
+
+
+def test_save_map_without_map_file_fails_cleanly(harness):
+    harness.start()
+    response = harness.call('/ekf_slam/save_map')
+    assert not response.success and 'map_file' in response.message
+
+
+def test_empty_map_saves_and_loads(harness, tmp_path):
+    map_file = tmp_path / 'empty.yaml'
+    harness.start(parameter_overrides=[Parameter('map_file', value=str(map_file))])
+    assert harness.call('/ekf_slam/save_map').success
+    assert mapfile.load_map(map_file)['landmarks'] == []
+    harness.stop_node()
+    node = harness.start(parameter_overrides=[Parameter('map_file', value=str(map_file)),
+                                              Parameter('mode', value='localization')])
+    assert node.pipeline.filter.num_landmarks == 0
+
+
+def test_parameter_descriptors_and_runtime_changes(harness):
+    node = harness.start()
+    radius = node.describe_parameter('wheel_radius')
+    assert radius.read_only
+    assert radius.floating_point_range[0].from_value == pytest.approx(1e-4)
+    assert '[m]' in radius.description
+    assert node.describe_parameter('path_max_length').integer_range[0].from_value == 1
+    assert 'joint_states' in node.describe_parameter('control_source').additional_constraints
+    assert not node.describe_parameter('state_publish_period').read_only
+
+    result = node.set_parameters([Parameter('state_publish_period', value=0.05)])[0]
+    assert result.successful
+    assert node.config.state_publish_period == pytest.approx(0.05)
+    assert not node.set_parameters([Parameter('state_publish_period', value=-1.0)])[0].successful
+    assert not node.set_parameters([Parameter('wheel_radius', value=0.05)])[0].successful
+    assert node.config.slam.wheel_radius == pytest.approx(0.033)
+
+
+def test_invalid_parameter_in_process():
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        with pytest.raises(StartupError, match="'control_source' must be one of"):
+            EkfSlamNode(context=context,
+                        parameter_overrides=[Parameter('control_source', value='wheels')])
+        # An integer for a floating-point parameter is taken as that number.
+        node = EkfSlamNode(context=context,
+                           parameter_overrides=[Parameter('wheel_separation', value=1)])
+        assert node.config.slam.ekf.wheel_separation == 1.0
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.parametrize('override, words', [
+    ('wheel_radius:=-1', ["'wheel_radius'", '>= 0.0001 m', '-1']),
+    ('mode:=explore', ["'mode'", 'mapping', 'localization']),
+])
+def test_invalid_parameter_exits_non_zero(override, words):
+    script = Path(sys.executable).with_name('ekf_slam_node')
+    cmd = [str(script)] if script.exists() else [sys.executable, '-m', 'ekf_slam_ros.node']
+    proc = subprocess.run(cmd + ['--ros-args', '-p', override], env=dict(os.environ),
+                          capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 2, proc.stderr
+    assert 'invalid parameter' in proc.stderr
+    for word in words:
+        assert word in proc.stderr
+    assert 'Traceback' not in proc.stderr
+
+
+def test_corrupt_map_file_exits_non_zero(tmp_path):
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('version: 7\nmap: {}\n')
+    proc = subprocess.run([sys.executable, '-m', 'ekf_slam_ros.node', '--ros-args', '-p',
+                           f'map_file:={bad}'], env=dict(os.environ), capture_output=True,
+                          text=True, timeout=30)
+    assert proc.returncode == 2
+    assert 'format version 7' in proc.stderr and str(bad) in proc.stderr
+
+
+class FakeBroadcaster:
+    """Stands in for tf2_ros.TransformBroadcaster (not installable from PyPI)."""
+
+    sent: list = []
+
+    def __init__(self, node) -> None:
+        self.node = node
+
+    def sendTransform(self, transform) -> None:  # noqa: N802 - tf2_ros' name
+        FakeBroadcaster.sent.append(transform)
+
+
+@pytest.mark.parametrize('odom_frame', ['odom', ''])
+def test_tf_map_to_odom_when_tf2_is_available(harness, run, monkeypatch, capfd, odom_frame):
+    import ekf_slam_ros.node as node_module
+    monkeypatch.setattr(node_module, 'TransformBroadcaster', FakeBroadcaster)
+    FakeBroadcaster.sent = []
+    values = dict(robot_parameters(run), odom_frame=odom_frame)
+    harness.start(parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
+    n_scans = harness.drive(run)
+    assert len(FakeBroadcaster.sent) == n_scans
+    tf = FakeBroadcaster.sent[-1]
+    last = harness.got['pose'][-1]
+    assert tf.header.frame_id == 'map'
+    assert adapters.stamp_to_sec(tf.header.stamp) == pytest.approx(run.scan_stamps[-1])
+    t = tf.transform.translation
+    if odom_frame:
+        # map → odom: the correction of the dead reckoning, small after 1 m of good odometry.
+        assert tf.child_frame_id == 'odom'
+        assert math.hypot(t.x, t.y) < 0.05
+    else:
+        # No odom frame: map → base_link is the pose itself.
+        assert tf.child_frame_id == 'base_link'
+        assert (t.x, t.y) == pytest.approx((last.pose.pose.position.x,
+                                            last.pose.pose.position.y))
+    assert 'TF is not published' not in capfd.readouterr().err
