@@ -1,0 +1,1840 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""
+Offline replay of a rosbag2 recording through the node's own code path.
+
+``ekf_slam_replay BAG --out DIR [--params FILE] [-p NAME:=VALUE ...] [--over-dds [--rate R]]``
+
+By default the bag is replayed in this process, deterministically and as fast as possible: the
+scan, control and ground-truth messages are read in record-time order, converted by
+:mod:`ekf_slam_ros.adapters` and fed to :class:`~ekf_slam_ros.core.pipeline.SlamPipeline`
+exactly as the node feeds them (no DDS involved). Two runs of the same bag give byte-identical
+trajectories.
+
+With ``--over-dds`` the real node (``ekf_slam_node``, same parameters, ``use_sim_time``) is
+started as a subprocess; the bag's messages and a ``/clock`` are published to it over DDS at
+``--rate`` times real time, and the outputs are written from what the node publishes.
+
+Outputs in ``DIR``:
+
+- ``trajectory.tum``: one line per processed scan, ``stamp x y z qx qy qz qw`` (map frame);
+- ``odometry.tum``: the control-only dead reckoning (odom frame) at the same stamps;
+- ``map.yaml``: the final map, in the format of the node's ``save_map``;
+- ``report.json``: counts, timings, association statistics, warnings, and the ATE (when the
+  bag has ``/ground_truth``) or the relation metric (with ``--relations`` or a
+  ``<bag>.relations`` file next to the bag);
+- ``replay.png``: the map and paths (:mod:`ekf_slam_ros.plot`);
+- ``output.mcap``: a rosbag2 (MCAP storage, single file) of the pose, odometry, landmarks,
+  state and final path topics, as the node publishes them.
+
+Exit status: 0 when at least one scan was processed, 1 when nothing could be processed (the
+outputs are written all the same), 2 for a usage or parameter error.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+import json
+import logging
+import math
+import os
+from pathlib import Path
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from typing import Any
+
+from ekf_slam_ros import adapters, evaluation, mapfile, params, plot
+from ekf_slam_ros.core.ekf import EkfSlam
+from ekf_slam_ros.core.motion import compose_pose, relative_pose
+from ekf_slam_ros.core.pipeline import ScanInput, SlamPipeline
+from ekf_slam_ros.datasets import read_relations
+import numpy as np
+from rosbags.interfaces import (Connection, ConnectionExtRosbag2, MessageDefinition,
+                                MessageDefinitionFormat)
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
+from rosbags.typesys import get_typestore, Stores
+import yaml
+
+LOG = logging.getLogger('ekf_slam_replay')
+
+SCAN_TYPE = 'sensor_msgs/msg/LaserScan'
+JOINT_STATE_TYPE = 'sensor_msgs/msg/JointState'
+ODOMETRY_TYPE = 'nav_msgs/msg/Odometry'
+
+NODE_NAME = params.NODE_NAME
+"""Name of the node; its published topics are ``/<NODE_NAME>/<name>``."""
+
+OUTPUT_BUDGET = {'state': 10, 'landmarks': 50}
+"""Most messages of each periodic topic written to ``output.mcap`` over a whole bag."""
+
+STATE_MAX_BYTES = 1_000_000
+"""A periodic state larger than this (n ≳ 350: the covariance grows as n²) is left out of
+``output.mcap``."""
+
+FINAL_STATE_MAX_BYTES = 8_000_000
+"""The final state is left out of ``output.mcap`` above this size (n ≳ 1000, some 500
+landmarks); ``map.yaml`` holds the landmarks and their covariance all the same."""
+
+WARNINGS_LOGGED_PER_KIND = 5
+"""Pipeline warnings of one kind logged at WARNING level; later ones go to DEBUG."""
+
+PERCENTILES = (50, 95, 99)
+
+OUTPUT_FILES = ('trajectory.tum', 'odometry.tum', 'map.yaml', 'report.json', 'replay.png',
+                'output.mcap')
+
+EXIT_OK = 0
+EXIT_NOTHING_PROCESSED = 1
+EXIT_USAGE = 2
+
+
+class ReplayError(RuntimeError):
+    """The bag cannot be replayed at all (unreadable, no scan topic, wrong message type)."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Parameters
+
+def load_values(params_file: Path | None, overrides: Mapping[str, object]) -> dict[str, object]:
+    """
+    Return the parameter values: defaults, then the params file, then the overrides.
+
+    Parameters
+    ----------
+    params_file : Path or None
+        A ROS params YAML (``ekf_slam: ros__parameters:`` or ``/**: ros__parameters:``).
+    overrides : mapping
+        ``-p NAME:=VALUE`` values, applied last.
+
+    Returns
+    -------
+    dict
+        Every parameter's value.
+
+    """
+    values = dict(params.defaults())
+    if params_file is not None:
+        values.update(params.load_params_file(params_file, node_name=NODE_NAME))
+    values.update(overrides)
+    return values
+
+
+def parse_overrides(items: Sequence[str]) -> dict[str, object]:
+    """
+    Parse ``NAME:=VALUE`` overrides (values read as YAML, as ``ros2 run`` does).
+
+    Parameters
+    ----------
+    items : sequence of str
+        E.g. ``['control_source:=odom', 'wheel_radius:=0.077']``.
+
+    Returns
+    -------
+    dict
+        Parameter name to value.
+
+    Raises
+    ------
+    ekf_slam_ros.params.ParameterError
+        When an item is not of the form ``NAME:=VALUE``.
+
+    """
+    return dict(params.parse_override(item) for item in items)
+
+
+# ---------------------------------------------------------------------------------------------
+# Results of one replay
+
+@dataclass
+class ReplayRun:
+    """
+    Everything one replay produced, whatever its mode (filled while reading the bag).
+
+    Attributes
+    ----------
+    stamps : list of float
+        Scan stamps (s) of the processed scans.
+    poses : list of (3,) ndarray
+        [x m, y m, θ rad] in the map frame after each processed scan.
+    odom_stamps, odom_poses : list
+        Dead-reckoning poses [x m, y m, θ rad] (odom frame) at the processed scans' stamps.
+    gt_stamps, gt_poses : list
+        Ground truth [x m, y m, θ rad] (world frame) from ``/ground_truth``.
+
+    """
+
+    bag: Path
+    mode: str = 'in_process'
+    storage: str = ''
+    topics: dict[str, str | None] = field(default_factory=dict)
+    message_counts: Counter = field(default_factory=Counter)
+    stamps: list[float] = field(default_factory=list)
+    poses: list[np.ndarray] = field(default_factory=list)
+    odom_stamps: list[float] = field(default_factory=list)
+    odom_poses: list[np.ndarray] = field(default_factory=list)
+    gt_stamps: list[float] = field(default_factory=list)
+    gt_poses: list[np.ndarray] = field(default_factory=list)
+    step_ms: list[float] = field(default_factory=list)
+    extract_ms: list[float] = field(default_factory=list)
+    scans_read: int = 0
+    scans_skipped: Counter = field(default_factory=Counter)
+    warnings: Counter = field(default_factory=Counter)
+    associations: Counter = field(default_factory=Counter)
+    errors: list[str] = field(default_factory=list)
+    first_record_ns: int | None = None
+    last_record_ns: int | None = None
+    wall_s: float = 0.0
+    landmarks: int = 0
+    candidates_expired: int = 0
+    segments: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))
+    map_written: bool = False
+    node_diagnostics: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def scans_processed(self) -> int:
+        """Return the number of scans that produced a pose."""
+        return len(self.stamps)
+
+    @property
+    def data_duration_s(self) -> float:
+        """Return the record-time span (s) of the messages read."""
+        if self.first_record_ns is None or self.last_record_ns is None:
+            return 0.0
+        return 1e-9 * (self.last_record_ns - self.first_record_ns)
+
+    def error(self, message: str) -> None:
+        """Record and log an error that did not stop the replay."""
+        self.errors.append(message)
+        LOG.error('%s', message)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading the bag
+
+def _storage_name(path: Path) -> str:
+    if path.is_file():
+        return {'.mcap': 'mcap', '.db3': 'sqlite3'}.get(path.suffix, path.suffix)
+    metadata = path / 'metadata.yaml'
+    try:
+        info = yaml.safe_load(metadata.read_text(encoding='utf-8'))
+        return str(info['rosbag2_bagfile_information']['storage_identifier'])
+    except (OSError, KeyError, TypeError, yaml.YAMLError):
+        return ''
+
+
+def open_bag(path: Path) -> tuple[Any, str | None]:
+    """
+    Open a rosbag2 bag (folder with ``metadata.yaml``, or a bare ``.mcap`` / ``.db3`` file).
+
+    A folder without ``metadata.yaml`` (a recording cut off before it was written) is read
+    through its storage files. A bag the regular reader cannot open is read with
+    :class:`SalvageReader`, which recovers the messages before the damage.
+
+    Parameters
+    ----------
+    path : Path
+        The bag.
+
+    Returns
+    -------
+    reader : Reader or SalvageReader
+        The open reader.
+    damage : str or None
+        What was wrong with the bag when it had to be salvaged, else None.
+
+    Raises
+    ------
+    ReplayError
+        When the bag does not exist or nothing at all can be read from it, with the reason.
+
+    """
+    path = Path(path)
+    if not path.exists():
+        raise ReplayError(f'bag {path} does not exist')
+    target: Path | None = path
+    files = _storage_files(path)
+    if path.is_dir() and not (path / 'metadata.yaml').exists():
+        if not files:
+            raise ReplayError(f'bag folder {path} has no metadata.yaml and no storage file '
+                              '(.mcap/.db3)')
+        LOG.warning('bag folder %s has no metadata.yaml; reading %s directly', path,
+                    ', '.join(f.name for f in files))
+        target = files[0] if len(files) == 1 else None
+    error: Exception | None = None
+    if target is not None:
+        try:
+            reader = Reader(target)
+            reader.open()
+            return reader, None
+        except Exception as err:  # noqa: B902 - any storage failure means "cannot open"
+            error = err
+    reason = f'{type(error).__name__}: {error}' if error is not None else 'no metadata.yaml'
+    if not files:
+        raise ReplayError(f'cannot open bag {path}: {reason}')
+    salvage = SalvageReader(files)
+    if not salvage.connections:
+        raise ReplayError(f'cannot open bag {path}: {reason}'
+                          + (f' ({"; ".join(salvage.problems)})' if salvage.problems else ''))
+    if error is None and not salvage.problems:
+        return salvage, None
+    return salvage, (f'bag {path} is damaged ({reason}); recovered {salvage.message_count} '
+                     'messages recorded before the damage'
+                     + (f': {"; ".join(salvage.problems)}' if salvage.problems else ''))
+
+
+# ---------------------------------------------------------------------------------------------
+# Damaged bags: read what is left
+
+MCAP_MAGIC = b'\x89MCAP0\r\n'
+SQLITE_MAGIC = b'SQLite format 3\x00'
+
+
+class SalvageReader:
+    """
+    A stand-in for :class:`rosbags.rosbag2.Reader` over what is left of damaged storage files.
+
+    A recording cut off mid-write (a full disk, a crash, a copy that stopped) cannot be opened
+    by the regular readers: an MCAP file has no footer and summary, a SQLite file is shorter
+    than its header says. Their beginnings are intact, though, and hold the messages recorded
+    up to the damage. They are read here, in full, when the bag is opened: MCAP record by
+    record (chunks decompressed, an incomplete last chunk as far as it goes), SQLite by padding
+    a private copy to its announced size and reading the ``messages`` table in insertion
+    order until the first missing page. Messages are then given in record-time order.
+
+    Parameters
+    ----------
+    files : sequence of Path
+        The storage files (``.mcap`` or ``.db3``) of the bag, in file order.
+
+    """
+
+    def __init__(self, files: Sequence[Path]) -> None:
+        """Read every message that can be recovered from ``files``."""
+        self.connections: list[Connection] = []
+        self.problems: list[str] = []
+        self._messages: list[tuple[int, int, bytes]] = []
+        by_key: dict[tuple[str, str], int] = {}
+        for path in files:
+            reader = _salvage_mcap if path.suffix == '.mcap' else _salvage_sqlite
+            try:
+                topics, rows, problem = reader(path)
+            except Exception as err:  # noqa: B902 - salvage is best effort, never fatal
+                topics, rows, problem = {}, [], f'unreadable ({type(err).__name__}: {err})'
+            if problem:
+                self.problems.append(f'{path.name}: {problem}')
+            local: dict[int, int] = {}
+            for key, (name, msgtype, msgdef) in topics.items():
+                conn_id = by_key.setdefault((name, msgtype), len(by_key) + 1)
+                local[key] = conn_id
+                if conn_id > len(self.connections):
+                    self.connections.append(Connection(
+                        id=conn_id, topic=name, msgtype=msgtype,
+                        msgdef=MessageDefinition(MessageDefinitionFormat.MSG, msgdef),
+                        digest='', msgcount=0,
+                        ext=ConnectionExtRosbag2(serialization_format='cdr',
+                                                 offered_qos_profiles=[]),
+                        owner=self))
+            self._messages.extend((local[key], ns, raw) for key, ns, raw in rows
+                                  if key in local)
+        self._messages.sort(key=lambda m: m[1])
+        counts = Counter(m[0] for m in self._messages)
+        self.connections = [c._replace(msgcount=counts.get(c.id, 0)) for c in self.connections]
+
+    @property
+    def duration(self) -> int:
+        """Return the record-time span (ns) of the recovered messages."""
+        if not self._messages:
+            return 0
+        return self._messages[-1][1] - self._messages[0][1]
+
+    @property
+    def message_count(self) -> int:
+        """Return the number of recovered messages."""
+        return len(self._messages)
+
+    def messages(self, connections: Sequence[Connection] = ()) -> Any:
+        """Yield (connection, record time ns, raw CDR) of ``connections``, in record order."""
+        wanted = {c.id for c in connections} or {c.id for c in self.connections}
+        by_id = {c.id: c for c in self.connections}
+        for conn_id, record_ns, raw in self._messages:
+            if conn_id in wanted:
+                yield by_id[conn_id], record_ns, raw
+
+    def close(self) -> None:
+        """Forget the recovered messages."""
+        self._messages = []
+
+
+def _mcap_string(buf: memoryview, pos: int) -> tuple[str, int]:
+    size = int.from_bytes(buf[pos:pos + 4], 'little')
+    return bytes(buf[pos + 4:pos + 4 + size]).decode('utf-8'), pos + 4 + size
+
+
+def _mcap_walk(buf: memoryview, topics: dict, rows: list, schemas: dict) -> str | None:
+    """Parse MCAP records in ``buf`` until its end; return what stopped it early, if anything."""
+    pos = 0
+    end = len(buf)
+    while pos < end:
+        if pos + 9 > end:
+            return f'cut off inside a record header at byte {pos}'
+        opcode = buf[pos]
+        size = int.from_bytes(buf[pos + 1:pos + 9], 'little')
+        body = buf[pos + 9:pos + 9 + size]
+        complete = pos + 9 + size <= end
+        pos += 9 + size
+        if opcode == 0x06:  # chunk: its records, decompressed
+            problem = _mcap_chunk(body, complete, topics, rows, schemas)
+            if problem or not complete:
+                return problem or 'cut off inside a chunk'
+            continue
+        if not complete:
+            return f'cut off inside a record (opcode 0x{opcode:02x})'
+        if opcode == 0x03:  # schema
+            key = int.from_bytes(body[0:2], 'little')
+            name, at = _mcap_string(body, 2)
+            _, at = _mcap_string(body, at)
+            data_size = int.from_bytes(body[at:at + 4], 'little')
+            schemas[key] = (name, bytes(body[at + 4:at + 4 + data_size]).decode('utf-8',
+                                                                                'replace'))
+        elif opcode == 0x04:  # channel
+            key = int.from_bytes(body[0:2], 'little')
+            schema = schemas.get(int.from_bytes(body[2:4], 'little'), ('', ''))
+            topic, _ = _mcap_string(body, 4)
+            topics[key] = (topic, schema[0], schema[1])
+        elif opcode == 0x05:  # message
+            key = int.from_bytes(body[0:2], 'little')
+            log_time = int.from_bytes(body[6:14], 'little')
+            rows.append((key, log_time, bytes(body[22:])))
+        elif opcode in (0x02, 0x0F):  # footer, data end: the data section is over
+            return None
+    return None
+
+
+def _mcap_chunk(body: memoryview, complete: bool, topics: dict, rows: list,
+                schemas: dict) -> str | None:
+    if len(body) < 32:
+        return 'cut off inside a chunk header'
+    compression, at = _mcap_string(body, 28)
+    records_size = int.from_bytes(body[at:at + 8], 'little')
+    records = bytes(body[at + 8:at + 8 + records_size])
+    if compression == 'zstd':
+        try:
+            from backports import zstd
+        except ImportError:  # pragma: no cover - Python 3.14 has it built in
+            from compression import zstd
+        try:
+            # A streaming decompressor gives everything before the cut of a partial frame.
+            records = zstd.ZstdDecompressor().decompress(records)
+        except Exception as err:  # noqa: B902 - a damaged frame ends the salvage
+            return f'chunk not decompressible ({err})'
+    elif compression == 'lz4':
+        if not complete:
+            return 'cut off inside an lz4 chunk'
+        from lz4.frame import decompress
+        records = decompress(records)
+    elif compression:
+        return f'unknown chunk compression {compression!r}'
+    inner = _mcap_walk(memoryview(records), topics, rows, schemas)
+    return inner if complete else None
+
+
+def _salvage_mcap(path: Path) -> tuple[dict, list, str | None]:
+    data = path.read_bytes()
+    if not data.startswith(MCAP_MAGIC):
+        return {}, [], 'not an MCAP file (bad magic)'
+    topics: dict[int, tuple[str, str, str]] = {}
+    rows: list[tuple[int, int, bytes]] = []
+    problem = _mcap_walk(memoryview(data)[len(MCAP_MAGIC):], topics, rows, {})
+    return topics, rows, problem
+
+
+def _salvage_sqlite(path: Path) -> tuple[dict, list, str | None]:
+    import sqlite3
+    import tempfile
+    data = path.read_bytes()
+    if not data.startswith(SQLITE_MAGIC) or len(data) < 100:
+        return {}, [], 'not a SQLite file (bad header)'
+    page_size = int.from_bytes(data[16:18], 'big')
+    page_size = 65536 if page_size == 1 else page_size
+    announced = page_size * int.from_bytes(data[28:32], 'big')
+    topics: dict[int, tuple[str, str, str]] = {}
+    rows: list[tuple[int, int, bytes]] = []
+    problem = None
+    with tempfile.TemporaryDirectory(prefix='ekf_slam_salvage_') as tmp:
+        copy = Path(tmp) / path.name
+        # Missing pages read as zeros: SQLite then stops at the first one it needs.
+        copy.write_bytes(data + b'\0' * max(0, announced - len(data)))
+        con = sqlite3.connect(f'file:{copy}?mode=ro', uri=True)
+        try:
+            for key, name, msgtype in con.execute('SELECT id, name, type FROM topics'):
+                topics[int(key)] = (str(name), str(msgtype), '')
+            for key, stamp, raw in con.execute(
+                    'SELECT topic_id, timestamp, data FROM messages ORDER BY id'):
+                if key is None or stamp is None or raw is None:
+                    problem = f'damaged row after {len(rows)} messages'
+                    break
+                rows.append((int(key), int(stamp), bytes(raw)))
+        except sqlite3.DatabaseError as err:
+            problem = f'{err} after {len(rows)} messages'
+        finally:
+            con.close()
+    return topics, rows, problem
+
+
+def _storage_files(path: Path) -> list[Path]:
+    if path.is_file():
+        return [path]
+    return sorted([*path.glob('*.mcap'), *path.glob('*.db3')])
+
+
+def _connections(reader: Reader, topic: str, msgtype: str, what: str, *,
+                 required: bool) -> list[Connection]:
+    """Return the connections of ``topic``, checking their message type."""
+    found = [c for c in reader.connections if c.topic == topic]
+    if not found:
+        available = ', '.join(sorted({f'{c.topic} ({c.msgtype})' for c in reader.connections}))
+        message = (f'the bag has no {what} topic {topic!r} (topics: {available or "none"}); '
+                   f'set the parameter with -p if it is recorded under another name')
+        if required:
+            raise ReplayError(message)
+        LOG.warning('%s', message)
+        return []
+    wrong = [c for c in found if c.msgtype != msgtype]
+    if wrong:
+        message = (f'{what} topic {topic!r} has message type {wrong[0].msgtype!r}, '
+                   f'expected {msgtype!r}')
+        if required or len(wrong) == len(found):
+            if required:
+                raise ReplayError(message)
+            LOG.warning('%s; topic ignored', message)
+            return []
+        LOG.warning('%s; those connections are ignored', message)
+    return [c for c in found if c.msgtype == msgtype]
+
+
+# ---------------------------------------------------------------------------------------------
+# output.mcap
+
+def _node_topic(name: str) -> str:
+    return f'/{NODE_NAME}/{name}'
+
+
+def _state_bytes(filt: Any) -> int:
+    """Return the approximate size (bytes) of the filter's ``~/state`` message."""
+    n = int(np.asarray(filt.x).size)
+    return 8 * (n + n * n + (n - 3) // 2)
+
+
+class OutputBag:
+    """
+    Writes the node's published topics into a single-file MCAP rosbag2 (``output.mcap``).
+
+    Messages are built with the adapters' builders (real rclpy messages, as the node publishes
+    them) and serialised with ``rclpy.serialization.serialize_message``; record times are the
+    input bag's record times of the scans, so the output plays back in step with the input.
+    """
+
+    TOPICS = {
+        'pose': 'geometry_msgs/msg/PoseWithCovarianceStamped',
+        'odometry': 'nav_msgs/msg/Odometry',
+        'path': 'nav_msgs/msg/Path',
+        'landmarks': 'visualization_msgs/msg/MarkerArray',
+        'state': 'std_msgs/msg/Float64MultiArray',
+    }
+
+    def __init__(self, path: Path, *, map_frame: str, base_frame: str,
+                 state_period: float, landmarks_period: float,
+                 path_max_length: int = 10000) -> None:
+        """
+        Open the writer on a temporary folder next to ``path``.
+
+        Parameters
+        ----------
+        path : Path
+            Final file, e.g. ``DIR/output.mcap``.
+        map_frame, base_frame : str
+            Frames of the estimates.
+        state_period, landmarks_period : float
+            Data time (s) between two state messages and two landmark marker arrays (the
+            node's ``state_publish_period`` and ``landmarks_publish_period``).
+        path_max_length : int
+            Longest path written (the newest poses), as the node's ``path_max_length``.
+
+        """
+        from rclpy.serialization import serialize_message
+        self._serialize = serialize_message
+        self.path = Path(path)
+        self._tmp = self.path.parent / f'.{self.path.name}.partial'
+        if self._tmp.exists():
+            shutil.rmtree(self._tmp)
+        if self.path.exists():
+            self.path.unlink()
+        self._writer = Writer(self._tmp, version=9, storage_plugin=StoragePlugin.MCAP)
+        # zstd chunks, as ros2 bag record writes them by default; readers decompress them.
+        self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        self._writer.open()
+        store = get_typestore(Stores.ROS2_JAZZY)
+        self._conn = {name: self._writer.add_connection(_node_topic(name), msgtype,
+                                                        typestore=store)
+                      for name, msgtype in self.TOPICS.items()}
+        self.counts: Counter = Counter()
+        self._map_frame = map_frame
+        self._base_frame = base_frame
+        self._node_period = {'state': float(state_period),
+                             'landmarks': float(landmarks_period)}
+        self._period = dict(self._node_period)
+        self._due: dict[str, float] = {}
+        self._markers = adapters.LandmarkMarkers()
+        self._previous: tuple[float, np.ndarray] | None = None
+        self._path_max_length = int(path_max_length)
+        self._last_ns = 0
+        self._closed = False
+        self.broken = False
+
+    def _write(self, name: str, msg: Any, record_ns: int) -> None:
+        self._writer.write(self._conn[name], record_ns, self._serialize(msg))
+        self.counts[name] += 1
+
+    def add_scan(self, result: Any, filt: Any, record_ns: int) -> None:
+        """
+        Write the pose and odometry of a processed scan, and the map when due.
+
+        Parameters
+        ----------
+        result : ScanResult
+            The scan's result.
+        filt : EkfSlam
+            The filter after the scan.
+        record_ns : int
+            Record time (ns) of the scan in the input bag.
+
+        """
+        self._last_ns = max(self._last_ns, int(record_ns))
+        record_ns = self._last_ns
+        a = adapters
+        self._write('pose', a.pose_msg(result, self._map_frame), record_ns)
+        # ~/odometry carries the twist between consecutive scans, as the node computes it.
+        twist = None
+        previous = self._previous
+        if previous is not None and result.stamp > previous[0]:
+            twist = relative_pose(previous[1], result.pose) / (result.stamp - previous[0])
+        self._previous = (float(result.stamp), np.asarray(result.pose, dtype=float))
+        self._write('odometry', a.odometry_msg(result, self._map_frame, self._base_frame,
+                                               twist=twist), record_ns)
+        # Periodic topics on the data clock, as the node's timers run on the bag's sim time.
+        for name in ('landmarks', 'state'):
+            due = self._due.get(name)
+            if due is not None and result.stamp < due:
+                continue
+            self._due[name] = result.stamp + self._period[name]
+            if name == 'landmarks':
+                self._write(name, self._markers.build(filt, self._map_frame, result.stamp),
+                            record_ns)
+            elif _state_bytes(filt) <= STATE_MAX_BYTES:
+                self._write(name, a.state_msg(filt), record_ns)
+
+    def set_duration(self, duration_s: float) -> None:
+        """
+        Stretch the periods of the big periodic topics so a long bag keeps a small output.
+
+        The state (with its full covariance) and the landmark markers grow with the map; at
+        the node's periods a long run would give an output far larger than its input. They
+        are written at most :data:`OUTPUT_BUDGET` times each (and once more at the end).
+
+        Parameters
+        ----------
+        duration_s : float
+            Data duration (s) of the input bag.
+
+        """
+        for name, period in self._node_period.items():
+            self._period[name] = max(period, float(duration_s) / OUTPUT_BUDGET[name])
+
+    @property
+    def last_ns(self) -> int:
+        """Return the latest record time (ns) written so far."""
+        return self._last_ns
+
+    def add_raw(self, name: str, raw: bytes, record_ns: int) -> None:
+        """Write an already serialised message (received over DDS) on topic ``name``."""
+        self._last_ns = max(self._last_ns, int(record_ns))
+        self._writer.write(self._conn[name], self._last_ns, raw)
+        self.counts[name] += 1
+
+    def finish(self, run: ReplayRun, filt: Any | None) -> None:
+        """
+        Write the final path, landmarks and state, close, and move the file in place.
+
+        Parameters
+        ----------
+        run : ReplayRun
+            Provides the estimated path.
+        filt : EkfSlam or None
+            The final filter (None over DDS, where the node's last messages were recorded).
+
+        """
+        if self._closed:
+            return
+        if self.broken:
+            self.close()
+            return
+        a = adapters
+        record_ns = self._last_ns
+        stamp = run.stamps[-1] if run.stamps else 0.0
+        if run.stamps:
+            keep = self._path_max_length
+            self._write('path', a.path_msg(run.stamps[-keep:], np.asarray(run.poses[-keep:]),
+                                           self._map_frame), record_ns)
+        if filt is not None:
+            self._write('landmarks', self._markers.build(filt, self._map_frame, stamp),
+                        record_ns)
+            if _state_bytes(filt) <= FINAL_STATE_MAX_BYTES:
+                self._write('state', a.state_msg(filt), record_ns)
+            else:
+                LOG.info('final state (%.0f MB) left out of %s', _state_bytes(filt) / 1e6,
+                         self.path)
+        self.close()
+
+    def close(self) -> None:
+        """Close the writer and move the storage file to :attr:`path`."""
+        if self._closed:
+            return
+        self._closed = True
+        self._writer.close()
+        files = list(self._tmp.glob('*.mcap'))
+        if files:
+            files[0].replace(self.path)
+        shutil.rmtree(self._tmp, ignore_errors=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# In-process replay
+
+class _WarningLog:
+    """Drains pipeline warnings into :mod:`logging`, loud for the first few of each kind."""
+
+    def __init__(self, counts: Counter) -> None:
+        self.counts = counts
+
+    def log(self, warnings: Sequence[Any]) -> None:
+        for w in warnings:
+            self.counts[w.kind] += 1
+            n = self.counts[w.kind]
+            if n <= WARNINGS_LOGGED_PER_KIND:
+                suffix = (' (further warnings of this kind are logged at DEBUG level)'
+                          if n == WARNINGS_LOGGED_PER_KIND else '')
+                LOG.warning('[%s] %s%s', w.kind, w.message, suffix)
+            else:
+                LOG.debug('[%s] %s', w.kind, w.message)
+
+
+ASSOCIATION_KEYS = ('matched', 'new', 'dropped_ambiguous', 'dropped_near', 'rejected',
+                    'rejected_extent', 'ignored_small', 'merged', 'candidates_added',
+                    'candidates_confirmed', 'candidates_expired')
+"""Keys of the report's ``associations`` counts (totals over the processed scans)."""
+
+# Report key -> (UpdateReport attribute, whether it is a list whose length counts).
+_ASSOCIATION_FIELDS = {
+    'matched': ('matched', True), 'new': ('new_landmarks', True),
+    'dropped_ambiguous': ('dropped_ambiguous', True), 'dropped_near': ('dropped_near', True),
+    'rejected': ('unmatched', True), 'rejected_extent': ('rejected_extent', False),
+    'ignored_small': ('ignored_small', True), 'merged': ('merged', True),
+    'candidates_added': ('candidates_added', False),
+    'candidates_confirmed': ('candidates_confirmed', False),
+    'candidates_expired': ('candidates_expired', False),
+}
+
+
+def _association_counts(report: Any) -> dict[str, int]:
+    """Return the association outcome of one update (core.ekf.UpdateReport) as counts."""
+    out = {}
+    for key, (attr, is_list) in _ASSOCIATION_FIELDS.items():
+        value = getattr(report, attr, None)
+        if value is not None:
+            out[key] = len(value) if is_list else int(value)
+    return out
+
+
+def _progress(total: int, enabled: bool | None) -> Any:
+    """Return a tqdm bar on a terminal (or when forced), else a no-op stand-in."""
+    if enabled is None:
+        enabled = sys.stderr.isatty()
+    if enabled:
+        try:
+            from tqdm import tqdm
+            return tqdm(total=total, unit='msg', mininterval=0.5, leave=False,
+                        desc='replay')
+        except ImportError:  # pragma: no cover - tqdm is a dependency
+            pass
+
+    class _NoBar:
+        def update(self, n: int = 1) -> None:
+            pass
+
+        def close(self) -> None:
+            pass
+    return _NoBar()
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """The connections to read and what each one is."""
+
+    connections: list[Connection]
+    kind: dict[int, str]
+    topics: dict[str, str | None]
+    total: int
+
+
+def _plan(reader: Reader, config: Any) -> _Plan:
+    """Choose the scan, control and ground-truth connections for ``config``."""
+    scans = _connections(reader, config.scan_topic, SCAN_TYPE, 'scan', required=True)
+    if config.control_source == 'odom':
+        control = _connections(reader, config.odom_topic, ODOMETRY_TYPE, 'odometry',
+                               required=False)
+        control_topic, control_kind = config.odom_topic, 'odom'
+    else:
+        control = _connections(reader, config.joint_states_topic, JOINT_STATE_TYPE,
+                               'joint states', required=False)
+        control_topic, control_kind = config.joint_states_topic, 'joints'
+    truth_topic = config.ground_truth_topic
+    truth = [c for c in reader.connections
+             if truth_topic and c.topic == truth_topic and c.msgtype == ODOMETRY_TYPE]
+    if truth and truth_topic == control_topic:
+        truth = []
+    kind = {c.id: 'scan' for c in scans}
+    kind.update({c.id: control_kind for c in control})
+    kind.update({c.id: 'truth' for c in truth})
+    connections = [*scans, *control, *truth]
+    return _Plan(connections=connections, kind=kind,
+                 topics={'scan': config.scan_topic,
+                         'control': control_topic if control else None,
+                         'ground_truth': truth_topic if truth else None},
+                 total=sum(c.msgcount for c in connections))
+
+
+def _bag_duration_s(reader: Any) -> float:
+    try:
+        return max(0.0, 1e-9 * float(reader.duration))
+    except Exception:  # noqa: B902 - a damaged bag may not know its duration
+        return 0.0
+
+
+def load_map_file(pipeline: Any, config: Any) -> bool:
+    """
+    Load ``map_file`` into the filter at start, as the node does.
+
+    Parameters
+    ----------
+    pipeline : SlamPipeline
+        The fresh pipeline.
+    config : NodeConfig
+        Gives ``map_file`` (empty: nothing to load) and the mode.
+
+    Returns
+    -------
+    bool
+        Whether a map was loaded.
+
+    Raises
+    ------
+    ReplayError
+        When the file exists but cannot be read.
+
+    """
+    if not config.map_file:
+        return False
+    path = Path(config.map_file).expanduser()
+    if not path.exists():
+        LOG.log(logging.WARNING if config.mode == 'localization' else logging.INFO,
+                'map_file %s does not exist yet: starting with an empty map', path)
+        return False
+    try:
+        pipeline.filter.load_map_dict(mapfile.load_map(path))
+    except (OSError, ValueError) as err:
+        raise ReplayError(f'cannot load map_file {str(path)!r}: {err}') from err
+    LOG.info('loaded %d landmarks from %s', pipeline.filter.num_landmarks, path)
+    return True
+
+
+def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None,
+                      progress: bool | None = None,
+                      on_result: Callable[[Any], None] | None = None) -> tuple[ReplayRun, Any]:
+    """
+    Replay ``bag`` through the pipeline in this process.
+
+    Parameters
+    ----------
+    bag : Path
+        The rosbag2 bag.
+    config : NodeConfig
+        From :func:`ekf_slam_ros.params.build_config` (topics, control source, SLAM config).
+    output : OutputBag, optional
+        Receives the published messages.
+    progress : bool, optional
+        Force the progress bar on or off (default: on a terminal only).
+    on_result : callable, optional
+        Called with each ScanResult.
+
+    Returns
+    -------
+    run : ReplayRun
+        What was processed; reader errors mid-bag are in ``run.errors``.
+    pipeline : SlamPipeline
+        The pipeline at the end (its filter holds the map).
+
+    Raises
+    ------
+    ReplayError
+        When the bag cannot be opened or has no scan topic of the right type.
+
+    """
+    run = ReplayRun(bag=Path(bag), storage=_storage_name(Path(bag)))
+    run.associations.update(dict.fromkeys(ASSOCIATION_KEYS, 0))
+    pipeline = SlamPipeline(config.slam)
+    load_map_file(pipeline, config)
+    reader, damage = open_bag(Path(bag))
+    if damage:
+        run.error(damage)
+    try:
+        plan = _plan(reader, config)
+        run.topics = plan.topics
+        if plan.total == 0:
+            run.error(f'bag {bag} holds no message on the scan/control topics')
+        if output is not None:
+            output.set_duration(_bag_duration_s(reader))
+        _run_loop(reader, plan, config, pipeline, run, output, progress, on_result)
+    finally:
+        try:
+            reader.close()
+        except Exception:  # noqa: B902 - a broken storage may fail to close; nothing to do
+            pass
+    filt = pipeline.filter
+    run.landmarks = int(filt.num_landmarks)
+    run.candidates_expired = int(run.associations['candidates_expired'])
+    run.segments = np.asarray(filt.segments(), dtype=float).reshape(-1, 2, 2)
+    run.scans_skipped.update(pipeline.skipped)
+    return run, pipeline
+
+
+def _run_loop(reader: Reader, plan: _Plan, config: Any, pipeline: Any, run: ReplayRun,
+              output: OutputBag | None, progress: bool | None,
+              on_result: Callable[[Any], None] | None) -> None:
+    """Read the planned connections in record order and feed the pipeline."""
+    store = get_typestore(Stores.ROS2_JAZZY)
+    deserialize = store.deserialize_cdr
+    kind_of = plan.kind
+    left, right = config.left_wheel_joint, config.right_wheel_joint
+    # Bound once: the loop runs per message.
+    scan_input, wheel_sample = adapters.scan_input, adapters.wheel_sample
+    feed_wheels, odom_pose = adapters.feed_wheels, adapters.odom_pose
+    warnings = _WarningLog(run.warnings)
+    counts = run.message_counts
+    bar = _progress(plan.total, progress)
+    pending = 0
+    topic_of = {c.id: c.topic for c in plan.connections}
+    start = time.perf_counter()
+    try:
+        for conn, record_ns, raw in reader.messages(connections=plan.connections):
+            pending += 1
+            if pending >= 200:
+                bar.update(pending)
+                pending = 0
+            kind = kind_of[conn.id]
+            counts[topic_of[conn.id]] += 1
+            if run.first_record_ns is None:
+                run.first_record_ns = record_ns
+            run.last_record_ns = record_ns
+            if kind == 'scan':
+                run.scans_read += 1
+            try:
+                msg = deserialize(raw, conn.msgtype)
+            except Exception as err:  # noqa: B902 - a corrupt message is skipped, not fatal
+                _bad_message(run, warnings, kind, conn, record_ns, err)
+                continue
+            try:
+                if kind == 'scan':
+                    result = pipeline.process_scan(scan_input(msg))
+                    if result is not None:
+                        _record(run, result, pipeline, output, record_ns, on_result)
+                elif kind == 'joints':
+                    reading = wheel_sample(msg, left, right)
+                    if reading.sample is not None:
+                        feed_wheels(pipeline, reading.sample)
+                    else:
+                        warnings.log([_Warning(reading.kind, reading.problem)])
+                elif kind == 'odom':
+                    stamp, pose = odom_pose(msg)
+                    pipeline.add_odometry(stamp, pose)
+                else:
+                    stamp, pose = odom_pose(msg)
+                    run.gt_stamps.append(stamp)
+                    run.gt_poses.append(pose)
+            except Exception as err:  # noqa: B902 - never lose the run to one odd message
+                _bad_message(run, warnings, kind, conn, record_ns, err)
+                continue
+            drained = pipeline.drain_warnings()
+            if drained:
+                warnings.log(drained)
+    except Exception as err:  # noqa: B902 - a truncated/corrupt storage ends the read early
+        run.error(f'reading {run.bag} stopped after {sum(counts.values())} messages: '
+                  f'{type(err).__name__}: {err}; the outputs hold what was processed')
+    finally:
+        warnings.log(pipeline.drain_warnings())
+        bar.update(pending)
+        bar.close()
+        run.wall_s = time.perf_counter() - start
+
+
+@dataclass(frozen=True)
+class _Warning:
+    kind: str
+    message: str
+
+
+def _bad_message(run: ReplayRun, warnings: _WarningLog, kind: str, conn: Connection,
+                 record_ns: int, err: Exception) -> None:
+    if kind == 'scan':
+        run.scans_skipped['message_unreadable'] += 1
+    warnings.log([_Warning('message_unreadable',
+                           f'{conn.topic} message at record time {record_ns * 1e-9:.6f} s '
+                           f'could not be read ({type(err).__name__}: {err}); skipped')])
+
+
+def _record(run: ReplayRun, result: Any, pipeline: Any, output: OutputBag | None,
+            record_ns: int, on_result: Callable[[Any], None] | None) -> None:
+    run.stamps.append(float(result.stamp))
+    run.poses.append(np.asarray(result.pose, dtype=float))
+    run.odom_stamps.append(float(result.stamp))
+    run.odom_poses.append(np.asarray(result.odom_pose, dtype=float))
+    run.step_ms.append(float(result.step_ms))
+    run.extract_ms.append(float(result.extract_ms))
+    run.associations.update(_association_counts(result.report))
+    if output is not None and not output.broken:
+        try:
+            output.add_scan(result, pipeline.filter, record_ns)
+        except Exception as err:  # noqa: B902 - the replay goes on without output.mcap
+            output.broken = True
+            run.error(f'output.mcap: writing failed ({type(err).__name__}: {err}); no more '
+                      'messages are written to it')
+    if on_result is not None:
+        on_result(result)
+
+
+# ---------------------------------------------------------------------------------------------
+# Over DDS: the real node in a subprocess
+
+DDS_DISCOVERY_TIMEOUT = 30.0
+"""Longest wall time (s) to wait for the node's topics to be matched."""
+
+DDS_IDLE_TIMEOUT = 3.0
+"""After the last message, wait until no pose arrived for this long (s)."""
+
+DDS_DRAIN_TIMEOUT = 60.0
+"""Longest wall time (s) to wait for the node to publish its last poses."""
+
+
+def _node_command() -> list[str]:
+    """Return the command that starts ``ekf_slam_node`` of this installation."""
+    beside = Path(sys.executable).parent / 'ekf_slam_node'
+    if beside.is_file():
+        return [str(beside)]
+    found = shutil.which('ekf_slam_node')
+    if found:
+        return [found]
+    return [sys.executable, '-m', 'ekf_slam_ros.node']
+
+
+def _node_params_file(path: Path, values: Mapping[str, object], out_dir: Path) -> None:
+    """Write the params file of the node: the replay's values, sim time, map file in DIR."""
+    node_values = dict(values)
+    node_values['use_sim_time'] = True
+    target = out_dir / 'map.yaml'
+    given = str(values.get('map_file') or '')
+    if given and Path(given).expanduser().is_file():
+        # The node loads map_file at start and ~/save_map writes it: work on a copy in DIR so
+        # the user's map is read, never overwritten.
+        if Path(given).expanduser().resolve() != target.resolve():
+            shutil.copyfile(Path(given).expanduser(), target)
+    elif target.exists():
+        target.unlink()  # a stale map of an earlier run must not be loaded
+    node_values['map_file'] = str(target)
+    path.write_text(yaml.safe_dump({f'/{NODE_NAME}': {'ros__parameters': node_values}},
+                                   sort_keys=True), encoding='utf-8')
+
+
+def _dead_reckoning(config: Any) -> tuple[Any, Callable[[Any], np.ndarray | None]]:
+    """
+    Return a control-only pipeline and a function giving its odom pose at a scan.
+
+    The node publishes the dead reckoning only through TF (map → odom); the replay computes it
+    from the same control stream with the same pipeline code: every scan is fed with all beams
+    set to no return, so the filter only predicts.
+    """
+    pipeline = SlamPipeline(config.slam)
+
+    def at_scan(scan: Any) -> np.ndarray | None:
+        empty = ScanInput(stamp=scan.stamp, ranges=np.full(np.asarray(scan.ranges).size, np.inf),
+                          angle_min=scan.angle_min, angle_increment=scan.angle_increment,
+                          range_min=scan.range_min, range_max=scan.range_max,
+                          frame_id=scan.frame_id)
+        result = pipeline.process_scan(empty)
+        pipeline.drain_warnings()
+        return None if result is None else np.asarray(result.odom_pose, dtype=float)
+    return pipeline, at_scan
+
+
+def replay_over_dds(bag: Path, out_dir: Path, *, values: Mapping[str, object], config: Any,
+                    rate: float, output: OutputBag | None = None,
+                    progress: bool | None = None) -> ReplayRun:
+    """
+    Play ``bag`` to the real node over DDS and record what it publishes.
+
+    The node (``ekf_slam_node``) runs as a subprocess with the same parameters and
+    ``use_sim_time``; ``/clock`` follows the bag's record times. ROS_DOMAIN_ID and
+    ROS_AUTOMATIC_DISCOVERY_RANGE are the caller's, passed through unchanged.
+
+    Parameters
+    ----------
+    bag : Path
+        The rosbag2 bag.
+    out_dir : Path
+        Output folder; the node saves ``map.yaml`` there through ``~/save_map``, and its log
+        goes to ``node.log``.
+    values : mapping
+        Every parameter value (written to the node's params file).
+    config : NodeConfig
+        The same values, validated.
+    rate : float
+        Real-time factor of the playback.
+    output : OutputBag, optional
+        Receives the node's messages (pose, odometry, landmarks, state, final path).
+    progress : bool, optional
+        Force the progress bar on or off.
+
+    Returns
+    -------
+    ReplayRun
+        What the node published; ``step_ms`` is empty (the node's own timing is in its
+        diagnostics, copied to ``node_diagnostics``).
+
+    Raises
+    ------
+    ReplayError
+        When the bag cannot be read, rclpy is missing, or the node does not come up.
+
+    """
+    try:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.serialization import deserialize_message
+    except ImportError as err:
+        raise ReplayError(f'--over-dds needs rclpy: {err}') from err
+    from builtin_interfaces.msg import Time
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from nav_msgs.msg import Odometry, Path as PathMsg
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import JointState, LaserScan
+    from std_msgs.msg import Float64MultiArray
+    from std_srvs.srv import Trigger
+    from visualization_msgs.msg import MarkerArray
+
+    run = ReplayRun(bag=Path(bag), mode='over_dds', storage=_storage_name(Path(bag)))
+    reader, damage = open_bag(Path(bag))
+    if damage:
+        run.error(damage)
+    try:
+        plan = _plan(reader, config)
+    except ReplayError:
+        reader.close()
+        raise
+    run.topics = plan.topics
+    store = get_typestore(Stores.ROS2_JAZZY)
+    params_path = out_dir / '.node_params.yaml'
+    _node_params_file(params_path, values, out_dir)
+    log_path = out_dir / 'node.log'
+    command = [*_node_command(), '--ros-args', '--params-file', str(params_path)]
+    LOG.info('starting the node: %s', ' '.join(command))
+    log_file = log_path.open('w', encoding='utf-8')
+    proc = subprocess.Popen(command, stdout=log_file, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL, env=dict(os.environ))
+    context = rclpy.Context()
+    node = executor = spinner = None
+    scans_sent = 0
+    try:
+        rclpy.init(context=context)
+        node = rclpy.create_node('ekf_slam_replay_player', context=context)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        spinner = threading.Thread(target=executor.spin, daemon=True)
+        lock = threading.Lock()
+        latest: dict[str, Any] = {}
+        clock_ns = [0]
+        last_pose_wall = [time.monotonic()]
+
+        def on_pose(raw: bytes) -> None:
+            msg = deserialize_message(raw, PoseWithCovarianceStamped)
+            p = msg.pose.pose
+            stamp = adapters.stamp_to_sec(msg.header.stamp)
+            with lock:
+                run.stamps.append(stamp)
+                run.poses.append(np.array([p.position.x, p.position.y,
+                                           adapters.yaw_from_quaternion(p.orientation)]))
+                last_pose_wall[0] = time.monotonic()
+                if output is not None:
+                    output.add_raw('pose', raw, max(clock_ns[0], int(round(stamp * 1e9))))
+
+        def keep(name: str, record: bool) -> Callable[[bytes], None]:
+            def callback(raw: bytes) -> None:
+                with lock:
+                    latest[name] = raw
+                    if record and output is not None:
+                        output.add_raw(name, raw, clock_ns[0])
+            return callback
+
+        def on_diagnostics(msg: Any) -> None:
+            for status in msg.status:
+                if status.hardware_id.rstrip('/').endswith(NODE_NAME) or 'EKF SLAM' in status.name:
+                    with lock:
+                        latest['diagnostics'] = {kv.key: kv.value for kv in status.values}
+
+        def topic(name: str) -> str:
+            return f'/{NODE_NAME}/{name}'
+
+        node.create_subscription(PoseWithCovarianceStamped, topic('pose'), on_pose, 1000,
+                                 raw=True)
+        node.create_subscription(Odometry, topic('odometry'), keep('odometry', True), 1000,
+                                 raw=True)
+        node.create_subscription(PathMsg, topic('path'), keep('path', False), 5, raw=True)
+        node.create_subscription(MarkerArray, topic('landmarks'), keep('landmarks', True), 100,
+                                 raw=True)
+        node.create_subscription(Float64MultiArray, topic('state'), keep('state', True), 100,
+                                 raw=True)
+        node.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, 10)
+        clock_pub = node.create_publisher(Clock, '/clock', 10)
+        types = {'scan': LaserScan, 'joints': JointState, 'odom': Odometry}
+        topics_by_kind = {'scan': config.scan_topic, 'joints': config.joint_states_topic,
+                          'odom': config.odom_topic}
+        pubs = {kind: node.create_publisher(types[kind], topics_by_kind[kind], 1000)
+                for kind in set(plan.kind.values()) if kind in types}
+        save_client = node.create_client(Trigger, topic('save_map'))
+        spinner.start()
+        dead_reckoning, odom_at = _dead_reckoning(config)
+        odom_by_stamp: dict[float, np.ndarray] = {}
+        _wait_for_node(proc, pubs, node, log_path)
+        bar = _progress(plan.total, progress)
+        start = time.perf_counter()
+        wall0 = time.monotonic()
+        first_ns: int | None = None
+        try:
+            for conn, record_ns, raw in reader.messages(connections=plan.connections):
+                kind = plan.kind[conn.id]
+                if first_ns is None:
+                    first_ns = record_ns
+                    run.first_record_ns = record_ns
+                run.last_record_ns = record_ns
+                run.message_counts[conn.topic] += 1
+                delay = wall0 + (record_ns - first_ns) * 1e-9 / rate - time.monotonic()
+                if delay > 0.0:
+                    time.sleep(delay)
+                if proc.poll() is not None:
+                    run.error(f'the node exited with status {proc.returncode} during the '
+                              f'replay; see {log_path}')
+                    break
+                clock_ns[0] = max(clock_ns[0], record_ns)
+                clock_pub.publish(Clock(clock=Time(sec=record_ns // 1_000_000_000,
+                                                   nanosec=record_ns % 1_000_000_000)))
+                try:
+                    msg = store.deserialize_cdr(raw, conn.msgtype)
+                except Exception as err:  # noqa: B902 - same policy as in-process
+                    _bad_message(run, _WarningLog(run.warnings), kind, conn, record_ns, err)
+                    continue
+                if kind == 'truth':
+                    stamp, pose = adapters.odom_pose(msg)
+                    run.gt_stamps.append(stamp)
+                    run.gt_poses.append(pose)
+                    continue
+                pubs[kind].publish(bytes(raw))
+                if kind == 'scan':
+                    scans_sent += 1
+                    scan = adapters.scan_input(msg)
+                    odom = odom_at(scan)
+                    if odom is not None:
+                        odom_by_stamp[round(scan.stamp, 6)] = odom
+                elif kind == 'joints':
+                    reading = adapters.wheel_sample(msg, config.left_wheel_joint,
+                                                    config.right_wheel_joint)
+                    if reading.sample is not None:
+                        adapters.feed_wheels(dead_reckoning, reading.sample)
+                else:
+                    dead_reckoning.add_odometry(*adapters.odom_pose(msg))
+                bar.update(1)
+        except Exception as err:  # noqa: B902 - a truncated storage ends the playback early
+            run.error(f'reading {run.bag} stopped: {type(err).__name__}: {err}; the outputs '
+                      'hold what the node published until then')
+        finally:
+            bar.close()
+        run.scans_read = scans_sent
+        # Let the node finish the scans in its queue.
+        deadline = time.monotonic() + DDS_DRAIN_TIMEOUT
+        while time.monotonic() < deadline:
+            with lock:
+                done = len(run.stamps) >= scans_sent
+                idle = time.monotonic() - last_pose_wall[0]
+            if done or idle > DDS_IDLE_TIMEOUT:
+                break
+            time.sleep(0.05)
+        run.wall_s = time.perf_counter() - start
+        time.sleep(0.3)  # the last periodic messages and diagnostics
+        _save_map_over_dds(save_client, run, Trigger)
+    finally:
+        try:
+            reader.close()
+        except Exception:  # noqa: B902
+            pass
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        log_file.close()
+        if executor is not None:
+            executor.shutdown(timeout_sec=1.0)
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        if spinner is not None and spinner.is_alive():
+            spinner.join(timeout=2.0)
+        params_path.unlink(missing_ok=True)
+
+    with lock:
+        _finish_dds_run(run, latest, odom_by_stamp, scans_sent, output, deserialize_message)
+    return run
+
+
+def _wait_for_node(proc: Any, pubs: Mapping[str, Any], node: Any, log_path: Path) -> None:
+    """Wait until the node subscribes to every input and publishes its pose."""
+    deadline = time.monotonic() + DDS_DISCOVERY_TIMEOUT
+    pose_topic = f'/{NODE_NAME}/pose'
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            tail = log_path.read_text(encoding='utf-8', errors='replace')[-2000:]
+            raise ReplayError(f'the node exited with status {proc.returncode} before the '
+                              f'replay started:\n{tail}')
+        matched = all(pub.get_subscription_count() > 0 for pub in pubs.values())
+        if matched and node.count_publishers(pose_topic) > 0:
+            time.sleep(0.5)  # discovery of the remaining endpoints (clock, outputs)
+            return
+        time.sleep(0.05)
+    raise ReplayError(f'the node did not subscribe to the inputs within '
+                      f'{DDS_DISCOVERY_TIMEOUT:.0f} s (check ROS_DOMAIN_ID and '
+                      f'ROS_AUTOMATIC_DISCOVERY_RANGE; node log: {log_path})')
+
+
+def _save_map_over_dds(client: Any, run: ReplayRun, trigger: Any) -> None:
+    if not client.wait_for_service(timeout_sec=5.0):
+        run.error('the node offers no ~/save_map service: map.yaml not written')
+        return
+    future = client.call_async(trigger.Request())
+    deadline = time.monotonic() + 10.0
+    while not future.done() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    response = future.result() if future.done() else None
+    if response is None or not response.success:
+        run.error('~/save_map failed: '
+                  + (response.message if response is not None else 'no answer in 10 s'))
+        return
+    run.map_written = True
+
+
+def _finish_dds_run(run: ReplayRun, latest: Mapping[str, Any],
+                    odom_by_stamp: Mapping[float, np.ndarray], scans_sent: int,
+                    output: OutputBag | None, deserialize: Callable) -> None:
+    """Fill the map, counts and dead reckoning of a DDS run from the node's last messages."""
+    from std_msgs.msg import Float64MultiArray
+    from visualization_msgs.msg import Marker, MarkerArray
+    for stamp in run.stamps:
+        pose = odom_by_stamp.get(round(stamp, 6))
+        if pose is not None:
+            run.odom_stamps.append(stamp)
+            run.odom_poses.append(pose)
+    if 'state' in latest:
+        _, _, ids = adapters.parse_state_msg(deserialize(latest['state'], Float64MultiArray))
+        run.landmarks = int(ids.size)
+    if 'landmarks' in latest:
+        markers = deserialize(latest['landmarks'], MarkerArray)
+        segments = [[(p.x, p.y) for p in m.points] for m in markers.markers
+                    if m.ns == adapters.LANDMARK_NAMESPACE and m.action == Marker.ADD
+                    and m.type == Marker.LINE_LIST and len(m.points) == 2]
+        run.segments = np.asarray(segments, dtype=float).reshape(-1, 2, 2)
+    diagnostics = latest.get('diagnostics', {})
+    run.node_diagnostics = dict(diagnostics)
+
+    def number(key: str) -> int:
+        try:
+            return int(float(diagnostics.get(key, 0)))
+        except ValueError:
+            return 0
+    run.associations.update({
+        'matched': number('matched (total)'), 'new': number('new landmarks (total)'),
+        'dropped_ambiguous': number('dropped ambiguous (total)'),
+        'rejected_extent': number('rejected by extent (total)'),
+        'candidates_expired': number('candidates expired (total)')})
+    run.candidates_expired = number('candidates expired (total)')
+    for key in diagnostics:
+        if key.startswith('skipped: '):
+            run.scans_skipped[key[len('skipped: '):]] += number(key)
+        elif key.startswith('problem: '):
+            run.warnings[key[len('problem: '):]] += number(key)
+    missing = scans_sent - run.scans_processed - sum(run.scans_skipped.values())
+    if missing > 0:
+        run.scans_skipped['not_received'] += missing
+    if output is not None:
+        if 'path' in latest:
+            output.add_raw('path', latest['path'], output.last_ns)
+        output.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# Outputs
+
+def _percentiles(values: Sequence[float]) -> dict[str, float | None]:
+    if not values:
+        return {f'p{p}': None for p in PERCENTILES} | {'max': None}
+    arr = np.asarray(values, dtype=float)
+    out: dict[str, float | None] = {f'p{p}': round(float(np.percentile(arr, p)), 4)
+                                    for p in PERCENTILES}
+    out['max'] = round(float(arr.max()), 4)
+    return out
+
+
+def _finite_or_none(value: float) -> float | None:
+    return float(value) if value is not None and math.isfinite(value) else None
+
+
+def _relation_summary(score: Any) -> dict[str, float | int | None]:
+    return {
+        'translation_mean_m': _finite_or_none(score.translation_mean),
+        'translation_std_m': _finite_or_none(score.translation_std),
+        'rotation_mean_deg': _finite_or_none(score.rotation_mean_deg),
+        'rotation_std_deg': _finite_or_none(score.rotation_std_deg),
+        'count': int(score.n_scored),
+        'skipped': int(score.n_skipped),
+    }
+
+
+def relations_file_for(bag: Path) -> Path | None:
+    """Return ``<bag>.relations`` when it sits next to the bag, else None."""
+    bag = Path(bag)
+    candidate = bag.with_name(bag.name + '.relations')
+    if candidate.is_file():
+        return candidate
+    if bag.is_file():
+        candidate = bag.with_suffix('.relations')
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def score_run(run: ReplayRun, relations_path: Path | None) -> dict[str, Any]:
+    """
+    Return the ATE (with ground truth) and relation metric (with relations) of a run.
+
+    Parameters
+    ----------
+    run : ReplayRun
+        The replay.
+    relations_path : Path or None
+        A relations file ``t1 t2 dx dy dz roll pitch dyaw``.
+
+    Returns
+    -------
+    dict
+        Report entries: ``ate_m``, ``ate`` and ``ate_odometry_m`` with ground truth;
+        ``relations`` (estimate and odometry) with relations.
+
+    """
+    out: dict[str, Any] = {}
+    if run.gt_stamps and len(run.stamps) >= 2:
+        gt_stamps, gt_poses = np.asarray(run.gt_stamps), np.asarray(run.gt_poses)
+        try:
+            ate = evaluation.absolute_trajectory_error(
+                np.asarray(run.stamps), np.asarray(run.poses), gt_stamps, gt_poses)
+            out['ate_m'] = ate.rmse
+            out['ate'] = ate.summary()
+            # The ground-truth frame starts on the robot, as the map frame does: without the
+            # best-fit alignment a rotation of the whole map (heading drift before the first
+            # landmarks) shows instead of being aligned away.
+            out['ate_unaligned_m'] = evaluation.absolute_trajectory_error(
+                np.asarray(run.stamps), np.asarray(run.poses), gt_stamps, gt_poses,
+                align=False).rmse
+            odo = evaluation.absolute_trajectory_error(
+                np.asarray(run.odom_stamps), np.asarray(run.odom_poses), gt_stamps, gt_poses)
+            out['ate_odometry_m'] = odo.rmse
+        except ValueError as err:
+            run.error(f'ATE not computed: {err}')
+    if relations_path is not None:
+        try:
+            relations = read_relations(relations_path)
+        except (OSError, ValueError) as err:
+            run.error(f'relations file {relations_path} unreadable: {err}')
+        else:
+            est = evaluation.relation_errors(np.asarray(run.stamps),
+                                             np.asarray(run.poses).reshape(-1, 3), relations)
+            odo = evaluation.relation_errors(np.asarray(run.odom_stamps),
+                                             np.asarray(run.odom_poses).reshape(-1, 3),
+                                             relations)
+            out['relations'] = {'file': str(relations_path),
+                                'estimate': _relation_summary(est),
+                                'odometry': _relation_summary(odo)}
+    return out
+
+
+def build_report(run: ReplayRun, scores: Mapping[str, Any], *,
+                 output_counts: Mapping[str, int] | None = None) -> dict[str, Any]:
+    """
+    Return the ``report.json`` content of a run (see the module docstring for files).
+
+    Parameters
+    ----------
+    run : ReplayRun
+        The replay.
+    scores : mapping
+        From :func:`score_run`.
+    output_counts : mapping, optional
+        Messages written per topic of ``output.mcap``.
+
+    Returns
+    -------
+    dict
+        JSON-ready report.
+
+    """
+    duration = run.data_duration_s
+    report: dict[str, Any] = {
+        'bag': str(run.bag),
+        'mode': run.mode,
+        'storage': run.storage,
+        'topics': dict(run.topics),
+        'messages': dict(sorted(run.message_counts.items())),
+        'scans_read': run.scans_read,
+        'scans_processed': run.scans_processed,
+        'scans_skipped': dict(sorted(run.scans_skipped.items())),
+        'data_duration_s': round(duration, 6),
+        'wall_s': round(run.wall_s, 4),
+        'realtime_factor': (round(duration / run.wall_s, 2)
+                            if run.wall_s > 0.0 and duration > 0.0 else None),
+        'step_ms': _percentiles(run.step_ms),
+        'extract_ms': _percentiles(run.extract_ms),
+        'landmarks': run.landmarks,
+        'candidates_expired': run.candidates_expired,
+        # Over DDS only what the node's diagnostics tell is known; the rest is null.
+        'associations': {key: (int(run.associations[key]) if key in run.associations else None)
+                         for key in ASSOCIATION_KEYS},
+        'warnings': dict(sorted(run.warnings.items())),
+        'errors': list(run.errors),
+    }
+    if run.mode == 'over_dds':
+        report['node_diagnostics'] = dict(run.node_diagnostics)
+    report.update(scores)
+    if output_counts is not None:
+        report['output_messages'] = {_node_topic(k): int(v)
+                                     for k, v in sorted(output_counts.items())}
+    return report
+
+
+def _write_json(path: Path, data: Mapping[str, Any]) -> None:
+    tmp = path.with_name(path.name + '.tmp')
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=False, allow_nan=False) + '\n',
+                   encoding='utf-8')
+    os.replace(tmp, path)
+
+
+def _json_safe(value: Any) -> Any:
+    """Replace NaN/inf (which JSON cannot hold) with None, recursively."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        return _json_safe(value.item())
+    return value
+
+
+def ground_truth_in_map(run: ReplayRun) -> np.ndarray | None:
+    """
+    Return the ground truth expressed in the map frame, anchored at the first scan.
+
+    The map frame is where the filter started, so the true pose at the first processed scan is
+    mapped onto the first estimated pose; the drift that follows stays visible (no best-fit
+    alignment).
+
+    Parameters
+    ----------
+    run : ReplayRun
+        Provides the ground truth (world frame) and the estimate.
+
+    Returns
+    -------
+    (k, 3) ndarray or None
+        [x m, y m, θ rad] in the map frame; None without ground truth or estimate.
+
+    """
+    if not run.gt_poses or not run.stamps:
+        return None
+    gt_stamps = np.asarray(run.gt_stamps, dtype=float)
+    gt = np.asarray(run.gt_poses, dtype=float).reshape(-1, 3)
+    first = int(np.argmin(np.abs(gt_stamps - run.stamps[0])))
+    # T(map <- world) = est_0 ∘ gt_0⁻¹
+    transform = compose_pose(run.poses[0], relative_pose(gt[first], np.zeros(3)))
+    c, s = math.cos(transform[2]), math.sin(transform[2])
+    return np.column_stack([transform[0] + c * gt[:, 0] - s * gt[:, 1],
+                            transform[1] + s * gt[:, 0] + c * gt[:, 1],
+                            gt[:, 2] + transform[2]])
+
+
+def write_outputs(run: ReplayRun, out_dir: Path, *, relations_path: Path | None,
+                  output: OutputBag | None, filt: Any | None, title: str | None = None,
+                  started: float | None = None) -> dict[str, Any]:
+    """
+    Write the trajectories, map, report and plot of a run into ``out_dir``.
+
+    Parameters
+    ----------
+    run : ReplayRun
+        The replay (possibly partial).
+    out_dir : Path
+        Output folder (exists).
+    relations_path : Path or None
+        Relations to score against.
+    output : OutputBag or None
+        Closed here, after the final path and map.
+    filt : EkfSlam or None
+        The final filter (in-process replay); its map is saved to ``map.yaml``.
+    title : str, optional
+        Plot title (default: the bag's name).
+    started : float, optional
+        ``time.perf_counter()`` when the replay started, for ``total_wall_s`` (reading,
+        processing and writing every output).
+
+    Returns
+    -------
+    dict
+        The report written to ``report.json``.
+
+    """
+    out_dir = Path(out_dir)
+    poses = np.asarray(run.poses, dtype=float).reshape(-1, 3)
+    evaluation.write_tum(out_dir / 'trajectory.tum', np.asarray(run.stamps), poses)
+    evaluation.write_tum(out_dir / 'odometry.tum', np.asarray(run.odom_stamps),
+                         np.asarray(run.odom_poses, dtype=float).reshape(-1, 3))
+    if filt is None and not run.map_written:
+        # Nothing (or no node) built a map: an empty one keeps the set of outputs complete.
+        filt_for_map: Any = EkfSlam()
+    else:
+        filt_for_map = filt
+    if filt_for_map is not None:
+        try:
+            mapfile.save_map(out_dir / 'map.yaml', mapfile.filter_map_dict(filt_for_map))
+            run.map_written = run.map_written or filt is not None
+        except Exception as err:  # noqa: B902 - the map must not cost the other outputs
+            run.error(f'map.yaml not written: {type(err).__name__}: {err}')
+    if output is not None:
+        try:
+            output.finish(run, filt)
+        except Exception as err:  # noqa: B902
+            run.error(f'output.mcap not written: {type(err).__name__}: {err}')
+    scores = score_run(run, relations_path)
+    report = build_report(run, scores,
+                          output_counts=output.counts if output is not None else None)
+    try:
+        plot.plot_replay(out_dir / 'replay.png', title=title or run.bag.name,
+                         segments=run.segments, path_xy=poses,
+                         odometry=np.asarray(run.odom_poses, dtype=float).reshape(-1, 3),
+                         ground_truth=ground_truth_in_map(run), report=report)
+    except Exception as err:  # noqa: B902 - a plotting failure must not cost the report
+        run.error(f'replay.png not written: {type(err).__name__}: {err}')
+        report['errors'] = list(run.errors)
+    if started is not None:
+        report['total_wall_s'] = round(time.perf_counter() - started, 3)
+    _write_json(out_dir / 'report.json', _json_safe(report))
+    return report
+
+
+def summary_text(report: Mapping[str, Any]) -> str:
+    """Return the one-paragraph summary printed at the end of a replay."""
+    skipped = sum(report.get('scans_skipped', {}).values())
+    parts = [f'{report["bag"]} ({report["mode"].replace("_", "-")}): '
+             f'{report["scans_processed"]} scans processed, {skipped} skipped, '
+             f'{report["landmarks"]} landmarks']
+    wall = report.get('wall_s') or 0.0
+    rtf = report.get('realtime_factor')
+    parts.append(f'{report["data_duration_s"]:.1f} s of data in {wall:.2f} s wall'
+                 + (f' ({rtf:.1f}x real time)' if rtf else ''))
+    step = report.get('step_ms', {})
+    if step.get('p50') is not None:
+        parts.append(f'step {step["p50"]:.2f} ms median, {step["p99"]:.2f} ms p99')
+    if report.get('ate_m') is not None:
+        odo = report.get('ate_odometry_m')
+        parts.append(f'ATE {report["ate_m"]:.3f} m'
+                     + (f' (odometry {odo:.3f} m)' if odo is not None else ''))
+    rel = report.get('relations')
+    if rel and rel['estimate']['count']:
+        est, odo = rel['estimate'], rel['odometry']
+        parts.append(f'relations ({est["count"]}): {est["translation_mean_m"]:.3f} m / '
+                     f'{est["rotation_mean_deg"]:.2f} deg (odometry '
+                     f'{odo["translation_mean_m"]:.3f} m / {odo["rotation_mean_deg"]:.2f} deg)')
+    warnings = report.get('warnings', {})
+    if warnings:
+        parts.append('warnings: ' + ', '.join(f'{k} {v}' for k, v in warnings.items()))
+    errors = report.get('errors', [])
+    parts.append(f'{len(errors)} error(s): ' + '; '.join(errors) if errors else 'no errors')
+    return '; '.join(parts) + '.'
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+
+def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
+           relations_path: Path | None = None, over_dds: bool = False, rate: float = 1.0,
+           progress: bool | None = None) -> dict[str, Any]:
+    """
+    Replay ``bag`` and write every output into ``out_dir``.
+
+    Parameters
+    ----------
+    bag : Path
+        The rosbag2 bag (sqlite3 or MCAP).
+    out_dir : Path
+        Output folder (created).
+    values : mapping
+        Every parameter value (see :func:`load_values`).
+    relations_path : Path, optional
+        Relations to score against (default: ``<bag>.relations`` when present).
+    over_dds : bool
+        Run the real node and talk to it over DDS instead of replaying in-process.
+    rate : float
+        Real-time factor of the DDS playback.
+    progress : bool, optional
+        Force the progress bar on or off.
+
+    Returns
+    -------
+    dict
+        The report (also in ``report.json``).
+
+    Raises
+    ------
+    ekf_slam_ros.params.ParameterError
+        When a parameter value is invalid.
+
+    """
+    started = time.perf_counter()
+    config = params.build_config(values)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if relations_path is None:
+        relations_path = relations_file_for(Path(bag))
+    output: OutputBag | None = None
+    filt = None
+    try:
+        output = OutputBag(out_dir / 'output.mcap', map_frame=config.map_frame,
+                           base_frame=config.base_frame,
+                           state_period=config.state_publish_period,
+                           landmarks_period=config.landmarks_publish_period,
+                           path_max_length=config.path_max_length)
+    except Exception as err:  # noqa: B902 - replay without output.mcap rather than not at all
+        LOG.error('output.mcap cannot be written: %s: %s', type(err).__name__, err)
+    try:
+        if over_dds:
+            run = replay_over_dds(Path(bag), out_dir, values=values, config=config, rate=rate,
+                                  output=output, progress=progress)
+        else:
+            run, pipeline = replay_in_process(Path(bag), config, output=output,
+                                              progress=progress)
+            filt = pipeline.filter
+    except ReplayError as err:
+        run = ReplayRun(bag=Path(bag), mode='over_dds' if over_dds else 'in_process',
+                        storage=_storage_name(Path(bag)))
+        run.error(str(err))
+    return write_outputs(run, out_dir, relations_path=relations_path, output=output,
+                         filt=filt, started=started)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog='ekf_slam_replay',
+        description='Replay a rosbag2 recording through the EKF-SLAM pipeline and write the '
+                    'trajectory, map, report, plot and an MCAP of the published topics.')
+    parser.add_argument('bag', type=Path, help='rosbag2 bag (folder, or .mcap / .db3 file)')
+    parser.add_argument('--out', type=Path, required=True, help='output folder (created)')
+    parser.add_argument('--params', type=Path, default=None,
+                        help='ROS params YAML, as given to the node')
+    parser.add_argument('-p', dest='overrides', action='append', default=[],
+                        metavar='NAME:=VALUE', help='parameter override (repeatable)')
+    parser.add_argument('--relations', type=Path, default=None,
+                        help='relations file to score against (default: <bag>.relations '
+                             'when it exists)')
+    parser.add_argument('--over-dds', action='store_true',
+                        help='run the real node and play the bag to it over DDS')
+    parser.add_argument('--rate', type=float, default=1.0,
+                        help='real-time factor of the --over-dds playback (default 1)')
+    bar = parser.add_mutually_exclusive_group()
+    bar.add_argument('--progress', dest='progress', action='store_true', default=None,
+                     help='always show the progress bar')
+    bar.add_argument('--no-progress', dest='progress', action='store_false',
+                     help='never show the progress bar')
+    parser.add_argument('-v', '--verbose', action='store_true', help='log every warning')
+    parser.add_argument('-q', '--quiet', action='store_true', help='log errors only')
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``ekf_slam_replay``; return the exit status (0 ok, 1 nothing processed, 2 usage)."""
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    level = logging.DEBUG if args.verbose else logging.ERROR if args.quiet else logging.INFO
+    logging.basicConfig(level=level, format='%(levelname)s %(name)s: %(message)s')
+    if args.rate <= 0.0 or not math.isfinite(args.rate):
+        parser.error(f'--rate must be a positive number, got {args.rate!r}')
+    if args.relations is not None and not args.relations.is_file():
+        parser.error(f'relations file {args.relations} does not exist')
+    try:
+        values = load_values(args.params, parse_overrides(args.overrides))
+        params.build_config(values)
+    except (OSError, ValueError) as err:
+        print(f'ekf_slam_replay: error: {err}', file=sys.stderr)
+        return EXIT_USAGE
+    report = replay(args.bag, args.out, values=values, relations_path=args.relations,
+                    over_dds=args.over_dds, rate=args.rate, progress=args.progress)
+    print(summary_text(report))
+    print(f'outputs in {args.out}/: ' + ', '.join(OUTPUT_FILES))
+    if report['scans_processed'] == 0:
+        if report['errors']:
+            reason = f': {report["errors"][0]}'
+        elif report['scans_skipped']:
+            reason = (f': all {report["scans_read"]} scans were skipped ('
+                      + ', '.join(f'{k} {v}' for k, v in report['scans_skipped'].items())
+                      + '; the log above says why)')
+        else:
+            reason = ''
+        print(f'ekf_slam_replay: error: no scan could be processed from {args.bag}{reason}',
+              file=sys.stderr)
+        return EXIT_NOTHING_PROCESSED
+    return EXIT_OK
+
+
+if __name__ == '__main__':
+    sys.exit(main())

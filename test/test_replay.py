@@ -1,0 +1,531 @@
+# Copyright 2026 The ekf_slam_ros authors
+# SPDX-License-Identifier: Apache-2.0
+"""Tests of the offline rosbag2 replay (ekf_slam_replay), its plot and the demo."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+import shutil
+import subprocess
+import sys
+
+from ekf_slam_ros import bagio
+from ekf_slam_ros.core import sim
+from ekf_slam_ros.evaluation import read_tum
+from ekf_slam_ros.plot import plot_replay, segments_from_extents
+from ekf_slam_ros.replay import main
+import numpy as np
+import pytest
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.typesys import get_typestore, Stores
+
+STORE = get_typestore(Stores.ROS2_JAZZY)
+START = 100.0
+"""First stamp (s) of the test runs: the pipeline takes only positive times."""
+
+SIM_PARAMS = ['-p', f'wheel_separation:={sim.RobotConfig().wheel_separation}',
+              '-p', f'wheel_radius:={sim.RobotConfig().wheel_radius}']
+JOINTS = ('wheel_left_joint', 'wheel_right_joint')
+REPORT_KEYS = {'scans_processed', 'scans_skipped', 'data_duration_s', 'wall_s',
+               'realtime_factor', 'step_ms', 'extract_ms', 'landmarks', 'candidates_expired',
+               'associations', 'warnings', 'errors'}
+PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
+
+
+# ---------------------------------------------------------------------------------------------
+# Bags built in tmp_path
+
+def _simulate(seconds: float, seed: int = 3) -> sim.SimRun:
+    return sim.simulate(sim.SimConfig(duration=seconds, start_time=START), seed=seed)
+
+
+def _geometry(run: sim.SimRun) -> bagio.ScanGeometry:
+    return bagio.ScanGeometry(angle_min=run.angle_min, angle_increment=run.angle_increment,
+                              n_beams=run.config.laser.n_beams, range_min=run.range_min,
+                              range_max=run.range_max, scan_time=1.0 / run.config.scan_rate,
+                              time_increment=0.0)
+
+
+def _sim_messages(run: sim.SimRun, *, control: str = 'joints', scan_topic: str = '/scan',
+                  truth: bool = True, scans: bool = True):
+    """Yield (topic, msgtype, record_ns, rosbags message) of a simulated run in time order."""
+    geometry = _geometry(run)
+    scan_at = {int(i): j for j, i in enumerate(run.scan_index)}
+    for i, stamp in enumerate(run.control_stamps):
+        ns = bagio.stamp_to_ns(float(stamp))
+        if control == 'joints':
+            yield ('/joint_states', 'sensor_msgs/msg/JointState', ns,
+                   bagio.joint_state(ns, JOINTS, run.wheel_angles[i]))
+        elif control == 'odom':
+            yield ('/odom', 'nav_msgs/msg/Odometry', ns + 1,
+                   bagio.odometry(ns, 'odom', 'base_link', run.true_poses[i]))
+        if truth:
+            yield ('/ground_truth', 'nav_msgs/msg/Odometry', ns + 2,
+                   bagio.odometry(ns, 'map', 'base_link', run.true_poses[i]))
+        j = scan_at.get(i)
+        if j is not None and scans:
+            yield (scan_topic, 'sensor_msgs/msg/LaserScan', ns + 3,
+                   bagio.laser_scan(ns, 'laser', geometry, run.ranges[j]))
+
+
+def write_bag(path: Path, messages, *, storage: str = 'sqlite3',
+              raw_override: dict[int, bytes] | None = None) -> dict[str, int]:
+    """Write (topic, msgtype, record_ns, msg) tuples; message k's bytes may be replaced."""
+    plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+    counts: dict[str, int] = {}
+    with Writer(path, version=8, storage_plugin=plugin) as writer:
+        conns = {}
+        for k, (topic, msgtype, record_ns, msg) in enumerate(messages):
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=STORE)
+            raw = (raw_override or {}).get(k)
+            if raw is None:
+                raw = STORE.serialize_cdr(msg, msgtype)
+            writer.write(conns[topic], record_ns, raw)
+            counts[topic] = counts.get(topic, 0) + 1
+    return counts
+
+
+@pytest.fixture(scope='module')
+def sim_run() -> sim.SimRun:
+    return _simulate(12.0)
+
+
+@pytest.fixture(scope='module')
+def sim_bag(tmp_path_factory, sim_run) -> Path:
+    path = tmp_path_factory.mktemp('bags') / 'sim_sqlite'
+    write_bag(path, _sim_messages(sim_run), storage='sqlite3')
+    return path
+
+
+@pytest.fixture(scope='module')
+def sim_bag_mcap(tmp_path_factory, sim_run) -> Path:
+    path = tmp_path_factory.mktemp('bags') / 'sim_mcap'
+    write_bag(path, _sim_messages(sim_run), storage='mcap')
+    return path
+
+
+@pytest.fixture(scope='module')
+def sim_replay(tmp_path_factory, sim_bag) -> tuple[Path, int]:
+    out = tmp_path_factory.mktemp('out') / 'run1'
+    code = main([str(sim_bag), '--out', str(out), '--no-progress', *SIM_PARAMS])
+    return out, code
+
+
+def _report(out: Path) -> dict:
+    return json.loads((out / 'report.json').read_text())
+
+
+def _tum_rows(path: Path) -> list[list[str]]:
+    return [line.split() for line in path.read_text().splitlines()
+            if line.strip() and not line.startswith('#')]
+
+
+# ---------------------------------------------------------------------------------------------
+# Outputs
+
+def test_outputs_exist_and_are_well_formed(sim_replay, sim_run):
+    out, code = sim_replay
+    assert code == 0
+    report = _report(out)
+    assert REPORT_KEYS <= set(report)
+    n = report['scans_processed']
+    assert n == len(sim_run.scan_index) - sum(report['scans_skipped'].values())
+    assert n > 0.9 * len(sim_run.scan_index)
+    for key in ('step_ms', 'extract_ms'):
+        stats = report[key]
+        assert set(stats) == {'p50', 'p95', 'p99', 'max'}
+        assert 0.0 < stats['p50'] <= stats['p95'] <= stats['p99'] <= stats['max']
+    assert report['realtime_factor'] > 1.0
+    assert report['data_duration_s'] == pytest.approx(
+        sim_run.control_stamps[-1] - sim_run.control_stamps[0], abs=1e-3)
+    assert report['associations']['matched'] > 0
+    assert report['landmarks'] > 0
+    assert report['errors'] == []
+
+    rows = _tum_rows(out / 'trajectory.tum')
+    assert len(rows) == n
+    for row in rows:
+        assert len(row) == 8
+        assert len(row[0].split('.')[1]) >= 6
+        values = [float(v) for v in row]
+        assert all(math.isfinite(v) for v in values)
+        assert math.hypot(*values[4:8]) == pytest.approx(1.0, abs=1e-6)
+    traj = read_tum(out / 'trajectory.tum')
+    odo = read_tum(out / 'odometry.tum')
+    np.testing.assert_array_equal(traj.stamps, odo.stamps)
+    # Stamps are the scans' own stamps.
+    np.testing.assert_allclose(traj.stamps, sim_run.scan_stamps[:n], atol=1e-6)
+
+    png = (out / 'replay.png').read_bytes()
+    assert png.startswith(PNG_MAGIC) and len(png) > 20_000
+
+    from ekf_slam_ros.mapfile import load_map
+    assert len(load_map(out / 'map.yaml')['landmarks']) == report['landmarks']
+
+
+def test_ground_truth_gives_ate_below_odometry(sim_replay):
+    report = _report(sim_replay[0])
+    assert report['topics']['ground_truth'] == '/ground_truth'
+    assert math.isfinite(report['ate_m'])
+    assert report['ate_m'] < 0.5
+    assert report['ate']['n_matched'] == report['scans_processed']
+    assert report['ate_odometry_m'] >= 0.0
+    assert report['ate_unaligned_m'] >= report['ate_m'] - 1e-9
+
+
+def test_output_mcap_holds_the_published_topics(sim_replay):
+    out = sim_replay[0]
+    report = _report(out)
+    path = out / 'output.mcap'
+    assert path.is_file()
+    with Reader(path) as reader:
+        topics = {c.topic: c for c in reader.connections}
+        counts = {t: c.msgcount for t, c in topics.items()}
+        assert counts['/ekf_slam/pose'] == report['scans_processed']
+        assert counts['/ekf_slam/path'] == 1
+        assert counts['/ekf_slam/landmarks'] >= 2
+        assert counts['/ekf_slam/state'] >= 2
+        stamps = []
+        for conn, _, raw in reader.messages(connections=[topics['/ekf_slam/pose'],
+                                                         topics['/ekf_slam/path']]):
+            msg = STORE.deserialize_cdr(raw, conn.msgtype)
+            if conn.topic == '/ekf_slam/pose':
+                stamps.append(msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec)
+                assert msg.header.frame_id == 'map'
+            else:
+                assert len(msg.poses) == report['scans_processed']
+    traj = read_tum(out / 'trajectory.tum')
+    np.testing.assert_allclose(stamps, traj.stamps, atol=1e-6)
+
+
+def test_two_runs_are_byte_identical(sim_bag, sim_replay, tmp_path):
+    out2 = tmp_path / 'run2'
+    assert main([str(sim_bag), '--out', str(out2), '--no-progress', *SIM_PARAMS]) == 0
+    first = sim_replay[0]
+    for name in ('trajectory.tum', 'odometry.tum', 'map.yaml'):
+        assert (first / name).read_bytes() == (out2 / name).read_bytes(), name
+
+
+def test_mcap_and_sqlite3_give_the_same_trajectory(sim_bag_mcap, sim_replay, tmp_path):
+    out = tmp_path / 'mcap'
+    assert main([str(sim_bag_mcap), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 0
+    assert _report(out)['storage'] == 'mcap'
+    assert _report(sim_replay[0])['storage'] == 'sqlite3'
+    assert ((out / 'trajectory.tum').read_bytes()
+            == (sim_replay[0] / 'trajectory.tum').read_bytes())
+
+
+def test_summary_is_printed(sim_bag, tmp_path, capsys):
+    assert main([str(sim_bag), '--out', str(tmp_path / 'o'), '--no-progress',
+                 *SIM_PARAMS]) == 0
+    text = capsys.readouterr().out
+    report = _report(tmp_path / 'o')
+    assert f'{report["scans_processed"]} scans processed' in text
+    assert 'real time' in text and 'landmarks' in text
+
+
+# ---------------------------------------------------------------------------------------------
+# Control source, parameters
+
+def test_odom_control_source(tmp_path, sim_run):
+    bag = tmp_path / 'odom_bag'
+    write_bag(bag, _sim_messages(sim_run, control='odom', truth=False))
+    out = tmp_path / 'out'
+    code = main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS,
+                 '-p', 'control_source:=odom'])
+    assert code == 0
+    report = _report(out)
+    assert report['topics']['control'] == '/odom'
+    assert report['scans_processed'] > 0
+    # The dead reckoning integrates the odometry input: it reproduces the true path fed in.
+    odo = read_tum(out / 'odometry.tum')
+    index = np.searchsorted(sim_run.control_stamps, odo.stamps - 1e-9)
+    np.testing.assert_allclose(odo.poses[:, :2], sim_run.true_poses[index, :2], atol=5e-3)
+
+
+def test_joint_states_ignored_with_odom_source(tmp_path, sim_bag):
+    out = tmp_path / 'out'
+    code = main([str(sim_bag), '--out', str(out), '--no-progress', *SIM_PARAMS,
+                 '-p', 'control_source:=odom'])
+    # The bag has no /odom: scans are still processed (robot standing still) and it is said.
+    assert code == 0
+    report = _report(out)
+    assert report['topics']['control'] is None
+    odo = read_tum(out / 'odometry.tum')
+    assert np.all(odo.poses == 0.0)
+
+
+def test_params_file_and_topic_names(tmp_path, sim_run):
+    bag = tmp_path / 'laser_bag'
+    write_bag(bag, _sim_messages(_simulate(3.0), scan_topic='/front/scan'))
+    params = tmp_path / 'params.yaml'
+    params.write_text('ekf_slam:\n  ros__parameters:\n    scan_topic: /front/scan\n'
+                      f'    wheel_separation: {sim.RobotConfig().wheel_separation}\n')
+    out = tmp_path / 'out'
+    assert main([str(bag), '--out', str(out), '--no-progress', '--params', str(params)]) == 0
+    assert _report(out)['topics']['scan'] == '/front/scan'
+
+
+def test_localization_on_a_saved_map(tmp_path, sim_bag, sim_replay):
+    # As the node does, map_file is loaded at start; in localization mode it stays fixed.
+    saved = sim_replay[0] / 'map.yaml'
+    out = tmp_path / 'loc'
+    assert main([str(sim_bag), '--out', str(out), '--no-progress', *SIM_PARAMS,
+                 '-p', 'mode:=localization', '-p', f'map_file:={saved}']) == 0
+    report = _report(out)
+    assert report['landmarks'] == _report(sim_replay[0])['landmarks']
+    assert report['associations']['new'] == 0
+    assert report['associations']['matched'] > 0
+    assert report['ate_m'] < 0.1
+
+
+def test_bad_parameter_is_a_usage_error(tmp_path, sim_bag, capsys):
+    code = main([str(sim_bag), '--out', str(tmp_path / 'o'), '-p', 'wheel_radius:=-1'])
+    assert code == 2
+    assert 'wheel_radius' in capsys.readouterr().err
+    code = main([str(sim_bag), '--out', str(tmp_path / 'o'), '-p', 'no_such_param:=1'])
+    assert code == 2
+    assert 'no_such_param' in capsys.readouterr().err
+
+
+def test_relations_next_to_the_bag_and_explicit(tmp_path, sim_bag, sim_run):
+    from ekf_slam_ros.datasets import Relations, write_relations
+    from ekf_slam_ros.evaluation import relative_poses
+    # True relations between scans 30 apart (6 s), from the simulator's ground truth.
+    i = np.arange(0, len(sim_run.scan_index) - 30, 5)
+    relations = Relations(t1=sim_run.scan_stamps[i], t2=sim_run.scan_stamps[i + 30],
+                          delta=relative_poses(sim_run.scan_poses[i], sim_run.scan_poses[i + 30]))
+    bag = tmp_path / 'rel_bag'
+    shutil.copytree(sim_bag, bag)
+    write_relations(tmp_path / 'rel_bag.relations', relations)
+    out = tmp_path / 'auto'
+    assert main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 0
+    rel = _report(out)['relations']
+    assert rel['file'] == str(tmp_path / 'rel_bag.relations')
+    assert rel['estimate']['count'] == rel['odometry']['count'] == len(relations)
+    assert rel['estimate']['translation_mean_m'] < 0.05
+    assert rel['estimate']['translation_mean_m'] < rel['odometry']['translation_mean_m']
+    # An explicit file wins over the one next to the bag.
+    write_relations(tmp_path / 'other.relations', relations.subset(np.arange(3)))
+    out2 = tmp_path / 'explicit'
+    assert main([str(bag), '--out', str(out2), '--no-progress', *SIM_PARAMS,
+                 '--relations', str(tmp_path / 'other.relations')]) == 0
+    assert _report(out2)['relations']['estimate']['count'] == 3
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad bags
+
+def test_missing_scan_topic(tmp_path, sim_run, capsys):
+    bag = tmp_path / 'no_scans'
+    write_bag(bag, _sim_messages(_simulate(2.0), scans=False))
+    out = tmp_path / 'out'
+    assert main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 1
+    err = capsys.readouterr().err
+    assert "no scan topic '/scan'" in err and '/joint_states' in err
+    report = _report(out)
+    assert report['scans_processed'] == 0 and report['errors']
+    for name in ('trajectory.tum', 'odometry.tum', 'map.yaml', 'replay.png', 'output.mcap'):
+        assert (out / name).is_file(), name
+    assert _tum_rows(out / 'trajectory.tum') == []
+
+
+def test_scan_topic_of_wrong_type(tmp_path, capsys):
+    bag = tmp_path / 'wrong_type'
+    string = STORE.types['std_msgs/msg/String']
+    write_bag(bag, [('/scan', 'std_msgs/msg/String', 1_000_000_000 * (k + 1),
+                     string(data='x')) for k in range(3)])
+    assert main([str(bag), '--out', str(tmp_path / 'o'), '--no-progress']) == 1
+    err = capsys.readouterr().err
+    assert "'std_msgs/msg/String'" in err and "'sensor_msgs/msg/LaserScan'" in err
+
+
+def test_empty_and_missing_bags(tmp_path, capsys):
+    bag = tmp_path / 'empty'
+    with Writer(bag, version=8) as writer:
+        writer.add_connection('/scan', 'sensor_msgs/msg/LaserScan', typestore=STORE)
+    assert main([str(bag), '--out', str(tmp_path / 'o1'), '--no-progress']) == 1
+    assert 'no message' in _report(tmp_path / 'o1')['errors'][0]
+    assert main([str(tmp_path / 'nowhere'), '--out', str(tmp_path / 'o2')]) == 1
+    assert 'does not exist' in capsys.readouterr().err
+    assert _report(tmp_path / 'o2')['scans_processed'] == 0
+
+
+def test_all_scans_skipped_says_why(tmp_path, capsys):
+    run = _simulate(2.0)
+    messages = list(_sim_messages(run, truth=False))
+    for _, msgtype, _, msg in messages:
+        if msgtype == 'sensor_msgs/msg/LaserScan':
+            msg.angle_increment = 0.0  # malformed geometry: every scan is unusable
+    bag = tmp_path / 'bad_scans'
+    write_bag(bag, messages)
+    out = tmp_path / 'out'
+    assert main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 1
+    err = capsys.readouterr().err
+    report = _report(out)
+    assert report['scans_skipped'] == {'scan_malformed': report['scans_read']}
+    assert f'all {report["scans_read"]} scans were skipped (scan_malformed' in err
+
+
+def test_corrupt_message_is_skipped(tmp_path):
+    run = _simulate(3.0)
+    messages = list(_sim_messages(run))
+    scan_positions = [k for k, m in enumerate(messages) if m[0] == '/scan']
+    bad = scan_positions[len(scan_positions) // 2]
+    bag = tmp_path / 'corrupt'
+    write_bag(bag, messages, raw_override={bad: b'\x00\x01\x00\x00garbage'})
+    out = tmp_path / 'out'
+    assert main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 0
+    report = _report(out)
+    assert report['scans_skipped']['message_unreadable'] == 1
+    assert report['warnings']['message_unreadable'] == 1
+    assert report['scans_read'] == len(scan_positions)
+
+
+@pytest.mark.parametrize('storage', ['sqlite3', 'mcap'])
+def test_truncated_bag_gives_partial_result(tmp_path, sim_bag, sim_bag_mcap, sim_replay,
+                                            storage, capsys):
+    bag = tmp_path / 'truncated'
+    shutil.copytree(sim_bag if storage == 'sqlite3' else sim_bag_mcap, bag)
+    (storage_file,) = bag.glob('*.db3' if storage == 'sqlite3' else '*.mcap')
+    data = storage_file.read_bytes()
+    storage_file.write_bytes(data[:int(len(data) * 0.6)])
+    out = tmp_path / 'out'
+    code = main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS])
+    report = _report(out)
+    full = _report(sim_replay[0])
+    assert 0 < report['scans_processed'] < full['scans_processed']
+    assert code == 0
+    assert 'damaged' in report['errors'][0] and 'recovered' in report['errors'][0]
+    assert 'damaged' in capsys.readouterr().out  # the summary names the error
+    # What was recovered replays exactly as the same scans of the intact bag.
+    lines = (out / 'trajectory.tum').read_text().splitlines()
+    full_lines = (sim_replay[0] / 'trajectory.tum').read_text().splitlines()
+    assert len(lines) == report['scans_processed'] + 1  # header line
+    assert lines == full_lines[:len(lines)]
+
+
+def test_bag_damaged_from_the_start(tmp_path, sim_bag, capsys):
+    bag = tmp_path / 'garbage'
+    shutil.copytree(sim_bag, bag)
+    (db,) = bag.glob('*.db3')
+    db.write_bytes(b'not a database at all' * 100)
+    out = tmp_path / 'out'
+    assert main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 1
+    assert 'cannot open bag' in capsys.readouterr().err
+    assert _report(out)['scans_processed'] == 0
+
+
+def test_bag_folder_without_metadata(tmp_path, sim_bag):
+    bag = tmp_path / 'no_metadata'
+    shutil.copytree(sim_bag, bag)
+    (bag / 'metadata.yaml').unlink()
+    out = tmp_path / 'out'
+    assert main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 0
+    assert _report(out)['scans_processed'] > 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Plot
+
+def test_segments_from_extents():
+    landmarks = np.array([[0.0, 2.0], [0.5 * math.pi, 1.0], [0.0, 1.0]])
+    extents = np.array([[-1.0, 1.0], [0.0, 3.0], [np.nan, 1.0]])
+    seg = segments_from_extents(landmarks, extents)
+    assert seg.shape == (2, 2, 2)
+    np.testing.assert_allclose(seg[0], [[2.0, -1.0], [2.0, 1.0]], atol=1e-12)
+    np.testing.assert_allclose(seg[1], [[0.0, 1.0], [-3.0, 1.0]], atol=1e-12)
+
+
+def test_plot_with_nothing_processed(tmp_path):
+    path = tmp_path / 'empty.png'
+    plot_replay(path, title='empty', segments=np.zeros((0, 2, 2)), path_xy=np.zeros((0, 3)))
+    assert path.read_bytes().startswith(PNG_MAGIC)
+
+
+# ---------------------------------------------------------------------------------------------
+# Real data and DDS
+
+INTEL_MAX_RELATION_RATIO = 0.5
+"""Largest accepted ratio of the estimate's to raw odometry's mean relation error (intel_cut)."""
+
+INTEL_MAX_WALL_S = 60.0
+"""Longest accepted replay loop (s) for intel_cut (2277 scans, 450 s of data)."""
+
+
+@pytest.mark.slow
+def test_intel_cut_relations_beat_odometry(bags_dir, tmp_path):
+    bag = bags_dir / 'intel_cut'
+    if not bag.exists():
+        pytest.skip(f'{bag} not bundled')
+    config = bags_dir.parent / 'config'
+    params = next((config / name for name in ('intel.yaml', 'intel_lab.yaml', 'intel_cut.yaml')
+                   if (config / name).is_file()), None)
+    args = ['--params', str(params)] if params else ['-p', 'control_source:=odom']
+    out = tmp_path / 'intel'
+    assert main([str(bag), '--out', str(out), '--no-progress', *args]) == 0
+    report = _report(out)
+    assert report['wall_s'] < INTEL_MAX_WALL_S
+    traj = read_tum(out / 'trajectory.tum')
+    assert np.all(np.isfinite(traj.poses))
+    assert report['scans_processed'] > 0.95 * report['scans_read']
+    rel = report['relations']
+    assert rel['file'].endswith('intel_cut.relations')  # found next to the bag
+    assert rel['estimate']['count'] == rel['odometry']['count'] > 300
+    assert (rel['estimate']['translation_mean_m']
+            < INTEL_MAX_RELATION_RATIO * rel['odometry']['translation_mean_m'])
+
+
+@pytest.mark.ros
+def test_over_dds(tmp_path):
+    run = _simulate(4.0)  # 21 scans
+    bag = tmp_path / 'dds_bag'
+    write_bag(bag, _sim_messages(run))
+    out = tmp_path / 'out'
+    env = dict(os.environ)
+    assert env.get('ROS_AUTOMATIC_DISCOVERY_RANGE') == 'LOCALHOST'
+    proc = subprocess.run(
+        [sys.executable, '-m', 'ekf_slam_ros.replay', str(bag), '--out', str(out),
+         '--over-dds', '--rate', '5', '--no-progress', *SIM_PARAMS],
+        env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = _report(out)
+    assert report['mode'] == 'over_dds'
+    n_scans = len(run.scan_index)
+    assert report['scans_processed'] >= n_scans - 2
+    traj = read_tum(out / 'trajectory.tum')
+    assert np.all(np.isfinite(traj.poses))
+    # The node ran the same pipeline: its poses match the in-process replay's.
+    ref = tmp_path / 'ref'
+    assert main([str(bag), '--out', str(ref), '--no-progress', *SIM_PARAMS]) == 0
+    ref_traj = read_tum(ref / 'trajectory.tum')
+    common, i, j = np.intersect1d(np.round(traj.stamps, 6), np.round(ref_traj.stamps, 6),
+                                  return_indices=True)
+    assert common.size >= n_scans - 2
+    # Not bit-identical: over DDS the executor may take a scan before joint states queued
+    # ahead of it, so the node sees slightly staler control than the in-process replay.
+    np.testing.assert_allclose(traj.poses[i, :2], ref_traj.poses[j, :2], atol=0.1)
+    assert report['ate_m'] < 0.05
+    # The dead reckoning is the same computation on the same control stream.
+    np.testing.assert_allclose(read_tum(out / 'odometry.tum').poses[i],
+                               read_tum(ref / 'odometry.tum').poses[j], atol=1e-9)
+    assert (out / 'map.yaml').is_file() and report['landmarks'] > 0
+
+
+def test_demo_replays_present_bags_and_skips_missing(tmp_path, sim_bag, capsys):
+    from ekf_slam_ros import demo
+    bags = tmp_path / 'bags'
+    bags.mkdir()
+    shutil.copytree(sim_bag, bags / 'sim_loop')
+    out = tmp_path / 'demo'
+    assert demo.main(['--out', str(out), '--bags', str(bags),
+                      '--config', str(tmp_path / 'no_config')]) == 0
+    text = capsys.readouterr().out
+    assert '[mines_exp2] skipped' in text and 'missing' in text
+    assert str(out / 'sim_loop' / 'replay.png') in text
+    assert _report(out / 'sim_loop')['scans_processed'] > 0
+    assert not (out / 'mines_exp2').exists()
