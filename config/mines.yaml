@@ -7,5 +7,6 @@ ekf_slam:
     right_wheel_joint: 'wheel_right_joint'
     wheel_radius: 0.077         # m
     wheel_separation: 0.33      # m
+    laser_x: 0.145              # m, the URG-04LX sits 145 mm ahead of the axle (BreezySLAM's Mines laser model)
     motion_noise_k: 0.001       # m, wheel travel variance per metre travelled
     laser_frame: 'laser'
