@@ -80,6 +80,10 @@ ekf_slam:
     ekf.initial_capacity: 64
     # evaluate each landmark's measurement Jacobian at its first estimate (FEJ: keeps the filter consistent) (default: true)
     ekf.first_estimate_jacobians: true
+    # standard deviation added to the angle of every observed line: wall and fit error that does not average out over scans [rad] (default: 0.0)
+    ekf.line_noise_alpha: 0.0
+    # standard deviation added to the distance of every observed line: wall and fit error that does not average out over scans [m] (default: 0.0)
+    ekf.line_noise_r: 0.0
     # range noise standard deviation at zero range [m] (default: 0.01)
     lines.range_std: 0.01
     # growth of the range standard deviation with range [m/m] (default: 0.0)

@@ -7,6 +7,11 @@ ekf_slam:
     right_wheel_joint: 'wheel_right_joint'
     wheel_radius: 0.077         # m
     wheel_separation: 0.33      # m
-    laser_x: 0.145              # m, the URG-04LX sits 145 mm ahead of the axle (BreezySLAM's Mines laser model)
     motion_noise_k: 0.001       # m, wheel travel variance per metre travelled
+    lines.range_std_per_m: 0.01 # m/m, URG-04LX datasheet: ±1 % of the range beyond 1 m
+    # Error of a wall's line fit that repeats from scan to scan (see config/radish.yaml): with
+    # it the map of exp2 has 10 doubled-wall pairs (near-parallel, 5-30 cm apart, overlapping)
+    # instead of 199.
+    ekf.line_noise_alpha: 0.01  # rad, added to every observed line's angle
+    ekf.line_noise_r: 0.03      # m, added to every observed line's distance
     laser_frame: 'laser'

@@ -5,5 +5,15 @@ ekf_slam:
   ros__parameters:
     control_source: 'odom'      # CARMEN logs carry odometry poses, not wheel encoders
     wheel_separation: 0.33      # m, Pioneer-class base: sets how turns map to wheel travel
-    motion_noise_k: 0.001       # m, wheel travel variance per metre travelled
+    # m, wheel travel variance per metre travelled. Estimated from the odometry itself: on the
+    # 604 Intel benchmark relations under 2 s, heading error variance grows by 1.8e-3 rad² per
+    # rad turned (k / b -> k = 5.8e-4) and along-track variance by 1.7e-4 m² per m
+    # (k / 2 -> k = 3.4e-4).
+    motion_noise_k: 0.0005
+    # A wall's line fit repeats its error (bends, clutter, mixed pixels) scan after scan, while
+    # its covariance from the points shrinks as 1/n: without a floor the filter counts it again
+    # at every scan. With these the mean NIS per dof of the matched lines is ~0.85 (1.8
+    # without), i.e. the innovations match their covariance.
+    ekf.line_noise_alpha: 0.01  # rad (0.57°), added to every observed line's angle
+    ekf.line_noise_r: 0.03      # m, added to every observed line's distance
     laser_frame: 'laser'

@@ -770,3 +770,60 @@ def test_pieces_of_one_line_are_fused_by_information_weighting():
     assert fn.tolist() == [30, 30]
     t = fe[0] @ np.array([-np.sin(fz[0, 0]), np.cos(fz[0, 0])])
     assert t.min() == pytest.approx(0.0, abs=0.01) and t.max() == pytest.approx(2.5, abs=0.01)
+
+
+# ------------------------------------------------------------------- line noise floor
+
+@pytest.mark.parametrize('field', ['line_noise_alpha', 'line_noise_r'])
+@pytest.mark.parametrize('value', [-1e-3, float('nan'), 'x'])
+def test_line_noise_floor_rejects_bad_values(field, value):
+    with pytest.raises(ValueError, match=field):
+        EkfConfig(**{field: value})
+
+
+def _floor_pair(floor):
+    """Two filters that mapped the room alike: one with the floor, one fed the inflated lines."""
+    cov_floor = np.diag(np.asarray(floor, dtype=float) ** 2)
+    pose, pose_cov = [0.3, -0.2, 0.4], np.diag([1e-3, 2e-3, 1e-4])
+    with_floor = EkfSlam(config(candidate_confirmations=1, line_noise_alpha=floor[0],
+                                line_noise_r=floor[1]), pose=pose, pose_cov=pose_cov)
+    inflated = EkfSlam(config(candidate_confirmations=1), pose=pose, pose_cov=pose_cov)
+    truth = np.array(pose)
+    lines = scan(truth, rng=np.random.default_rng(5))
+    with_floor.update(lines)
+    inflated.update(dataclasses.replace(lines, cov=lines.cov + cov_floor))
+    for _ in range(3):
+        for ekf in (with_floor, inflated):
+            ekf.predict(0.2, 0.25)
+        truth = predict_pose(truth, 0.2, 0.25, B)
+    return with_floor, inflated, truth, cov_floor
+
+
+def test_line_noise_floor_is_the_observation_covariance_plus_its_diagonal():
+    """A floor (σ_α, σ_r) updates exactly as lines whose covariance already holds it."""
+    with_floor, inflated, truth, cov_floor = _floor_pair((0.01, 0.03))
+    np.testing.assert_allclose(with_floor.P, inflated.P, rtol=0, atol=1e-15)
+    lines = scan(truth, rng=np.random.default_rng(6))
+    report_floor = with_floor.update(lines)
+    report_inflated = inflated.update(dataclasses.replace(lines, cov=lines.cov + cov_floor))
+    assert report_floor.matched == report_inflated.matched
+    assert len(report_floor.matched) == len(ROOM)
+    np.testing.assert_allclose(with_floor.x, inflated.x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(with_floor.P, inflated.P, rtol=0, atol=1e-15)
+    assert report_floor.nis == pytest.approx(report_inflated.nis, rel=1e-9)
+    assert_psd(with_floor.P)
+
+
+def test_line_noise_floor_associates_a_wall_seen_a_bend_away():
+    """A line 8 cm off its landmark (a wall's bend) is matched with the floor, not without."""
+    with_floor, _, truth, _ = _floor_pair((0.01, 0.03))
+    plain, _, _ = mapped_filter()
+    for ekf in (with_floor, plain):
+        lines = scan(truth)
+        bend = np.where(np.arange(len(ROOM)) == 0, 0.08, 0.0)
+        lines = dataclasses.replace(lines, r=lines.r + bend)
+        matched = {o for o, _ in ekf.update(lines).matched}
+        if ekf is with_floor:
+            assert matched == set(range(len(ROOM)))
+        else:
+            assert 0 not in matched and len(matched) == len(ROOM) - 1

@@ -99,6 +99,15 @@ class EkfConfig:
         Jacobians at each landmark's first estimate and the motion Jacobian from propagated
         estimates, so the filter gains no spurious information about the unobservable global
         pose; without it (the textbook EKF) NEES creeps up over thousands of scans.
+    line_noise_alpha : float
+        Standard deviation (rad) added in quadrature to the angle of every observed line
+        (after the fusion of collinear pieces), ≥ 0; 0 keeps the line fit's covariance.
+    line_noise_r : float
+        Standard deviation (m) added in quadrature to the distance of every observed line, ≥ 0.
+        The two model the error of a wall's fit that repeats from scan to scan (bends,
+        clutter along it, mixed pixels at its ends): the fit's covariance shrinks as 1/n with
+        its points and, counted afresh at every scan, makes the filter overconfident until
+        it can no longer re-associate after a loop.
 
     """
 
@@ -143,6 +152,12 @@ class EkfConfig:
     first_estimate_jacobians: bool = param_field(True, '', "evaluate each landmark's "
                                                  'measurement Jacobian at its first estimate '
                                                  '(FEJ: keeps the filter consistent)')
+    line_noise_alpha: float = param_field(0.0, 'rad', 'standard deviation added to the '
+                                          'angle of every observed line: wall and fit error '
+                                          'that does not average out over scans', low=0.0)
+    line_noise_r: float = param_field(0.0, 'm', 'standard deviation added to the distance of '
+                                      'every observed line: wall and fit error that does not '
+                                      'average out over scans', low=0.0)
 
     def __post_init__(self) -> None:
         """Validate every field, raising ValueError naming the field and the bad value."""
@@ -176,6 +191,8 @@ class EkfConfig:
                        f'>= gate_confidence ({self.gate_confidence})')
         real('extent_gap', 0.0, False)
         real('min_init_length', 0.0, False)
+        real('line_noise_alpha', 0.0, False)
+        real('line_noise_r', 0.0, False)
         integer('candidate_confirmations', 1)
         integer('candidate_max_age', 1)
         integer('min_init_points', 0)
@@ -759,6 +776,11 @@ class EkfSlam:
         z, R, endpoints, n_points, groups = _merge_collinear(
             z, R, endpoints, n_points, gate=chi2_threshold(cfg.gate_confidence, 2),
             gap=cfg.extent_gap)
+        if cfg.line_noise_alpha > 0.0 or cfg.line_noise_r > 0.0:
+            # A line fit's covariance shrinks with its point count, but a wall's bends, the
+            # clutter along it and the fit's bias repeat scan after scan: without this floor
+            # the filter counts the same error again at every scan and grows overconfident.
+            R = R + np.diag([cfg.line_noise_alpha ** 2, cfg.line_noise_r ** 2])
         m = self._m
         lin = self._lin[:m] if cfg.first_estimate_jacobians else None
         assoc = associate(self._xv(), self._P, z, R, endpoints, self._ext[:m],
@@ -851,7 +873,9 @@ class EkfSlam:
             nis = float(v @ sol[:, -1])
             x += K @ v
             C = PHt - 0.5 * (K @ S)
-            # P ← P − (K Cᵀ + C Kᵀ) as one rank-4q product: [K C] [C K]ᵀ.
+            # Joseph form, P ← P − (K Cᵀ + C Kᵀ), as one rank-4q product: [K C] [C K]ᵀ. The
+            # shorter P − K S Kᵀ is equal only for the exact optimal gain; this form stays
+            # right (and symmetric PSD to first order) for a gain with rounding error in it.
             _subtract_product(P, np.hstack([K, C]), np.hstack([C, K]))
         if schmidt:
             # Only the robot rows and columns changed.
