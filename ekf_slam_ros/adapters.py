@@ -134,6 +134,7 @@ def scan_input(msg: Any) -> ScanInput:
         range_min=float(msg.range_min),
         range_max=float(msg.range_max),
         frame_id=str(msg.header.frame_id),
+        angle_max=float(msg.angle_max),
     )
 
 
@@ -646,6 +647,10 @@ class LandmarkMarkers:
 
         """
         self._published: set[int] = set()
+        # Marker objects per landmark id, reused across builds: constructing two rclpy Markers
+        # per landmark dominated the build of a large map. A build's markers are therefore
+        # valid until the next build (publish or serialise them first).
+        self._cache: dict[int, tuple[Marker, Marker]] = {}
         self._min_width = float(min_width)
         self._sigma_bad = float(sigma_bad)
         self._text_height = float(text_height)
@@ -658,6 +663,7 @@ class LandmarkMarkers:
     def reset(self) -> None:
         """Forget the published ids (after a DELETEALL, e.g. on reset)."""
         self._published.clear()
+        self._cache.clear()
 
     def build(self, filt: Any, frame: str, stamp: float) -> MarkerArray:
         """
@@ -692,35 +698,22 @@ class LandmarkMarkers:
         diag = np.diag(P)
         sigma_r = np.sqrt(np.clip(diag[4:4 + 2 * m:2], 0.0, None))
         stamp_msg = _time_msg(stamp)
+        mid = ends.mean(axis=1)
+        widths = (self._min_width + sigma_r).tolist()
+        q = np.clip(sigma_r / self._sigma_bad, 0.0, 1.0)
+        reds, greens = np.minimum(1.0, 2.0 * q).tolist(), np.minimum(1.0, 2.0 * (1.0 - q)).tolist()
+        ends_list, mid_list = ends.tolist(), mid.tolist()
         markers = []
         for i, lid in enumerate(ids.tolist()):
-            seg = Marker()
-            seg.header.frame_id = frame
+            seg, text = self._marker_pair(int(lid), frame)
             seg.header.stamp = stamp_msg
-            seg.ns = LANDMARK_NAMESPACE
-            seg.id = int(lid)
-            seg.type = Marker.LINE_LIST
-            seg.action = Marker.ADD
-            seg.pose.orientation.w = 1.0
-            seg.scale.x = self._min_width + float(sigma_r[i])
-            seg.color = _uncertainty_color(float(sigma_r[i]), sigma_bad=self._sigma_bad)
-            seg.points = [Point(x=float(p[0]), y=float(p[1]), z=0.0) for p in ends[i]]
+            seg.scale.x = widths[i]
+            seg.color.r, seg.color.g = reds[i], greens[i]
+            p0, p1 = seg.points
+            (p0.x, p0.y), (p1.x, p1.y) = ends_list[i]
             markers.append(seg)
-            text = Marker()
-            text.header.frame_id = frame
             text.header.stamp = stamp_msg
-            text.ns = LANDMARK_ID_NAMESPACE
-            text.id = int(lid)
-            text.type = Marker.TEXT_VIEW_FACING
-            text.action = Marker.ADD
-            mid = ends[i].mean(axis=0)
-            text.pose.position.x = float(mid[0])
-            text.pose.position.y = float(mid[1])
-            text.pose.position.z = 0.2
-            text.pose.orientation.w = 1.0
-            text.scale.z = self._text_height
-            text.color = _color(1.0, 1.0, 1.0, 1.0)
-            text.text = str(int(lid))
+            text.pose.position.x, text.pose.position.y = mid_list[i]
             markers.append(text)
         current = {int(i) for i in ids.tolist()}
         for lid in sorted(self._published - current):
@@ -732,8 +725,38 @@ class LandmarkMarkers:
                 gone.id = lid
                 gone.action = Marker.DELETE
                 markers.append(gone)
+        for lid in set(self._cache) - current:
+            del self._cache[lid]
         self._published = current
         return MarkerArray(markers=markers)
+
+    def _marker_pair(self, lid: int, frame: str) -> tuple[Marker, Marker]:
+        """Return the reused segment and label markers of a landmark, with the fixed fields set."""
+        pair = self._cache.get(lid)
+        if pair is not None and pair[0].header.frame_id == frame:
+            return pair
+        seg = Marker()
+        seg.header.frame_id = frame
+        seg.ns = LANDMARK_NAMESPACE
+        seg.id = lid
+        seg.type = Marker.LINE_LIST
+        seg.action = Marker.ADD
+        seg.pose.orientation.w = 1.0
+        seg.color = _color(0.0, 1.0, 0.0, 1.0)
+        seg.points = [Point(x=0.0, y=0.0, z=0.0), Point(x=0.0, y=0.0, z=0.0)]
+        text = Marker()
+        text.header.frame_id = frame
+        text.ns = LANDMARK_ID_NAMESPACE
+        text.id = lid
+        text.type = Marker.TEXT_VIEW_FACING
+        text.action = Marker.ADD
+        text.pose.position.z = 0.2
+        text.pose.orientation.w = 1.0
+        text.scale.z = self._text_height
+        text.color = _color(1.0, 1.0, 1.0, 1.0)
+        text.text = str(lid)
+        self._cache[lid] = (seg, text)
+        return seg, text
 
 
 def landmark_markers(filt: Any, frame: str, stamp: float, *,

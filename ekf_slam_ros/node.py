@@ -65,6 +65,9 @@ PATH_POSES_PER_SCAN = 1000
 SCAN_STALE_AFTER = 5.0
 """Wall time (s) without a scan after which diagnostics report WARN."""
 
+STEP_PERCENTILE_WINDOW = 4000
+"""Latest scan steps (100 s at 40 Hz) over which diagnostics give the step time p50 and p99."""
+
 _ROS_TYPES = {
     bool: ParameterType.PARAMETER_BOOL,
     int: ParameterType.PARAMETER_INTEGER,
@@ -181,6 +184,7 @@ class EkfSlamNode(Node):
         self._last_scan_wall: float | None = None
         self._scan_walls: deque[float] = deque(maxlen=50)
         self._step_ms: deque[float] = deque(maxlen=50)
+        self._step_window: deque[float] = deque(maxlen=STEP_PERCENTILE_WINDOW)
         self._totals: Counter[str] = Counter()
         self._warned_tf = False
 
@@ -351,6 +355,13 @@ class EkfSlamNode(Node):
 
     def _drain(self) -> None:
         for warning in self.pipeline.drain_warnings():
+            if warning.kind == 'clock_jump_back':
+                # The pipeline restarted (bag loop): the old path and markers are another run's.
+                self._path.clear()
+                self._last_result = None
+                self._markers.reset()
+                self._landmark_pub.publish(adapters.delete_all_markers(
+                    self.config.map_frame, self.get_clock().now().nanoseconds * 1e-9))
             self._throttle(warning.kind, warning.message)
 
     def _problem(self, kind: str, message: str) -> None:
@@ -395,6 +406,7 @@ class EkfSlamNode(Node):
         self._last_scan_wall = now
         self._scan_walls.append(now)
         self._step_ms.append(result.step_ms)
+        self._step_window.append(result.step_ms)
         self._count_report(result.report)
         self._publish_scan_result(result, scan.frame_id)
 
@@ -471,6 +483,7 @@ class EkfSlamNode(Node):
         rate = (len(walls) - 1) / (walls[-1] - walls[0]) if len(walls) > 1 and \
             walls[-1] > walls[0] else 0.0
         steps = list(self._step_ms)
+        window = list(self._step_window)
         report = None if self._last_result is None else self._last_result.report
         skipped = sum(self.pipeline.skipped.values())
         problems = dict(self._input_problems)
@@ -482,6 +495,8 @@ class EkfSlamNode(Node):
             'scan rate (Hz)': float(rate),
             'step time mean (ms)': float(np.mean(steps)) if steps else 0.0,
             'step time max (ms)': float(np.max(steps)) if steps else 0.0,
+            'step time p50 (ms)': float(np.percentile(window, 50)) if window else 0.0,
+            'step time p99 (ms)': float(np.percentile(window, 99)) if window else 0.0,
             'landmarks': self.pipeline.filter.num_landmarks,
             'candidates': 0 if report is None else report.candidates_pending,
             'matched (total)': self._totals['matched'],

@@ -91,9 +91,13 @@ class ScanInput:
     angle_increment : float
         Angle step (rad) between beams; negative for an upside-down laser.
     range_min, range_max : float
-        Valid range limits (m).
+        Valid range limits (m); ``range_max`` may be +inf.
     frame_id : str
         The scan's frame.
+    angle_max : float or None
+        The message's angle (rad) of the last beam, only checked: the beams are placed by
+        ``angle_min`` and ``angle_increment``, and a value that disagrees by more than one
+        increment gives a warning. None: not checked.
 
     """
 
@@ -104,6 +108,7 @@ class ScanInput:
     range_min: float
     range_max: float
     frame_id: str = ''
+    angle_max: float | None = None
 
 
 @dataclass(frozen=True)
@@ -197,6 +202,12 @@ class _ControlTrack:
 _NOMINAL_JUMP_DT = 0.1
 """Shortest interval (s) assumed between two control samples when checking for jumps."""
 
+MAX_BUFFERED_CONTROL = 10_000
+"""Control samples kept waiting for a scan; beyond, the older half is integrated at once."""
+
+MIN_ANGLE_INCREMENT = 1e-5
+"""Smallest plausible |angle_increment| (rad) of a scan: 628 000 beams per turn."""
+
 
 def _lerp(v0: np.ndarray, v1: np.ndarray, weight: float) -> np.ndarray:
     return v0 + weight * (v1 - v0)
@@ -229,9 +240,9 @@ class SlamPipeline:
 
     # -- bookkeeping -------------------------------------------------------------------------
 
-    def reset(self) -> None:
-        """Forget the map, the pose and all buffered control; counters are kept."""
-        self.filter.reset()
+    def reset(self, *, keep_map: bool = False) -> None:
+        """Forget the pose, all buffered control and (unless ``keep_map``) the map."""
+        self.filter.reset(keep_map=keep_map)
         self._track.clear()
         self._velocity = None
         self._odom_pose = np.zeros(3)
@@ -263,11 +274,14 @@ class SlamPipeline:
                        f'{what} stamp {stamp:.6f} s is {back:.3f} s older than the newest '
                        f'({last:.6f} s); processed as if at the newest time')
             return last
+        # In localization the map is given and fixed: a restart relocalises in it.
+        keep_map = self.config.ekf.mode == 'localization'
         self._warn('clock_jump_back',
                    f'{what} stamp {stamp:.6f} s jumped back {back:.3f} s (more than '
                    f'max_stamp_regression = {self.config.max_stamp_regression} s): the clock '
-                   'restarted (bag loop?); the filter was reset')
-        self.reset()
+                   'restarted (bag loop?); the filter was reset'
+                   + (' (the fixed map is kept)' if keep_map else ''))
+        self.reset(keep_map=keep_map)
         return None
 
     def _accept_control(self, stamp: float, what: str) -> float | None:
@@ -286,6 +300,11 @@ class SlamPipeline:
         self._jump_dt = max(raw_dt, _NOMINAL_JUMP_DT)
         self._last_control_stamp = used
         self._last_raw_control_stamp = stamp
+        samples = self._track.samples
+        if len(samples) >= MAX_BUFFERED_CONTROL:
+            # No scan for long (laser down): predict through the older half now, exactly as
+            # the next scan would, so that memory stays bounded.
+            self._integrate_to(samples[len(samples) // 2][0])
         return used
 
     # -- control inputs ----------------------------------------------------------------------
@@ -394,11 +413,17 @@ class SlamPipeline:
 
     def _validate_scan(self, scan: ScanInput) -> str | None:
         """Return why a scan cannot be used, or None."""
-        values = (scan.angle_min, scan.angle_increment, scan.range_min, scan.range_max)
+        # range_max may be +inf (some drivers and simulators); NaN fails the order test.
+        values = (scan.angle_min, scan.angle_increment, scan.range_min)
         if not all(math.isfinite(v) for v in values):
             return f'non-finite scan geometry {values!r}'
         if scan.angle_increment == 0.0:
             return 'angle_increment is 0'
+        if abs(scan.angle_increment) < MIN_ANGLE_INCREMENT:
+            # All beams along one ray: the points of any range profile look like a line
+            # through the laser itself, which would enter the map as a landmark.
+            return (f'angle_increment {scan.angle_increment!r} rad is below '
+                    f'{MIN_ANGLE_INCREMENT:g} rad in magnitude')
         ranges = np.asarray(scan.ranges)
         if ranges.ndim != 1 or ranges.size < 2:
             return f'{ranges.size} ranges (need at least 2)'
@@ -440,11 +465,26 @@ class SlamPipeline:
         if self.config.laser_frame and scan.frame_id != self.config.laser_frame:
             self._warn('scan_frame', f'scan frame_id {scan.frame_id!r} is not the expected '
                        f'{self.config.laser_frame!r}; used with the configured laser mount')
+        if scan.angle_max is not None:
+            last_beam = scan.angle_min + (np.size(scan.ranges) - 1) * scan.angle_increment
+            # One increment of slack: drivers differ on whether angle_max is the last beam.
+            if not abs(scan.angle_max - last_beam) <= abs(scan.angle_increment) + 1e-6:
+                self._warn('scan_angle_max',
+                           f'scan angle_max {scan.angle_max!r} rad disagrees with angle_min + '
+                           f'(n - 1)·angle_increment = {last_beam:.6f} rad for '
+                           f'{np.size(scan.ranges)} ranges; beams placed by angle_increment')
         used = self._check_clock(stamp, self._last_scan_stamp, 'scan')
         if used is None:
             used = stamp
         self._last_scan_stamp = used
         self._integrate_to(used)
+        if self._track.samples and self._track.samples[0][0] - used > \
+                self.config.max_stamp_regression:
+            # Nothing at or before the scan: control and scans run on different clocks.
+            self._warn('control_ahead_of_scan',
+                       f'all buffered control is {self._track.samples[0][0] - used:.3f} s '
+                       f'newer than scan stamp {used:.6f} s: control and scans are on '
+                       'different clocks (use_sim_time?); the robot is taken as standing')
         t0 = time.perf_counter()
         lines = extract_lines(np.asarray(scan.ranges, dtype=float), scan.angle_min,
                               scan.angle_increment, scan.range_min, scan.range_max,
