@@ -30,11 +30,16 @@ test: install
 test-slow: install
 	$(PY) -m pytest -q -m slow test
 
+# Node run and soak lengths (s); e.g. `make bench BENCH_SOAK_S=120` for a shorter soak.
+BENCH_NODE_S ?= 60
+BENCH_SOAK_S ?= 600
+
 bench: install
-	$(PY) -m ekf_slam_ros.bench all --json bench.json
+	$(PY) -m ekf_slam_ros.bench all --json bench.json --duration $(BENCH_NODE_S) \
+		--soak-duration $(BENCH_SOAK_S)
 
 lint: install
 	$(PY) -m pytest -q test/test_flake8.py test/test_pep257.py
 
 clean:
-	rm -rf $(VENV) build install log out bench.json *.egg-info
+	rm -rf $(VENV) build install log out bench.json bench_out *.egg-info
