@@ -46,6 +46,7 @@ from functools import lru_cache
 from ekf_slam_ros.core.measurement import laser_pose, predict_lines
 from ekf_slam_ros.core.motion import POSE_DIM, wrap_angle
 import numpy as np
+from scipy.linalg.lapack import dtrtrs
 from scipy.optimize import linear_sum_assignment
 from scipy.stats import chi2
 
@@ -183,8 +184,8 @@ def predicted_covariance(H_pose: np.ndarray, H_landmark: np.ndarray, P_rr: np.nd
     """
     H_j P H_jᵀ of every landmark from the sparse blocks (seed §3), O(m).
 
-    H_j P H_jᵀ = H_p P_rr H_pᵀ + H_p P_rl H_lᵀ + H_l P_lr H_pᵀ + H_l P_ll H_lᵀ, evaluated entry by
-    entry as bilinear forms over all landmarks at once (no per-landmark matrix products).
+    H_j P H_jᵀ = [H_p H_l] [[P_rr, P_rl], [P_lr, P_ll]] [H_p H_l]ᵀ with the 5 × 5 block of P
+    that H_j touches, as two batched products over all landmarks (no Python loop).
 
     Parameters
     ----------
@@ -198,49 +199,54 @@ def predicted_covariance(H_pose: np.ndarray, H_landmark: np.ndarray, P_rr: np.nd
     Returns
     -------
     (m, 2, 2) ndarray
-        Predicted measurement covariance (rad², rad·m, m²) without the observation noise.
+        Predicted measurement covariance (rad², rad·m, m²) without the observation noise,
+        exactly symmetric.
 
     """
-    def pose_pose(u: np.ndarray, w: np.ndarray) -> np.ndarray:
-        return ((u @ P_rr) * w).sum(axis=1)
-
-    def pose_landmark(u: np.ndarray, w: np.ndarray) -> np.ndarray:
-        uP = u[:, 0, None] * P_rl[:, 0] + u[:, 1, None] * P_rl[:, 1] + u[:, 2, None] * P_rl[:, 2]
-        return uP[:, 0] * w[:, 0] + uP[:, 1] * w[:, 1]
-
-    def landmark_landmark(u: np.ndarray, w: np.ndarray) -> np.ndarray:
-        return (u[:, 0] * w[:, 0] * P_ll[:, 0, 0] + u[:, 1] * w[:, 1] * P_ll[:, 1, 1]
-                + (u[:, 0] * w[:, 1] + u[:, 1] * w[:, 0]) * P_ll[:, 0, 1])
-
-    rows_p = (H_pose[:, 0], H_pose[:, 1])
-    rows_l = (H_landmark[:, 0], H_landmark[:, 1])
-    S = np.empty((H_pose.shape[0], 2, 2))
-    for i in range(2):
-        for j in range(i, 2):
-            s_ij = (pose_pose(rows_p[i], rows_p[j]) + pose_landmark(rows_p[i], rows_l[j])
-                    + pose_landmark(rows_p[j], rows_l[i])
-                    + landmark_landmark(rows_l[i], rows_l[j]))
-            S[:, i, j] = s_ij
-            S[:, j, i] = s_ij
+    m = H_pose.shape[0]
+    p = H_pose.shape[2]
+    J = np.concatenate([H_pose, H_landmark], axis=2)                    # (m, 2, p + 2)
+    P_j = np.empty((m, p + 2, p + 2))
+    P_j[:, :p, :p] = P_rr
+    P_j[:, :p, p:] = P_rl
+    P_j[:, p:, :p] = P_rl.transpose(0, 2, 1)
+    P_j[:, p:, p:] = P_ll
+    S = (J @ P_j) @ J.transpose(0, 2, 1)
+    S[:, 1, 0] = S[:, 0, 1]
     return S
 
 
-def _jacobians_at(pose: np.ndarray, landmarks: np.ndarray, linearisation: np.ndarray,
-                  mount: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Measurement Jacobians at other landmark values, with the side (r̂ sign) of the estimate."""
+def _predict_at(pose: np.ndarray, landmarks: np.ndarray, linearisation: np.ndarray | None,
+                mount: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[float, float, float],
+                           np.ndarray, np.ndarray]:
+    """
+    ẑ at the estimate and the Jacobians at the linearisation point, on the estimate's side.
+
+    ẑ is computed as in :func:`predict_lines` (same operations, so the same values) without
+    building the Jacobians at the estimate, which FEJ does not use. Also returns the laser
+    (x_s m, y_s m, heading rad) and cos α_w, sin α_w of the estimate, reused by the extent test.
+    """
+    xs, ys, _, _, heading = laser_pose(pose, mount)
+    ca, sa = np.cos(landmarks[:, 0]), np.sin(landmarks[:, 0])
+    if linearisation is None:
+        z_hat, H_pose, H_landmark = predict_lines(pose, landmarks, mount)
+        return z_hat, H_pose, H_landmark, (xs, ys, heading), ca, sa
+    alpha = landmarks[:, 0] - heading
+    r = landmarks[:, 1] - xs * ca - ys * sa
+    seen_behind = r < 0.0
+    if np.any(seen_behind):
+        alpha = np.where(seen_behind, alpha + np.pi, alpha)
+        r = np.abs(r)
+    z_hat = np.column_stack([wrap_angle(alpha), r]) if landmarks.shape[0] else np.zeros((0, 2))
     _, H_pose, H_landmark = predict_lines(pose, linearisation, mount)
-    xs, ys, _, _, _ = laser_pose(pose, mount)
-
-    def raw_r(lines: np.ndarray) -> np.ndarray:
-        return lines[:, 1] - xs * np.cos(lines[:, 0]) - ys * np.sin(lines[:, 0])
-
-    # predict_lines flipped the r-rows where the linearisation point is seen from its other
-    # side; the innovation uses the estimate's side.
-    other = (raw_r(landmarks) < 0.0) != (raw_r(linearisation) < 0.0)
+    # predict_lines flipped the r-rows (∂r̂/∂r_w = −1) where the linearisation point is seen
+    # from its other side; the innovation uses the estimate's side.
+    other = seen_behind != (H_landmark[:, 1, 1] < 0.0)
     if np.any(other):
         H_pose[other, 1, :] *= -1.0
         H_landmark[other, 1, :] *= -1.0
-    return H_pose, H_landmark
+    return z_hat, H_pose, H_landmark, (xs, ys, heading), ca, sa
 
 
 def segments_to_map(pose: np.ndarray, endpoints: np.ndarray, mount: np.ndarray) -> np.ndarray:
@@ -263,6 +269,12 @@ def segments_to_map(pose: np.ndarray, endpoints: np.ndarray, mount: np.ndarray) 
 
     """
     xs, ys, _, _, heading = laser_pose(pose, mount)
+    return _segments_from_laser(endpoints, xs, ys, heading)
+
+
+def _segments_from_laser(endpoints: np.ndarray, xs: float, ys: float,
+                         heading: float) -> np.ndarray:
+    """Segment ends (k, 2, 2) from the laser frame to the map, laser at (xs, ys, heading)."""
     c, s = np.cos(heading), np.sin(heading)
     rot = np.array([[c, -s], [s, c]])
     return endpoints @ rot.T + np.array([xs, ys])
@@ -291,6 +303,12 @@ def extent_compatibility(segments_map: np.ndarray, landmarks: np.ndarray, extent
 
     """
     directions = np.vstack([-np.sin(landmarks[:, 0]), np.cos(landmarks[:, 0])])
+    return _extent_overlap(segments_map, directions, extents, gap)
+
+
+def _extent_overlap(segments_map: np.ndarray, directions: np.ndarray, extents: np.ndarray,
+                    gap: float) -> np.ndarray:
+    """:func:`extent_compatibility` with the line directions (2, m) given."""
     t = segments_map @ directions
     t_lo = np.minimum(t[:, 0, :], t[:, 1, :])
     t_hi = np.maximum(t[:, 0, :], t[:, 1, :])
@@ -404,19 +422,24 @@ class _JointModel:
     def __init__(self, pairs: np.ndarray, v: np.ndarray, R_pairs: np.ndarray, P: np.ndarray,
                  H_pose: np.ndarray, H_landmark: np.ndarray) -> None:
         p = POSE_DIM
-        landmarks, local = np.unique(pairs[:, 1], return_inverse=True)
+        # The involved landmarks in increasing order and each pair's position among them (what
+        # np.unique(..., return_inverse=True) gives, without its overhead on a few pairs).
+        pair_lm = pairs[:, 1].tolist()
+        order = sorted(set(pair_lm))
+        position = {j: i for i, j in enumerate(order)}
+        landmarks = np.array(order, dtype=np.intp)
+        local = np.array([position[j] for j in pair_lm], dtype=np.intp)
         cols = np.concatenate([np.arange(p), (p + 2 * landmarks[:, None]
                                               + np.arange(2)[None, :]).ravel()])
         n_pairs = pairs.shape[0]
         H = np.zeros((n_pairs, 2, cols.shape[0]))
         H[:, :, :p] = H_pose[pairs[:, 1]]
         rows = np.arange(n_pairs)
-        for c in range(2):
-            H[rows, :, p + 2 * local + c] = H_landmark[pairs[:, 1], :, c]
+        # Pair i's landmark block: H[i, :, p + 2 local_i + (0, 1)] = H_landmark of its landmark.
+        H[:, :, p:].reshape(n_pairs, 2, -1, 2)[rows, :, local, :] = H_landmark[pairs[:, 1]]
         H = H.reshape(2 * n_pairs, -1)
-        S = H @ P[np.ix_(cols, cols)] @ H.T
-        blocks = 2 * rows[:, None] + np.arange(2)[None, :]
-        S[blocks[:, :, None], blocks[:, None, :]] += R_pairs
+        S = H @ P[cols[:, None], cols[None, :]] @ H.T
+        S.reshape(n_pairs, 2, n_pairs, 2)[rows, :, rows, :] += R_pairs
         self.S = 0.5 * (S + S.T)
         self.v = v[pairs[:, 0], pairs[:, 1]].reshape(-1)
 
@@ -444,8 +467,11 @@ class _JointModel:
         v_a = self.v[ra]
         k = 2 * h
         if h:
-            # L_h M = S_Ha (lower-triangular system, solved as a general one: h is small).
-            M = np.linalg.solve(self._L[:k, :k], self.S[self._rows[:k], ra])
+            # L_h M = S_Ha by forward substitution (LAPACK dtrtrs: no Python-level overhead of a
+            # general solve; L_h has a positive diagonal by construction).
+            M, info = dtrtrs(self._L[:k, :k], self.S[self._rows[:k], ra], lower=1)
+            if info != 0:
+                return float('inf')
             schur = C - M.T @ M
             rhs = v_a - M.T @ self._y[:k]
         else:
@@ -481,7 +507,7 @@ def _jcbb(pair_obs: np.ndarray, pair_lm: np.ndarray, pair_d2: np.ndarray, model:
     n_pairs = pair_obs.shape[0]
     # No conflicts (one option per observation, distinct landmarks): the full hypothesis is the
     # only one of maximal size, so when it is jointly compatible it is JCBB's answer.
-    if np.unique(pair_obs).size == n_pairs and np.unique(pair_lm).size == n_pairs:
+    if len(set(pair_obs.tolist())) == n_pairs and len(set(pair_lm.tolist())) == n_pairs:
         d2 = joint_mahalanobis(model.v, model.S)
         if d2 <= chi2_threshold(joint_confidence, 2 * n_pairs):
             return list(range(n_pairs)), d2, True
@@ -613,9 +639,8 @@ def associate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray,
     k = z.shape[0]
     pose = x[:p]
     landmarks = x[p:p + 2 * m].reshape(m, 2)
-    z_hat, H_pose, H_landmark = predict_lines(pose, landmarks, mount)
-    if linearisation is not None and m:
-        H_pose, H_landmark = _jacobians_at(pose, landmarks, linearisation, mount)
+    z_hat, H_pose, H_landmark, laser, cos_a, sin_a = _predict_at(
+        pose, landmarks, linearisation if m else None, mount)
     empty = np.zeros(0, dtype=int)
     d2 = np.full((k, m), np.inf)
     gated = np.zeros((k, m), dtype=bool)
@@ -641,8 +666,8 @@ def associate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray,
         vv = v[ii, jj]
         d2[ii, jj] = np.einsum('ij,ij->i', vv, np.linalg.solve(S, vv[..., None])[..., 0])
     gated = d2 <= gate
-    extent_ok = extent_compatibility(segments_to_map(pose, endpoints, mount), landmarks,
-                                     extents, extent_gap)
+    extent_ok = _extent_overlap(_segments_from_laser(endpoints, *laser),
+                                np.vstack([-sin_a, cos_a]), extents, extent_gap)
     compatible = gated & extent_ok
     rejected_extent = int(np.count_nonzero(gated & ~extent_ok))
 

@@ -420,18 +420,26 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
         idx = np.flatnonzero(alive)
         d = z[idx, None, :] - z[None, idx, :]
         d[..., 0] = wrap_angle(d[..., 0])
-        S = R[idx, None] + R[None, idx]
-        d2 = np.einsum('uvk,uvk->uv', d, np.linalg.solve(S, d[..., None])[..., 0])
         direction = np.column_stack([-np.sin(z[idx, 0]), np.cos(z[idx, 0])])     # (u, 2)
         # t[v, u, e]: end e of piece u along the direction of line v.
         t = np.einsum('uek,vk->vue', endpoints[idx], direction)
         lo, hi = t.min(axis=2), t.max(axis=2)
         apart = np.maximum(lo - hi.diagonal()[:, None], lo.diagonal()[:, None] - hi)
-        ok = (d2 <= gate) & (np.abs(d[..., 0]) < 0.5 * np.pi) & (apart <= gap)
-        np.fill_diagonal(ok, False)
+        near = (np.abs(d[..., 0]) < 0.5 * np.pi) & (apart <= gap)
+        np.fill_diagonal(near, False)
+        # The χ² test only where the cheap geometric tests pass; each 2 × 2 solve is
+        # independent, so the d² values are those a solve over all pairs gives.
+        uu, vv = np.nonzero(near)
+        if uu.size == 0:
+            break
+        d_near = d[uu, vv]
+        S = R[idx[uu]] + R[idx[vv]]
+        d2_near = np.einsum('uk,uk->u', d_near, np.linalg.solve(S, d_near[..., None])[..., 0])
+        ok = d2_near <= gate
         if not ok.any():
             break
-        flat = np.where(ok, d2, np.inf)
+        flat = np.full(near.shape, np.inf)
+        flat[uu[ok], vv[ok]] = d2_near[ok]
         u, v = np.unravel_index(int(np.argmin(flat)), flat.shape)
         i, j = int(idx[u]), int(idx[v])
         gain = np.linalg.solve(R[i] + R[j], R[i]).T                  # R_i (R_i + R_j)⁻¹
@@ -844,8 +852,8 @@ class EkfSlam:
         H = np.zeros((q, 2, p + 2 * q))
         H[:, :, :p] = H_pose[lm]
         rows = np.arange(q)
-        for c in range(2):
-            H[rows, :, p + 2 * rows + c] = H_landmark[lm, :, c]
+        # Match i's landmark block: H[i, :, p + 2i + (0, 1)] = H_landmark of its landmark.
+        H[:, :, p:].reshape(q, 2, q, 2)[rows, :, rows, :] = H_landmark[lm]
         H = H.reshape(2 * q, p + 2 * q)
         v = v.ravel()                                           # (2q,) stacked innovation
         x = self._xv()
@@ -853,8 +861,7 @@ class EkfSlam:
         prior_xy = x[:2].copy()
         PHt = P[:, idx] @ H.T                                   # (n, 2q)
         S = H @ PHt[idx]
-        blocks = 2 * rows[:, None] + np.arange(2)
-        S[blocks[:, :, None], blocks[:, None, :]] += R
+        S.reshape(q, 2, q, 2)[rows, :, rows, :] += R
         S = 0.5 * (S + S.T)
         if schmidt:
             # Schmidt–Kalman: only the robot rows of K are non-zero; the map stays fixed.
@@ -935,32 +942,47 @@ class EkfSlam:
         while pending and self._m >= 2:
             m = self._m
             ids = self._ids[:m]
-            rows = np.flatnonzero(np.isin(ids, list(pending)))
+            wanted = np.fromiter(pending, dtype=np.int64, count=len(pending))
+            rows = np.flatnonzero((ids[:, None] == wanted[None, :]).any(axis=1))
             if rows.size == 0:
                 break
             lines = self._xbuf[p:p + 2 * m].reshape(m, 2)
             ext = self._ext[:m]
             # Cheap vectorised screen: extents within the gap, and each of α, r within the gate
-            # of var(d) ≤ (σ_a + σ_b)², a bound for any correlation.
-            d_alpha = wrap_angle(lines[None, :, 0] - lines[rows, None, 0])
-            d_r = lines[None, :, 1] - lines[rows, None, 1]
-            sd = np.sqrt(np.clip(np.diagonal(self._P)[p:p + 2 * m], 0.0, None)).reshape(m, 2)
-            bound = (sd[None, :, :] + sd[rows, None, :]) ** 2 * gate
-            near = ((d_alpha ** 2 <= bound[..., 0]) & (d_r ** 2 <= bound[..., 1])
-                    & (ext[None, :, 1] >= ext[rows, None, 0] - gap)
+            # of var(d) ≤ (σ_a + σ_b)², a bound for any correlation. The extent test first:
+            # it leaves few pairs, and the bound is evaluated on those alone.
+            near = ((ext[None, :, 1] >= ext[rows, None, 0] - gap)
                     & (ext[None, :, 0] <= ext[rows, None, 1] + gap))
             near[np.arange(rows.size), rows] = False
+            pair_i, pair_b = np.nonzero(near)
+            pair_a = rows[pair_i]
+            d_alpha = wrap_angle(lines[pair_b, 0] - lines[pair_a, 0])
+            d_r = lines[pair_b, 1] - lines[pair_a, 1]
+            sd = np.sqrt(np.clip(np.diagonal(self._P)[p:p + 2 * m], 0.0, None)).reshape(m, 2)
+            bound = (sd[pair_b] + sd[pair_a]) ** 2 * gate
+            inside = (d_alpha ** 2 <= bound[:, 0]) & (d_r ** 2 <= bound[:, 1])
+            cand_a, cand_b = pair_a[inside], pair_b[inside]
+            d_all = np.column_stack([d_alpha[inside], d_r[inside]])
+            # S = P_aa + P_bb − P_ab − P_ba of every remaining pair, solved in one batch (each
+            # 2 × 2 solve is independent); a singular one sends the batch to pair-by-pair.
+            ia = p + 2 * cand_a[:, None] + np.arange(2)
+            ib = p + 2 * cand_b[:, None] + np.arange(2)
+            P = self._P
+            S_all = (P[ia[:, :, None], ia[:, None, :]] + P[ib[:, :, None], ib[:, None, :]]
+                     - P[ia[:, :, None], ib[:, None, :]] - P[ib[:, :, None], ia[:, None, :]])
+            try:
+                sol_all: list[np.ndarray | None] = list(
+                    np.linalg.solve(S_all, d_all[..., None])[..., 0])
+            except np.linalg.LinAlgError:
+                sol_all = [None] * cand_a.shape[0]
             fused = False
-            for i, b in zip(*np.nonzero(near)):
-                a = int(rows[i])
-                d = np.array([d_alpha[i, b], lines[b, 1] - lines[a, 1]])
-                ra = slice(p + 2 * a, p + 2 * a + 2)
-                rb = slice(p + 2 * b, p + 2 * b + 2)
-                S = self._P[ra, ra] + self._P[rb, rb] - self._P[ra, rb] - self._P[rb, ra]
-                try:
-                    d2 = float(d @ np.linalg.solve(S, d))
-                except np.linalg.LinAlgError:
-                    continue
+            for a, b, d, S, sol in zip(cand_a.tolist(), cand_b.tolist(), d_all, S_all, sol_all):
+                if sol is None:
+                    try:
+                        sol = np.linalg.solve(S, d)
+                    except np.linalg.LinAlgError:
+                        continue
+                d2 = float(d @ sol)
                 if d2 <= gate:
                     keep, drop = (a, int(b)) if ids[a] < ids[b] else (int(b), a)
                     merged.append((int(ids[keep]), int(ids[drop])))
