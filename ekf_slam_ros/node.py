@@ -62,6 +62,9 @@ WARNING_THROTTLE_PERIOD = 5.0
 PATH_POSES_PER_SCAN = 1000
 """Path poses sent per scan on average; longer paths are published every k-th scan."""
 
+HELD_SCAN_CHECK_PERIOD = 0.1
+"""Period (s) at which scans held waiting for control are released once the hold expired."""
+
 SCAN_STALE_AFTER = 5.0
 """Wall time (s) without a scan after which diagnostics report WARN."""
 
@@ -312,7 +315,15 @@ class EkfSlamNode(Node):
                                            self._guarded(self._publish_landmarks)),
             'diagnostics': self.create_timer(cfg.diagnostics_period,
                                              self._guarded(self._publish_diagnostics)),
+            'held_scans': self.create_timer(HELD_SCAN_CHECK_PERIOD,
+                                            self._guarded(self._release_held_scans)),
         }
+
+    def _release_held_scans(self) -> None:
+        """Process the scans that waited for control longer than the hold, on the node clock."""
+        if self.pipeline.held_scans:
+            self.pipeline.release_expired(self.get_clock().now().nanoseconds * 1e-9)
+            self._publish_results()
 
     def _load_map_file(self) -> None:
         cfg = self.config
@@ -381,7 +392,7 @@ class EkfSlamNode(Node):
             self._problem(reading.kind, f'joint state skipped: {reading.problem}')
             return
         adapters.feed_wheels(self.pipeline, reading.sample)
-        self._drain()
+        self._publish_results()
 
     def _on_odom(self, msg: Odometry) -> None:
         try:
@@ -390,7 +401,7 @@ class EkfSlamNode(Node):
             self._problem('odom_unreadable', f'odometry skipped: {err}')
             return
         self.pipeline.add_odometry(stamp, pose)
-        self._drain()
+        self._publish_results()
 
     def _on_scan(self, msg: LaserScan) -> None:
         try:
@@ -399,16 +410,26 @@ class EkfSlamNode(Node):
             self._problem('scan_unreadable', f'scan skipped: {err}')
             return
         result = self.pipeline.process_scan(scan)
+        self._publish_results(result)
+
+    def _publish_results(self, result: Any = None) -> None:
+        """Publish the held scans the last pipeline call processed, then ``result``."""
+        # Results of held scans come before the warnings: a clock restart flushes the held
+        # scans of the old run first, and _drain then clears the outputs.
+        for held in self.pipeline.take_results():
+            self._on_result(held)
         self._drain()
-        if result is None:
-            return
+        if result is not None:
+            self._on_result(result)
+
+    def _on_result(self, result: Any) -> None:
         now = time.monotonic()
         self._last_scan_wall = now
         self._scan_walls.append(now)
         self._step_ms.append(result.step_ms)
         self._step_window.append(result.step_ms)
         self._count_report(result.report)
-        self._publish_scan_result(result, scan.frame_id)
+        self._publish_scan_result(result, result.frame_id)
 
     def _count_report(self, report: Any) -> None:
         self._totals['matched'] += len(report.matched)

@@ -962,6 +962,9 @@ def _run_loop(reader: Reader, plan: _Plan, config: Any, pipeline: Any, run: Repl
             try:
                 if kind == 'scan':
                     result = pipeline.process_scan(scan_input(msg))
+                    # Held scans this one released come first, in the order processed.
+                    for held in pipeline.take_results():
+                        _record(run, held, pipeline, output, record_ns, on_result)
                     if result is not None:
                         _record(run, result, pipeline, output, record_ns, on_result)
                 elif kind == 'joints':
@@ -977,6 +980,11 @@ def _run_loop(reader: Reader, plan: _Plan, config: Any, pipeline: Any, run: Repl
                     stamp, pose = odom_pose(msg)
                     run.gt_stamps.append(stamp)
                     run.gt_poses.append(pose)
+                if kind != 'scan':
+                    # Control may release scans held waiting for it: written at this record
+                    # time, as the node publishes them when this message arrives.
+                    for held in pipeline.take_results():
+                        _record(run, held, pipeline, output, record_ns, on_result)
             except Exception as err:  # noqa: B902 - never lose the run to one odd message
                 _bad_message(run, warnings, kind, conn, record_ns, err)
                 continue
@@ -987,6 +995,10 @@ def _run_loop(reader: Reader, plan: _Plan, config: Any, pipeline: Any, run: Repl
         run.error(f'reading {run.bag} stopped after {sum(counts.values())} messages: '
                   f'{type(err).__name__}: {err}; the outputs hold what was processed')
     finally:
+        # The end of the input: the scans still waiting for control are processed now.
+        pipeline.flush()
+        for held in pipeline.take_results():
+            _record(run, held, pipeline, output, run.last_record_ns or 0, on_result)
         warnings.log(pipeline.drain_warnings())
         bar.update(pending)
         bar.close()
@@ -1070,24 +1082,32 @@ def _node_params_file(path: Path, values: Mapping[str, object], out_dir: Path) -
                                    sort_keys=True), encoding='utf-8')
 
 
-def _dead_reckoning(config: Any) -> tuple[Any, Callable[[Any], np.ndarray | None]]:
+def _dead_reckoning(config: Any) -> tuple[Any, Callable[[Any], dict[float, np.ndarray]]]:
     """
-    Return a control-only pipeline and a function giving its odom pose at a scan.
+    Return a control-only pipeline and a function giving its odom poses at scans.
 
     The node publishes the dead reckoning only through TF (map → odom); the replay computes it
     from the same control stream with the same pipeline code: every scan is fed with all beams
-    set to no return, so the filter only predicts.
+    set to no return, so the filter only predicts. The function takes a scan (or None after
+    control or at the end) and returns the odom poses of the scans processed by then, keyed by
+    stamp rounded to 1 µs: a scan held waiting for control comes out later, as in the node.
     """
     pipeline = SlamPipeline(config.slam)
 
-    def at_scan(scan: Any) -> np.ndarray | None:
-        empty = ScanInput(stamp=scan.stamp, ranges=np.full(np.asarray(scan.ranges).size, np.inf),
-                          angle_min=scan.angle_min, angle_increment=scan.angle_increment,
-                          range_min=scan.range_min, range_max=scan.range_max,
-                          frame_id=scan.frame_id)
-        result = pipeline.process_scan(empty)
+    def at_scan(scan: Any | None) -> dict[float, np.ndarray]:
+        results = []
+        if scan is not None:
+            empty = ScanInput(stamp=scan.stamp,
+                              ranges=np.full(np.asarray(scan.ranges).size, np.inf),
+                              angle_min=scan.angle_min, angle_increment=scan.angle_increment,
+                              range_min=scan.range_min, range_max=scan.range_max,
+                              frame_id=scan.frame_id)
+            result = pipeline.process_scan(empty)
+            results = pipeline.take_results() + ([] if result is None else [result])
+        results += pipeline.take_results()
         pipeline.drain_warnings()
-        return None if result is None else np.asarray(result.odom_pose, dtype=float)
+        return {round(float(r.stamp), 6): np.asarray(r.odom_pose, dtype=float)
+                for r in results}
     return pipeline, at_scan
 
 
@@ -1265,23 +1285,24 @@ def replay_over_dds(bag: Path, out_dir: Path, *, values: Mapping[str, object], c
                 pubs[kind].publish(bytes(raw))
                 if kind == 'scan':
                     scans_sent += 1
-                    scan = adapters.scan_input(msg)
-                    odom = odom_at(scan)
-                    if odom is not None:
-                        odom_by_stamp[round(scan.stamp, 6)] = odom
+                    odom_by_stamp.update(odom_at(adapters.scan_input(msg)))
                 elif kind == 'joints':
                     reading = adapters.wheel_sample(msg, config.left_wheel_joint,
                                                     config.right_wheel_joint)
                     if reading.sample is not None:
                         adapters.feed_wheels(dead_reckoning, reading.sample)
+                        odom_by_stamp.update(odom_at(None))
                 else:
                     dead_reckoning.add_odometry(*adapters.odom_pose(msg))
+                    odom_by_stamp.update(odom_at(None))
                 bar.update(1)
         except Exception as err:  # noqa: B902 - a truncated storage ends the playback early
             run.error(f'reading {run.bag} stopped: {type(err).__name__}: {err}; the outputs '
                       'hold what the node published until then')
         finally:
             bar.close()
+        dead_reckoning.flush()
+        odom_by_stamp.update(odom_at(None))
         run.scans_read = scans_sent
         # Let the node finish the scans in its queue.
         deadline = time.monotonic() + DDS_DRAIN_TIMEOUT

@@ -8,7 +8,8 @@ import math
 
 from ekf_slam_ros.core.ekf import EkfConfig
 from ekf_slam_ros.core.motion import wrap_angle
-from ekf_slam_ros.core.pipeline import ScanInput, SlamConfig, SlamPipeline
+from ekf_slam_ros.core.pipeline import (CONTROL_FLOWING, MAX_HELD_SCANS, SCAN_HOLD, ScanInput,
+                                        SlamConfig, SlamPipeline)
 from ekf_slam_ros.core.sim import default_world, LaserConfig, simulate_scan
 import numpy as np
 import pytest
@@ -72,7 +73,10 @@ def test_odometry_source_moves_through_the_same_kinematics():
     assert result.pose[2] == pytest.approx(0.5, abs=0.1)
     # Wheel input is ignored in odometry mode.
     pipe.add_wheel_positions(2.1, 100.0, 100.0)
-    assert pipe.process_scan(_scan(2.2)).odom_pose[0] == pytest.approx(result.odom_pose[0])
+    assert pipe.process_scan(_scan(2.2)) is None        # held: odometry may still come
+    pipe.flush()
+    (later,) = pipe.take_results()
+    assert later.odom_pose[0] == pytest.approx(result.odom_pose[0])
 
 
 def test_velocity_only_joint_states_are_integrated():
@@ -173,7 +177,9 @@ def test_bad_control_values_are_skipped():
     pipe.add_wheel_positions(0.0, 1.0, 1.0)
     assert pipe.warning_counts['wheel_nan'] == 1
     assert pipe.warning_counts['wheel_bad_stamp'] == 1
-    result = pipe.process_scan(_scan(1.2))
+    assert pipe.process_scan(_scan(1.2)) is None         # held: control may still come
+    pipe.flush()
+    (result,) = pipe.take_results()
     assert result.odom_pose == pytest.approx([0.0, 0.0, 0.0])
     odom = SlamPipeline(_config(control_source='odom'))
     odom.add_odometry(1.0, np.array([np.nan, 0.0, 0.0]))
@@ -198,3 +204,173 @@ def test_map_to_odom_composes_to_the_estimate():
     result = pipe.process_scan(_scan(2.0, pose=(0.25, 0.0, 0.25)))
     composed = compose_pose(pipe.map_to_odom(), result.odom_pose)
     assert composed == pytest.approx(result.pose, abs=1e-9)
+
+
+def _feed_control(pipe: SlamPipeline, source: str, t: float, speed: float) -> None:
+    """Feed one control sample of a robot driving straight at ``speed`` m/s since t = 1 s."""
+    travel = speed * (t - 1.0)
+    if source == 'positions':
+        pipe.add_wheel_positions(t, travel / WHEEL_RADIUS, travel / WHEEL_RADIUS)
+    elif source == 'velocities':
+        pipe.add_wheel_velocities(t, speed / WHEEL_RADIUS, speed / WHEEL_RADIUS)
+    else:
+        pipe.add_odometry(t, np.array([travel, 0.0, 0.0]))
+
+
+def _drive_with_outlier(source: str, outlier: str | None, *, future: float = 1000.0):
+    """Drive 0.1 m/s for 3 s, scans at 5 Hz; one control or scan stamp +``future`` s at 2 s."""
+    pipe = SlamPipeline(_config(control_source='odom' if source == 'odom' else 'joint_states'))
+    results = []
+    for k in range(301):
+        t = 1.0 + 0.01 * k
+        stamp = t + future if outlier == 'control' and k == 100 else t
+        _feed_control(pipe, source, stamp, 0.1)
+        if k % 20 == 0:
+            stamp = t + future if outlier == 'scan' and k == 100 else t
+            results.append(pipe.process_scan(_scan(stamp, pose=(0.1 * (t - 1.0), 0.0, 0.0))))
+    return pipe, results
+
+
+@pytest.mark.parametrize('source', ['positions', 'velocities', 'odom'])
+@pytest.mark.parametrize('outlier', ['control', 'scan'])
+def test_far_future_outlier_stamp_keeps_the_map_and_pose(source, outlier):
+    """One stamp far ahead, then the old clock again: an outlier, dropped; no reset."""
+    reference, expected = _drive_with_outlier(source, None)
+    assert not reference.warning_counts
+    pipe, results = _drive_with_outlier(source, outlier)
+    assert all(r is not None for r in results)
+    assert pipe.warning_counts == {'stamp_outlier': 1}
+    message = pipe.drain_warnings()[0].message
+    assert 'outlier' in message and 'dropped' in message
+    # The map was not lost: every scan was used and the landmarks are those of the clean run.
+    assert pipe.scans_processed == reference.scans_processed == len(results)
+    assert pipe.filter.num_landmarks == reference.filter.num_landmarks >= 3
+    assert results[-1].odom_pose == pytest.approx(expected[-1].odom_pose, abs=1e-6)
+    assert results[-1].odom_pose[0] == pytest.approx(0.3, abs=1e-6)
+    assert pipe.filter.pose == pytest.approx(reference.filter.pose, abs=1e-3)
+
+
+def test_clock_that_stays_ahead_then_jumps_back_still_resets():
+    """A forward jump confirmed by further samples is real: going back later is a restart."""
+    pipe = SlamPipeline(_config())
+    for t in (1.0, 1.2, 1.4):
+        pipe.process_scan(_scan(t))
+    for t in (50.0, 50.2, 50.4, 50.6, 50.8):        # the new clock goes on
+        pipe.process_scan(_scan(t))
+    assert pipe.process_scan(_scan(1.6)) is not None
+    assert pipe.warning_counts == {'clock_jump_back': 1}
+    assert pipe.filter.scan_index == 1
+
+
+def test_outlier_older_than_the_stamp_before_it_is_a_restart():
+    """After a far-future stamp, a stamp older than the one before it resets (bag loop)."""
+    pipe = SlamPipeline(_config())
+    for t in (10.0, 10.2, 10.4):
+        pipe.process_scan(_scan(t))
+    pipe.process_scan(_scan(500.0))
+    assert pipe.process_scan(_scan(10.3)) is not None
+    assert pipe.warning_counts == {'clock_jump_back': 1}
+
+
+def _late_control_run(order: str):
+    """
+    Drive 0.2 m/s, wheels at 100 Hz, scans at 5 Hz; each scan sent before or after its wheels.
+
+    With ``order == 'scan_first'`` every scan arrives before the wheel samples stamped up to
+    10 ms before it (a ROS executor taking one message per subscription per cycle).
+    """
+    pipe = SlamPipeline(_config())
+    results = []
+    stamps = 1.0 + 0.01 * np.arange(301)
+    pending = []
+    for k, t in enumerate(stamps):
+        angle = 0.2 * (t - 1.0) / WHEEL_RADIUS
+        pending.append((float(t), angle))
+        if k % 20 == 10:
+            scan = _scan(float(t) + 0.005, pose=(0.2 * (t + 0.005 - 1.0), 0.0, 0.0))
+            if order == 'scan_first':
+                kept = pending[-1:]
+                for s, a in pending[:-1]:
+                    pipe.add_wheel_positions(s, a, a)
+                    results += pipe.take_results()
+                result = pipe.process_scan(scan)
+                assert result is None and pipe.held_scans == 1
+                pending = kept
+            else:
+                for s, a in pending:
+                    pipe.add_wheel_positions(s, a, a)
+                pending = []
+                result = pipe.process_scan(scan)
+            results += pipe.take_results() + ([result] if result is not None else [])
+    for s, a in pending:
+        pipe.add_wheel_positions(s, a, a)
+        results += pipe.take_results()
+    pipe.flush()
+    results += pipe.take_results()
+    return pipe, results
+
+
+def test_scan_before_earlier_control_is_held_until_control_reaches_it():
+    """A scan delivered before the wheel samples up to its stamp waits for them: exact pose."""
+    in_order, expected = _late_control_run('control_first')
+    late, results = _late_control_run('scan_first')
+    assert not late.warning_counts and not late.skipped
+    assert [r.stamp for r in results] == [r.stamp for r in expected]
+    for got, want in zip(results, expected):
+        # Interpolated at the scan's own stamp, as if the control had come first.
+        assert got.odom_pose == pytest.approx(want.odom_pose, abs=1e-12)
+        assert got.odom_pose[0] == pytest.approx(0.2 * (got.stamp - 1.0), abs=1e-9)
+        assert got.frame_id == 'laser'
+    np.testing.assert_allclose(late.filter.x, in_order.filter.x, atol=1e-12)
+
+
+def test_held_scans_are_bounded_in_number_and_data_time():
+    """Control that stops: held scans go out with what is there, in order, never lost."""
+    hold = 0.2
+    assert hold < SCAN_HOLD <= CONTROL_FLOWING
+    pipe = SlamPipeline(_config(), scan_hold=hold)
+    pipe.add_wheel_positions(1.0, 0.0, 0.0)
+    assert pipe.process_scan(_scan(1.1)) is None
+    assert pipe.process_scan(_scan(1.2)) is None
+    assert pipe.take_results() == []
+    # A scan more than the hold after the oldest held one: that one waited long enough.
+    assert pipe.process_scan(_scan(1.1 + hold + 0.05)) is None
+    assert [r.stamp for r in pipe.take_results()] == [1.1]
+    assert pipe.held_scans == 2
+    pipe.release_expired(1.2 + hold - 0.01)         # not yet
+    assert pipe.held_scans == 2
+    pipe.release_expired(10.0)                      # the node's clock moved on
+    assert [r.stamp for r in pipe.take_results()] == pytest.approx([1.2, 1.35])
+    # Never more than MAX_HELD_SCANS at once.
+    pipe.add_wheel_positions(2.0, 0.0, 0.0)
+    for k in range(1, 6):
+        assert pipe.process_scan(_scan(2.0 + 0.01 * k)) is None
+        assert pipe.held_scans <= MAX_HELD_SCANS
+    assert len(pipe.take_results()) == 5 - MAX_HELD_SCANS
+    pipe.flush()
+    assert len(pipe.take_results()) == MAX_HELD_SCANS and pipe.held_scans == 0
+    assert not pipe.warning_counts and pipe.scans_processed == 8
+
+
+def test_scan_is_not_held_without_recent_control():
+    """No control within CONTROL_FLOWING s of the scan (laser only, or stopped): no waiting."""
+    pipe = SlamPipeline(_config())
+    assert pipe.process_scan(_scan(1.0)) is not None              # no control at all
+    pipe.add_wheel_positions(1.0, 0.0, 0.0)
+    assert pipe.process_scan(_scan(1.0 + CONTROL_FLOWING + 0.1)) is not None
+    # The same with the hold switched off.
+    off = SlamPipeline(_config(), scan_hold=0.0)
+    off.add_wheel_positions(1.0, 0.0, 0.0)
+    assert off.process_scan(_scan(1.1)) is not None
+
+
+def test_clock_restart_processes_held_scans_of_the_old_run_first():
+    """Control jumping back (bag loop) releases the held scans before the reset."""
+    pipe = SlamPipeline(_config())
+    _straight_wheels(pipe, 100.0, 101.0, speed=0.3)
+    assert pipe.process_scan(_scan(101.05, pose=(0.3, 0.0, 0.0))) is None
+    pipe.add_wheel_positions(1.0, 0.0, 0.0)
+    (old,) = pipe.take_results()
+    assert old.stamp == 101.05 and old.odom_pose[0] == pytest.approx(0.3, abs=1e-9)
+    assert pipe.warning_counts == {'clock_jump_back': 1}
+    assert pipe.held_scans == 0 and pipe.filter.pose == pytest.approx([0.0, 0.0, 0.0])

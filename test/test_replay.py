@@ -506,9 +506,10 @@ def test_over_dds(tmp_path):
     common, i, j = np.intersect1d(np.round(traj.stamps, 6), np.round(ref_traj.stamps, 6),
                                   return_indices=True)
     assert common.size >= n_scans - 2
-    # Not bit-identical: over DDS the executor may take a scan before joint states queued
-    # ahead of it, so the node sees slightly staler control than the in-process replay.
-    np.testing.assert_allclose(traj.poses[i, :2], ref_traj.poses[j, :2], atol=0.1)
+    # The executor may take a scan before joint states queued ahead of it; the pipeline holds
+    # the scan until they come, so the node sees the same control as the in-process replay
+    # (bit-identical in practice; the margin is for a hold expiring on a loaded machine).
+    np.testing.assert_allclose(traj.poses[i, :2], ref_traj.poses[j, :2], atol=0.01)
     assert report['ate_m'] < 0.05
     # The dead reckoning is the same computation on the same control stream.
     np.testing.assert_allclose(read_tum(out / 'odometry.tum').poses[i],
@@ -529,3 +530,28 @@ def test_demo_replays_present_bags_and_skips_missing(tmp_path, sim_bag, capsys):
     assert str(out / 'sim_loop' / 'replay.png') in text
     assert _report(out / 'sim_loop')['scans_processed'] > 0
     assert not (out / 'mines_exp2').exists()
+
+
+def test_scans_recorded_before_earlier_control_are_held(tmp_path, sim_run, sim_replay):
+    """Each scan recorded before the joint states up to its stamp: held, the same poses."""
+    messages = list(_sim_messages(sim_run))
+    step_ns = int(np.median(np.diff(sim_run.control_stamps)) * 1e9)
+    moved = [(topic, kind, ns - 2 * step_ns if kind.endswith('LaserScan') else ns, msg)
+             for topic, kind, ns, msg in messages]
+    last_scan_ns = max(ns for _, kind, ns, _ in moved if kind.endswith('LaserScan'))
+    # No control reaches the last scan: it is held to the end of the bag, then flushed.
+    moved = [m for m in moved if m[1].endswith('LaserScan') or m[2] < last_scan_ns]
+    moved.sort(key=lambda m: m[2])
+    bag = tmp_path / 'late_control'
+    write_bag(bag, moved)
+    out = tmp_path / 'out'
+    assert main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 0
+    report = _report(out)
+    assert report['scans_processed'] == len(sim_run.scan_index)
+    assert report['warnings'] == {}
+    got, want = read_tum(out / 'trajectory.tum'), read_tum(sim_replay[0] / 'trajectory.tum')
+    np.testing.assert_array_equal(got.stamps, want.stamps)        # in order, none lost
+    np.testing.assert_allclose(got.poses[:-1], want.poses[:-1], atol=1e-9)
+    np.testing.assert_allclose(read_tum(out / 'odometry.tum').poses[:-1],
+                               read_tum(sim_replay[0] / 'odometry.tum').poses[:-1], atol=1e-9)
+    assert np.all(np.isfinite(got.poses[-1]))

@@ -336,6 +336,7 @@ def test_any_input_stream_never_raises_or_corrupts(ops, source):
     """Random control and scan streams (NaN, inf, huge, backwards): finite, PSD, no raise."""
     pipe = SlamPipeline(_config(control_source=source))
     stamp = 10.0
+    results, n_scans = [], 0
     for kind, step, a, b in ops:
         stamp = stamp + step if math.isfinite(step) else step
         if kind == 'wheel':
@@ -350,11 +351,22 @@ def test_any_input_stream_never_raises_or_corrupts(ops, source):
             ranges[rng.random(ranges.size) < b] = rng.choice([np.nan, np.inf, -1.0, 0.0])
             before = sum(pipe.skipped.values())
             result = pipe.process_scan(_scan(stamp, ranges))
-            assert (result is None) == (sum(pipe.skipped.values()) == before + 1)
+            n_scans += 1
+            if result is None:     # skipped, or held until control reaches its stamp
+                assert sum(pipe.skipped.values()) == before + 1 or pipe.held_scans > 0
+        results.extend(pipe.take_results())     # held scans released by this call come first
+        if kind == 'scan' and result is not None:
+            results.append(result)
         if not math.isfinite(stamp):
             stamp = 10.0
         assert_state_sane(pipe)
         assert np.all(np.isfinite(pipe.map_to_odom()))
+    pipe.flush()
+    results.extend(pipe.take_results())
+    # Every scan was processed exactly once or skipped with a reason; none was lost in a hold.
+    assert len(results) == pipe.scans_processed
+    assert pipe.scans_processed + sum(pipe.skipped.values()) == n_scans
+    assert_state_sane(pipe)
     for warning in pipe.drain_warnings():
         assert warning.kind and warning.message
 

@@ -7,6 +7,13 @@ Control samples (cumulative wheel angles, wheel velocities or odometry poses) ar
 integrated up to each scan's stamp, interpolating inside the last interval, so that a scan sees
 the pose at its own time. A scan is then turned into lines and fed to the filter.
 
+While control is flowing but has not yet reached a scan's stamp (a ROS executor may deliver a
+scan before joint states recorded earlier), the scan is held, for at most :data:`SCAN_HOLD` s of
+data time and :data:`MAX_HELD_SCANS` scans, and processed when control at or after its stamp
+arrives. :meth:`SlamPipeline.process_scan` then returns None, and the result comes later from
+:meth:`SlamPipeline.take_results`, which callers read after every ``add_*``, ``process_scan``
+and :meth:`SlamPipeline.flush` call, before the value ``process_scan`` returned.
+
 Bad input never raises out of this module's ``add_*`` and :meth:`SlamPipeline.process_scan`
 methods: it is skipped, counted, and a :class:`PipelineWarning` is queued for the caller (the
 node logs through rclpy, the replay through :mod:`logging`).
@@ -50,7 +57,9 @@ class SlamConfig:
     max_stamp_regression : float
         A scan or control stamp at most this far (s) before the newest one is accepted with a
         warning and processed at the newest time; an older one means the clock jumped back (a
-        bag played in a loop) and resets the filter.
+        bag played in a loop) and resets the filter, unless the newest stamp was itself an
+        isolated jump forward and the new one continues from the stamp before it: then the
+        newest was an outlier, which is dropped with a ``stamp_outlier`` warning.
     laser_frame : str
         Expected frame_id of the scans; '' accepts any. Another frame gives a warning.
 
@@ -142,6 +151,8 @@ class ScanResult:
         Line-extraction wall time (ms).
     step_ms : float
         Whole-scan wall time (ms): integration, extraction, association and update.
+    frame_id : str
+        The scan's frame.
 
     """
 
@@ -153,6 +164,7 @@ class ScanResult:
     report: UpdateReport
     extract_ms: float
     step_ms: float
+    frame_id: str = ''
 
 
 class _ControlTrack:
@@ -205,8 +217,34 @@ _NOMINAL_JUMP_DT = 0.1
 MAX_BUFFERED_CONTROL = 10_000
 """Control samples kept waiting for a scan; beyond, the older half is integrated at once."""
 
+OUTLIER_MAX_RUN = 3
+"""Samples on a clock that jumped forward after which the jump is taken as real, not an outlier."""
+
+SCAN_HOLD = 0.5
+"""Longest data time (s) a scan waits for control at or after its stamp."""
+
+MAX_HELD_SCANS = 3
+"""Most scans held at once waiting for control; a further one releases the oldest."""
+
+CONTROL_FLOWING = 0.5
+"""A scan is held only if the newest control sample is at most this much (s) older."""
+
 MIN_ANGLE_INCREMENT = 1e-5
 """Smallest plausible |angle_increment| (rad) of a scan: 628 000 beams per turn."""
+
+
+@dataclass
+class _ForwardJump:
+    """The clock of one input stream jumped forward: what it was before, to go back to."""
+
+    base: float
+    """The newest stamp (s, as used) before the jump."""
+    raw_base: float
+    """The same sample's own stamp (s)."""
+    velocity: tuple[float, np.ndarray] | None
+    """The wheel-velocity integration state before the jump."""
+    run: int = 0
+    """Samples received on the new clock so far."""
 
 
 def _lerp(v0: np.ndarray, v1: np.ndarray, weight: float) -> np.ndarray:
@@ -220,9 +258,23 @@ def _lerp_pose(v0: np.ndarray, v1: np.ndarray, weight: float) -> np.ndarray:
 class SlamPipeline:
     """Raw inputs in, filter steps out: the single path of the node and the replay."""
 
-    def __init__(self, config: SlamConfig) -> None:
-        """Create the pipeline and its filter from ``config``."""
+    def __init__(self, config: SlamConfig, *, scan_hold: float = SCAN_HOLD) -> None:
+        """
+        Create the pipeline and its filter from ``config``.
+
+        Parameters
+        ----------
+        config : SlamConfig
+            The configuration.
+        scan_hold : float
+            Longest data time (s) a scan waits for control at or after its stamp; 0 processes
+            every scan at once with the control there is.
+
+        """
         self.config = config
+        self.scan_hold = float(scan_hold)
+        self._held: deque[ScanInput] = deque()
+        self._results: list[ScanResult] = []
         self.filter = EkfSlam(config.ekf)
         self.skipped: Counter[str] = Counter()
         self.warning_counts: Counter[str] = Counter()
@@ -237,6 +289,7 @@ class SlamPipeline:
         self._last_control_stamp: float | None = None
         self._last_raw_control_stamp = 0.0
         self._jump_dt = _NOMINAL_JUMP_DT
+        self._forward: dict[str, _ForwardJump] = {}
 
     # -- bookkeeping -------------------------------------------------------------------------
 
@@ -250,6 +303,66 @@ class SlamPipeline:
         self._odom_offset = np.zeros(3)
         self._last_scan_stamp = None
         self._last_control_stamp = None
+        self._forward.clear()
+        self._held.clear()
+
+    def take_results(self) -> list[ScanResult]:
+        """
+        Return and forget the results of held scans processed since the last call.
+
+        Returns
+        -------
+        list of ScanResult
+            In processing (stamp) order; they precede the value of the ``process_scan`` call
+            that produced them, if any.
+
+        """
+        out, self._results = self._results, []
+        return out
+
+    def flush(self) -> None:
+        """Process the held scans now with the control there is (end of input)."""
+        while self._held:
+            self._process_held()
+
+    def release_expired(self, now: float) -> None:
+        """
+        Process the held scans that have waited longer than the hold.
+
+        Parameters
+        ----------
+        now : float
+            The data clock (s): the newest stamp, or the node's clock when control stopped.
+
+        """
+        while self._held and now - self._held[0].stamp > self.scan_hold:
+            self._process_held()
+
+    @property
+    def held_scans(self) -> int:
+        """Return how many scans wait for control."""
+        return len(self._held)
+
+    def _process_held(self) -> None:
+        result = self._process_now(self._held.popleft())
+        if result is not None:
+            self._results.append(result)
+
+    def _release_held(self) -> None:
+        """Process the held scans that the newest control sample has reached."""
+        newest = self._last_control_stamp
+        while self._held and newest is not None and self._held[0].stamp <= newest:
+            self._process_held()
+
+    def _should_hold(self, stamp: float) -> bool:
+        newest = self._last_control_stamp
+        if self.scan_hold <= 0.0 or newest is None or newest >= stamp:
+            return False
+        if stamp - newest > CONTROL_FLOWING:
+            return False            # no control lately (or another clock): nothing to wait for
+        # Only in order: a scan older than one processed or held is not reordered.
+        latest = self._held[-1].stamp if self._held else self._last_scan_stamp
+        return latest is None or stamp >= latest
 
     def drain_warnings(self) -> list[PipelineWarning]:
         """Return and forget the warnings queued since the last call."""
@@ -266,23 +379,61 @@ class SlamPipeline:
 
     def _check_clock(self, stamp: float, last: float | None, what: str) -> float | None:
         """Return the stamp to use, clamping a small regression; None after a reset."""
+        stream = 'scan' if what == 'scan' else 'control'
+        limit = self.config.max_stamp_regression
+        jump = self._forward.get(stream)
         if last is None or stamp >= last:
+            if jump is not None:
+                jump.run += 1
+                if jump.run > OUTLIER_MAX_RUN:
+                    del self._forward[stream]        # the new clock goes on: a real jump
+            if last is not None and stamp - last > limit:
+                self._forward[stream] = _ForwardJump(
+                    base=last, raw_base=self._last_raw_control_stamp,
+                    velocity=self._velocity)
             return stamp
         back = last - stamp
-        if back <= self.config.max_stamp_regression:
+        if back <= limit:
             self._warn(f'{what}_stamp_backwards',
                        f'{what} stamp {stamp:.6f} s is {back:.3f} s older than the newest '
                        f'({last:.6f} s); processed as if at the newest time')
             return last
+        if jump is not None and stamp >= jump.base:
+            # The newest stamp jumped ahead and this one continues the clock from before it:
+            # the jump was one bad stamp (logs have them), not a restart.
+            del self._forward[stream]
+            self._warn('stamp_outlier',
+                       f'{what} stamp {last:.6f} s was {last - jump.base:.3f} s ahead of the '
+                       f'one before ({jump.base:.6f} s) and {stamp:.6f} s continues from that: '
+                       'an outlier stamp, dropped; the filter goes on')
+            if stream == 'control':
+                self._drop_control_after(jump, stamp)
+            return stamp
+        # The held scans belong to the run before the restart.
+        self.flush()
         # In localization the map is given and fixed: a restart relocalises in it.
         keep_map = self.config.ekf.mode == 'localization'
         self._warn('clock_jump_back',
                    f'{what} stamp {stamp:.6f} s jumped back {back:.3f} s (more than '
-                   f'max_stamp_regression = {self.config.max_stamp_regression} s): the clock '
+                   f'max_stamp_regression = {limit} s): the clock '
                    'restarted (bag loop?); the filter was reset'
                    + (' (the fixed map is kept)' if keep_map else ''))
         self.reset(keep_map=keep_map)
         return None
+
+    def _drop_control_after(self, jump: _ForwardJump, stamp: float) -> None:
+        """Forget the buffered control samples of an outlier clock, newer than ``stamp``."""
+        samples = self._track.samples
+        # The head is the state the last scan consumed: it stays, at most moved back in time.
+        while len(samples) > 1 and samples[-1][0] > stamp:
+            samples.pop()
+        if samples and samples[-1][0] > stamp:
+            samples[-1] = (stamp, samples[-1][1])
+        # Integrate wheel velocities on from the newest kept sample (a scan may have
+        # interpolated one after the jump), at the speed last measured before the outlier.
+        if jump.velocity is not None and samples:
+            self._velocity = (samples[-1][0], jump.velocity[1])
+        self._last_raw_control_stamp = jump.raw_base
 
     def _accept_control(self, stamp: float, what: str) -> float | None:
         if not math.isfinite(stamp) or stamp <= 0.0:
@@ -333,6 +484,7 @@ class SlamPipeline:
                            'reset or wrap; the jump is ignored')
                 self._wheel_offset = last[1] - travel
         self._track.append(used, travel + self._wheel_offset)
+        self._release_held()
 
     def add_wheel_velocities(self, stamp: float, left: float, right: float) -> None:
         """Integrate wheel angular velocities (rad/s) measured at ``stamp`` (s)."""
@@ -359,6 +511,7 @@ class SlamPipeline:
             travel = last[1] + 0.5 * (used - t0) * (v0 + speed)
         self._velocity = (used, speed)
         self._track.append(used, travel)
+        self._release_held()
 
     def add_odometry(self, stamp: float, pose: np.ndarray) -> None:
         """Buffer an odometry pose [x m, y m, θ rad] (odom frame) measured at ``stamp`` (s)."""
@@ -389,6 +542,7 @@ class SlamPipeline:
                 self._odom_offset = compose_pose(last[1], relative_pose(pose, self._odom_offset))
                 pose = last[1].copy()
         self._track.append(used, pose)
+        self._release_held()
 
     # -- scans -------------------------------------------------------------------------------
 
@@ -441,6 +595,8 @@ class SlamPipeline:
         """
         Integrate control to the scan's stamp, extract its lines and update the filter.
 
+        Held scans this one releases are processed first (see :meth:`take_results`).
+
         Parameters
         ----------
         scan : ScanInput
@@ -449,10 +605,10 @@ class SlamPipeline:
         Returns
         -------
         ScanResult or None
-            None when the scan was skipped (the reason is in :attr:`skipped` and a warning).
+            None when the scan was skipped (the reason is in :attr:`skipped` and a warning)
+            or, without a warning, held until control reaches its stamp.
 
         """
-        start = time.perf_counter()
         stamp = float(scan.stamp)
         if not math.isfinite(stamp) or stamp <= 0.0:
             self._skip_scan('scan_bad_stamp', f'scan stamp {stamp!r} is not a positive time; '
@@ -473,6 +629,19 @@ class SlamPipeline:
                            f'scan angle_max {scan.angle_max!r} rad disagrees with angle_min + '
                            f'(n - 1)·angle_increment = {last_beam:.6f} rad for '
                            f'{np.size(scan.ranges)} ranges; beams placed by angle_increment')
+        if self._should_hold(stamp):
+            while len(self._held) >= MAX_HELD_SCANS:
+                self._process_held()
+            self.release_expired(stamp)
+            self._held.append(scan)
+            return None
+        self.flush()
+        return self._process_now(scan)
+
+    def _process_now(self, scan: ScanInput) -> ScanResult | None:
+        """Process a validated scan: integrate, extract, update."""
+        start = time.perf_counter()
+        stamp = float(scan.stamp)
         used = self._check_clock(stamp, self._last_scan_stamp, 'scan')
         if used is None:
             used = stamp
@@ -500,7 +669,7 @@ class SlamPipeline:
                           pose_cov=self.filter.pose_cov.copy(),
                           odom_pose=self._odom_pose.copy(), lines=lines, report=report,
                           extract_ms=extract_ms,
-                          step_ms=1e3 * (time.perf_counter() - start))
+                          step_ms=1e3 * (time.perf_counter() - start), frame_id=scan.frame_id)
 
     def map_to_odom(self) -> np.ndarray:
         """
