@@ -32,7 +32,7 @@ ekf_slam:
     motion_noise_k: 0.001
     # Fastest plausible wheel speed; faster jumps are encoder resets or teleports and are ignored. [m/s] (default: 5.0)
     max_wheel_speed: 5.0
-    # A stamp at most this much older than the newest is processed at the newest time; older resets the filter (clock jumped back). [s] (default: 1.0)
+    # A stamp at most this much older than the newest is processed at the newest time; older resets the filter (clock jumped back), unless the newest was an isolated far-future outlier. [s] (default: 1.0)
     max_stamp_regression: 1.0
     # Laser position along the robot x axis. [m] (default: 0.0)
     laser_x: 0.0

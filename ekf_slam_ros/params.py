@@ -160,7 +160,8 @@ PARAMETERS: tuple[Param, ...] = (
        'slam.max_wheel_speed', minimum=1e-3),
     _p('max_stamp_regression', float, SlamConfig.max_stamp_regression, 's', 'A stamp at most '
        'this much older than the newest is processed at the newest time; older resets the '
-       'filter (clock jumped back).', 'slam.max_stamp_regression', minimum=1e-6),
+       'filter (clock jumped back), unless the newest was an isolated far-future outlier.',
+       'slam.max_stamp_regression', minimum=1e-6),
     _p('laser_x', float, 0.0, 'm', 'Laser position along the robot x axis.',
        'ekf.laser_mount[0]'),
     _p('laser_y', float, 0.0, 'm', 'Laser position along the robot y axis.',
