@@ -34,6 +34,7 @@ from pathlib import Path
 import sys
 from typing import NamedTuple
 
+from ekf_slam_ros.core.motion import wrap_angle
 from ekf_slam_ros.datasets import read_relations, Relations
 import numpy as np
 
@@ -141,24 +142,6 @@ class AteScore:
         return out
 
 
-def wrap(angle: np.ndarray) -> np.ndarray:
-    """
-    Wrap angles to (−π, π].
-
-    Parameters
-    ----------
-    angle : ndarray
-        Angles (rad), any shape.
-
-    Returns
-    -------
-    ndarray
-        The same angles in (−π, π] rad.
-
-    """
-    return np.pi - np.mod(np.pi - np.asarray(angle, dtype=float), 2.0 * np.pi)
-
-
 def relative_poses(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     Return the poses b expressed in the frames of the poses a (a⁻¹ · b), row by row.
@@ -178,7 +161,8 @@ def relative_poses(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     b = np.asarray(b, dtype=float)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
-    return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap(b[..., 2] - a[..., 2])], axis=-1)
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[..., 2] - a[..., 2])],
+                    axis=-1)
 
 
 def yaw_from_quaternion(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray,
@@ -450,7 +434,7 @@ def transform_poses(transform: np.ndarray, poses: np.ndarray) -> np.ndarray:
     poses = np.asarray(poses, dtype=float)
     return np.column_stack([transform[0] + c * poses[:, 0] - s * poses[:, 1],
                             transform[1] + s * poses[:, 0] + c * poses[:, 1],
-                            wrap(poses[:, 2] + transform[2])])
+                            wrap_angle(poses[:, 2] + transform[2])])
 
 
 def absolute_trajectory_error(stamps: np.ndarray, poses: np.ndarray, gt_stamps: np.ndarray,
@@ -500,7 +484,7 @@ def absolute_trajectory_error(stamps: np.ndarray, poses: np.ndarray, gt_stamps: 
     transform = align_se2(est[:, :2], ref[:, :2]) if align else np.zeros(3)
     aligned = transform_poses(transform, est)
     errors = np.hypot(aligned[:, 0] - ref[:, 0], aligned[:, 1] - ref[:, 1])
-    heading = wrap(aligned[:, 2] - ref[:, 2])
+    heading = wrap_angle(aligned[:, 2] - ref[:, 2])
     return AteScore(n_matched=int(errors.size), rmse=float(np.sqrt(np.mean(errors ** 2))),
                     mean=float(np.mean(errors)), median=float(np.median(errors)),
                     std=float(np.std(errors)), max=float(np.max(errors)),

@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ekf_slam_ros import evaluation, params, replay
+from ekf_slam_ros.core.motion import wrap_angle
 from ekf_slam_ros.datasets import read_relations
 import numpy as np
 import pytest
@@ -69,7 +70,7 @@ def test_intel_cut_map_has_few_doubled_walls(intel_cut_run):
     filt = pipeline.filter
     lines = np.asarray(filt.landmarks).reshape(-1, 2)
     extents = np.asarray(filt.extents).reshape(-1, 2)
-    d_alpha = np.abs(evaluation.wrap(lines[:, None, 0] - lines[None, :, 0]))
+    d_alpha = np.abs(wrap_angle(lines[:, None, 0] - lines[None, :, 0]))
     d_r = np.abs(lines[:, None, 1] - lines[None, :, 1])
     overlap = (np.minimum(extents[:, None, 1], extents[None, :, 1])
                - np.maximum(extents[:, None, 0], extents[None, :, 0]))

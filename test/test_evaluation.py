@@ -9,6 +9,7 @@ import math
 from pathlib import Path
 
 from ekf_slam_ros import evaluation
+from ekf_slam_ros.core.motion import wrap_angle
 from ekf_slam_ros.datasets import read_carmen_log, read_relations, Relations
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ def _compose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
     return np.stack([a[..., 0] + c * d[..., 0] - s * d[..., 1],
                      a[..., 1] + s * d[..., 0] + c * d[..., 1],
-                     evaluation.wrap(a[..., 2] + d[..., 2])], axis=-1)
+                     wrap_angle(a[..., 2] + d[..., 2])], axis=-1)
 
 
 def _random_walk(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -130,7 +131,7 @@ def test_tum_roundtrip(tmp_path: Path) -> None:
     traj = evaluation.read_tum(path)
     np.testing.assert_allclose(traj.stamps, stamps, atol=1e-6)
     np.testing.assert_allclose(traj.poses[:, :2], poses[:, :2], atol=1e-6)
-    np.testing.assert_allclose(evaluation.wrap(traj.poses[:, 2] - poses[:, 2]), 0.0, atol=1e-8)
+    np.testing.assert_allclose(wrap_angle(traj.poses[:, 2] - poses[:, 2]), 0.0, atol=1e-8)
     bad = tmp_path / 'bad.tum'
     bad.write_text('1.0 2.0 3.0\n')
     with pytest.raises(ValueError, match='8 numbers'):

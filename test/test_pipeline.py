@@ -374,3 +374,16 @@ def test_clock_restart_processes_held_scans_of_the_old_run_first():
     assert old.stamp == 101.05 and old.odom_pose[0] == pytest.approx(0.3, abs=1e-9)
     assert pipe.warning_counts == {'clock_jump_back': 1}
     assert pipe.held_scans == 0 and pipe.filter.pose == pytest.approx([0.0, 0.0, 0.0])
+
+
+def test_rejected_velocity_sample_does_not_touch_the_clock():
+    """A too-fast velocity sample with an old stamp is skipped without resetting the filter."""
+    pipe = SlamPipeline(_config())
+    pipe.process_scan(_scan(10.0))
+    for t in (10.0, 10.1, 10.2):
+        pipe.add_wheel_velocities(t, 1.0, 1.0)
+    pipe.add_wheel_velocities(2.0, 1e6, 1e6)
+    assert pipe.warning_counts['wheel_jump'] == 1
+    assert pipe.warning_counts['clock_jump_back'] == 0
+    pipe.add_wheel_velocities(10.3, 1.0, 1.0)
+    assert pipe.warning_counts['wheel_stamp_backwards'] == 0

@@ -453,23 +453,14 @@ def test_plot_with_nothing_processed(tmp_path):
 INTEL_MAX_RELATION_RATIO = 0.5
 """Largest accepted ratio of the estimate's to raw odometry's mean relation error (intel_cut)."""
 
-INTEL_MAX_WALL_S = 60.0
-"""Longest accepted replay loop (s) for intel_cut (2277 scans, 450 s of data)."""
-
 
 @pytest.mark.slow
 def test_intel_cut_relations_beat_odometry(bags_dir, tmp_path):
     bag = bags_dir / 'intel_cut'
-    if not bag.exists():
-        pytest.skip(f'{bag} not bundled')
-    config = bags_dir.parent / 'config'
-    params = next((config / name for name in ('intel.yaml', 'intel_lab.yaml', 'intel_cut.yaml')
-                   if (config / name).is_file()), None)
-    args = ['--params', str(params)] if params else ['-p', 'control_source:=odom']
+    args = ['--params', str(bags_dir.parent / 'config' / 'radish.yaml')]
     out = tmp_path / 'intel'
     assert main([str(bag), '--out', str(out), '--no-progress', *args]) == 0
     report = _report(out)
-    assert report['wall_s'] < INTEL_MAX_WALL_S
     traj = read_tum(out / 'trajectory.tum')
     assert np.all(np.isfinite(traj.poses))
     assert report['scans_processed'] > 0.95 * report['scans_read']

@@ -373,7 +373,7 @@ def test_extracted_lines_match_their_covariance():
 @pytest.mark.slow
 @pytest.mark.xfail(reason='known defect: after a 4σ odometry heading jump (scan ~7000, seed 1) '
                    'walls are mapped twice and never re-associated; needs a re-association '
-                   'step after loop closure', strict=False)
+                   'step after loop closure', strict=True)
 def test_long_run_consistency():
     """Run 40+ laps: 4000 s, 20 001 scans, 200 001 wheel samples."""
     check_consistency(run_slam(4000.0, SEED))
@@ -382,7 +382,7 @@ def test_long_run_consistency():
 @pytest.mark.slow
 @pytest.mark.xfail(reason='known defect: after a 4σ odometry heading jump (scan ~7000, seed 1) '
                    'walls are mapped twice and never re-associated; needs a re-association '
-                   'step after loop closure', strict=False)
+                   'step after loop closure', strict=True)
 def test_long_run_consistency_with_exact_line_noise():
     """Run the long run with line noise drawn from each line's own covariance."""
     check_consistency(run_slam(4000.0, SEED, exact_line_noise=True))

@@ -985,17 +985,25 @@ class EkfSlam:
                 d2 = float(d @ sol)
                 if d2 <= gate:
                     keep, drop = (a, int(b)) if ids[a] < ids[b] else (int(b), a)
-                    merged.append((int(ids[keep]), int(ids[drop])))
-                    pending.discard(int(ids[drop]))
-                    self._fuse(keep, drop)
+                    keep_id, drop_id = int(ids[keep]), int(ids[drop])
+                    if not self._fuse(keep, drop):
+                        continue
+                    merged.append((keep_id, drop_id))
+                    pending.discard(drop_id)
+                    # The kept landmark moved and grew: compare it with the others again.
+                    pending.add(keep_id)
                     fused = True
                     break           # indices changed: screen again
             if not fused:
                 break
         return merged
 
-    def _fuse(self, keep: int, drop: int) -> None:
-        """Apply m_keep − m_drop = 0 exactly, then remove landmark ``drop`` (state indices)."""
+    def _fuse(self, keep: int, drop: int) -> bool:
+        """
+        Apply m_keep − m_drop = 0 exactly, then remove landmark ``drop`` (state indices).
+
+        Returns False, changing nothing, when the constraint's covariance is singular.
+        """
         p = POSE_DIM
         x = self._xv()
         P = self._P
@@ -1006,9 +1014,15 @@ class EkfSlam:
         PHt = P[:, ra] - P[:, rb]                                  # H = [.. I(keep) .. −I(drop)]
         S = PHt[ra] - PHt[rb]
         S = 0.5 * (S + S.T)
-        sol = np.linalg.solve(S, np.column_stack([PHt.T, v]))
+        try:
+            sol = np.linalg.solve(S, np.column_stack([PHt.T, v]))
+        except np.linalg.LinAlgError:
+            return False
         K = sol[:, :-1].T
+        prior_xy = x[:2].copy()
         x += K @ v
+        # The fusion moves the pose too; the next prediction's FEJ Jacobian needs it.
+        self._fej_offset += x[:2] - prior_xy
         C = PHt - 0.5 * (K @ S)
         _subtract_product(P, np.hstack([K, C]), np.hstack([C, K]))
         self._symmetrise(force=True)
@@ -1019,6 +1033,7 @@ class EkfSlam:
         self._ext[keep] = (lo, hi)
         self._remove_landmark(drop)
         self._normalise_landmarks()
+        return True
 
     def _remove_landmark(self, j: int) -> None:
         """Marginalise landmark j (state index) out of x and P, O(n²)."""

@@ -29,7 +29,7 @@ import time
 from ekf_slam_ros.core.ekf import EkfConfig, EkfSlam, UpdateReport
 from ekf_slam_ros.core.lines import extract_lines, LineExtractionConfig, Lines
 from ekf_slam_ros.core.motion import (compose_pose, predict_pose, relative_pose,
-                                      wheel_travel_from_pose_delta, wrap_angle)
+                                      wheel_travel_from_pose_delta)
 import numpy as np
 
 CONTROL_SOURCES = ('joint_states', 'odom')
@@ -494,13 +494,14 @@ class SlamPipeline:
             self._warn('wheel_nan', f'wheel velocities ({left!r}, {right!r}) are not finite; '
                        'sample skipped')
             return
-        used = self._accept_control(stamp, 'wheel')
-        if used is None:
-            return
+        # Every check that can reject the sample comes before the clock sees its stamp.
         speed = self.config.wheel_radius * np.array([left, right], dtype=float)
         if float(np.max(np.abs(speed))) > self.config.max_wheel_speed:
             self._warn('wheel_jump', f'wheel speeds {speed.tolist()} m/s exceed '
                        f'max_wheel_speed = {self.config.max_wheel_speed} m/s; sample skipped')
+            return
+        used = self._accept_control(stamp, 'wheel')
+        if used is None:
             return
         last = self._track.last
         if last is None or self._velocity is None:
@@ -684,6 +685,4 @@ class SlamPipeline:
         """
         base_in_map = self.filter.pose
         inv_odom = relative_pose(self._odom_pose, np.zeros(3))
-        out = compose_pose(base_in_map, inv_odom)
-        out[2] = wrap_angle(out[2])
-        return out
+        return compose_pose(base_in_map, inv_odom)
