@@ -397,8 +397,8 @@ def render_markdown() -> str:
         if p.choices:
             allowed = ', '.join(f'`{c}`' for c in p.choices)
         elif p.minimum is not None or p.maximum is not None:
-            lo = '' if p.minimum is None else f'{p.minimum:g}'
-            hi = '' if p.maximum is None else f'{p.maximum:g}'
+            lo = '' if p.minimum is None else f'{p.minimum:.10g}'
+            hi = '' if p.maximum is None else f'{p.maximum:.10g}'
             allowed = f'[{lo}, {hi}]'
         else:
             allowed = ''
