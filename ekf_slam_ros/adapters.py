@@ -33,6 +33,7 @@ from typing import Any
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from ekf_slam_ros.core import motion
 from ekf_slam_ros.core.pipeline import ScanInput
 from geometry_msgs.msg import (Point, PoseStamped, PoseWithCovarianceStamped, Quaternion,
                                TransformStamped)
@@ -250,8 +251,7 @@ def feed_wheels(pipeline: Any, sample: WheelSample) -> None:
 
 def yaw_from_quaternion(q: Any) -> float:
     """Return the yaw (rad, in (−π, π]) of a quaternion-like object with x, y, z, w."""
-    x, y, z, w = float(q.x), float(q.y), float(q.z), float(q.w)
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return float(motion.yaw_from_quaternion(float(q.x), float(q.y), float(q.z), float(q.w)))
 
 
 def quaternion_from_yaw(yaw: float) -> Quaternion:

@@ -34,7 +34,7 @@ from pathlib import Path
 import sys
 from typing import NamedTuple
 
-from ekf_slam_ros.core.motion import wrap_angle
+from ekf_slam_ros.core.motion import wrap_angle, yaw_from_quaternion
 from ekf_slam_ros.datasets import read_relations, Relations
 import numpy as np
 
@@ -163,26 +163,6 @@ def relative_poses(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
     return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[..., 2] - a[..., 2])],
                     axis=-1)
-
-
-def yaw_from_quaternion(qx: np.ndarray, qy: np.ndarray, qz: np.ndarray,
-                        qw: np.ndarray) -> np.ndarray:
-    """
-    Return the yaw (rad) of quaternions (rotation about z of the ZYX Euler angles).
-
-    Parameters
-    ----------
-    qx, qy, qz, qw : ndarray
-        Quaternion components, same shape; need not be normalised.
-
-    Returns
-    -------
-    ndarray
-        Yaw (rad) in (−π, π].
-
-    """
-    # w² + x² − y² − z² instead of 1 − 2(y² + z²): the same for unit quaternions, and scale-free.
-    return np.arctan2(2.0 * (qw * qz + qx * qy), qw * qw + qx * qx - qy * qy - qz * qz)
 
 
 def read_tum(path: str | Path) -> Trajectory:

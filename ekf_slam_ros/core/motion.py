@@ -39,23 +39,6 @@ def wrap_angle(angle):
     return wrapped
 
 
-def check_finite(name: str, value) -> None:
-    """
-    Raise a ValueError naming ``name`` when ``value`` holds NaN or ±inf.
-
-    Parameters
-    ----------
-    name : str
-        What the value is, for the message.
-    value : float or array_like
-        The value to check.
-
-    """
-    arr = np.asarray(value, dtype=float)
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f'{name} must be finite, got {arr.tolist()!r}')
-
-
 def predict_pose(pose: np.ndarray, ds_l: float, ds_r: float,
                  wheel_separation: float) -> np.ndarray:
     """
@@ -243,3 +226,22 @@ def compose_pose(a: np.ndarray, d: np.ndarray) -> np.ndarray:
     c, s = math.cos(a[2]), math.sin(a[2])
     return np.array([a[0] + c * d[0] - s * d[1], a[1] + s * d[0] + c * d[1],
                      wrap_angle(a[2] + d[2])])
+
+
+def yaw_from_quaternion(qx, qy, qz, qw):
+    """
+    Return the yaw (rad) of quaternions: the rotation about z of the ZYX Euler angles.
+
+    Parameters
+    ----------
+    qx, qy, qz, qw : float or ndarray
+        Quaternion components, same shape; need not be normalised.
+
+    Returns
+    -------
+    float or ndarray
+        Yaw (rad) in (−π, π].
+
+    """
+    # w² + x² − y² − z² instead of 1 − 2(y² + z²): the same for unit quaternions, and scale-free.
+    return np.arctan2(2.0 * (qw * qz + qx * qy), qw * qw + qx * qx - qy * qy - qz * qz)

@@ -717,9 +717,8 @@ def simulate_scan(pose: np.ndarray, world: World, laser: LaserConfig,
 
 
 def _wrap(angle: float) -> float:
-    # Scalar wrap_angle without numpy: the controller loop calls it every step.
-    return math.pi - math.fmod(math.pi - angle, 2.0 * math.pi) if math.pi - angle >= 0.0 \
-        else math.pi - (math.fmod(math.pi - angle, 2.0 * math.pi) + 2.0 * math.pi)
+    # Scalar wrap_angle to (−π, π] without numpy: the controller loop calls it every step.
+    return math.pi - (math.pi - angle) % (2.0 * math.pi)
 
 
 def _drive(config: SimConfig, n_max: int) -> tuple[np.ndarray, np.ndarray]:
