@@ -85,8 +85,31 @@ def _freeze(*arrays: np.ndarray) -> None:
         array.setflags(write=False)
 
 
+class _ScanLog:
+    """Scan-count and beam-geometry accessors shared by the log classes."""
+
+    stamps: np.ndarray
+    ranges: np.ndarray
+    angle_min: float
+    angle_increment: float
+
+    def __len__(self) -> int:
+        """Return the number of scans."""
+        return int(self.stamps.shape[0])
+
+    @property
+    def n_beams(self) -> int:
+        """Return the number of beams of a scan."""
+        return int(self.ranges.shape[1])
+
+    @property
+    def angle_max(self) -> float:
+        """Return the angle (rad) of the last beam."""
+        return self.angle_min + (self.n_beams - 1) * self.angle_increment
+
+
 @dataclass(frozen=True)
-class CarmenLog:
+class CarmenLog(_ScanLog):
     """
     The FLASER scans of a CARMEN log.
 
@@ -118,23 +141,9 @@ class CarmenLog:
     range_max: float = CARMEN_RANGE_MAX
     n_skipped: int = 0
 
-    def __len__(self) -> int:
-        """Return the number of scans."""
-        return int(self.stamps.shape[0])
-
-    @property
-    def n_beams(self) -> int:
-        """Return the number of beams of a scan."""
-        return int(self.ranges.shape[1])
-
-    @property
-    def angle_max(self) -> float:
-        """Return the angle (rad) of the last beam."""
-        return self.angle_min + (self.n_beams - 1) * self.angle_increment
-
 
 @dataclass(frozen=True)
-class MinesLog:
+class MinesLog(_ScanLog):
     """
     The scans and wheel encoders of a Mines ParisTech run.
 
@@ -174,20 +183,6 @@ class MinesLog:
     wheel_radius: float = MINES_WHEEL_RADIUS
     wheel_separation: float = MINES_WHEEL_SEPARATION
     n_skipped: int = 0
-
-    def __len__(self) -> int:
-        """Return the number of scans."""
-        return int(self.stamps.shape[0])
-
-    @property
-    def n_beams(self) -> int:
-        """Return the number of beams of a scan."""
-        return int(self.ranges.shape[1])
-
-    @property
-    def angle_max(self) -> float:
-        """Return the angle (rad) of the last beam."""
-        return self.angle_min + (self.n_beams - 1) * self.angle_increment
 
 
 @dataclass(frozen=True)
