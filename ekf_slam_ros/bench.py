@@ -479,9 +479,11 @@ def run_step(args: argparse.Namespace) -> dict[str, Any]:
     def marginal(key: str) -> float | None:
         # The cost above that of the smallest map: a per-scan constant (extraction, Python
         # overhead) otherwise hides the growth with n at moderate sizes.
+        # On a noisy machine a larger map can time below the smallest: then fit the raw times.
         base = rows[0][key] or 0.0
-        return _fit_exponent([r['state_dim'] for r in big],
-                             [(r[key] or 0.0) - base for r in big])
+        sizes = [r['state_dim'] for r in big]
+        fit = _fit_exponent(sizes, [(r[key] or 0.0) - base for r in big])
+        return fit if fit is not None else _fit_exponent(sizes, [r[key] for r in big])
 
     dims = [r['state_dim'] for r in big]
     out: dict[str, Any] = {
