@@ -1,5 +1,3 @@
-# ekf_slam_ros default parameters: every parameter of the node, with its unit and default.
-# Regenerate with: python -m ekf_slam_ros.params yaml  (test/test_params.py checks they agree)
 ekf_slam:
   ros__parameters:
     # Fixed world frame of the estimate and the map. (default: 'map')
@@ -84,6 +82,16 @@ ekf_slam:
     ekf.line_noise_alpha: 0.0
     # standard deviation added to the distance of every observed line: wall and fit error that does not average out over scans [m] (default: 0.0)
     ekf.line_noise_r: 0.0
+    # position standard deviation added to the pose when the lines fit the map only after an odometry fault (slip, bump); 0 with recovery_theta_std: off [m] (default: 0.05)
+    ekf.recovery_xy_std: 0.05
+    # heading standard deviation added to the pose when the lines fit the map only after an odometry fault (slip, bump); 0 with recovery_xy_std: off [rad] (default: 0.03)
+    ekf.recovery_theta_std: 0.03
+    # two landmarks facing the same way within this angle, duplicate_r and overlapping by duplicate_overlap are one wall, fused whatever their covariance says; 0: off [rad] (default: 0.05)
+    ekf.duplicate_alpha: 0.05
+    # distance within which two same-facing, overlapping landmarks are one wall; 0: off [m] (default: 0.2)
+    ekf.duplicate_r: 0.2
+    # overlap of the extents along the line that makes two near landmarks one wall [m] (default: 0.5)
+    ekf.duplicate_overlap: 0.5
     # range noise standard deviation at zero range [m] (default: 0.01)
     lines.range_std: 0.01
     # growth of the range standard deviation with range [m/m] (default: 0.0)

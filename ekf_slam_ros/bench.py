@@ -594,6 +594,7 @@ def run_replay(args: argparse.Namespace) -> dict[str, Any]:
             report = replay.replay(bag, Path(tmp) / f'out{i}', values=values, progress=False)
             total = time.perf_counter() - t0
             runs.append({'loop_s': report['wall_s'], 'total_s': round(total, 3),
+                         'refine_s': report['refine_wall_s'],
                          'realtime_factor': report['realtime_factor'],
                          'step_p50_ms': report['step_ms']['p50'],
                          'step_p99_ms': report['step_ms']['p99'],
@@ -605,6 +606,7 @@ def run_replay(args: argparse.Namespace) -> dict[str, Any]:
     total = med(r['total_s'] for r in runs)
     return {'intel': {
         'loop_s': round(loop, 3), 'total_s': round(total, 3),
+        'refine_s': med(r['refine_s'] or 0.0 for r in runs),
         'realtime_factor': round(duration / loop, 1),
         'realtime_factor_total': round(duration / total, 1),
         'p50_ms': med(r['step_p50_ms'] for r in runs),
@@ -612,8 +614,9 @@ def run_replay(args: argparse.Namespace) -> dict[str, Any]:
         'data_s': duration, 'scans': runs[0]['scans'], 'landmarks': runs[0]['landmarks'],
         'target_200x_loop': duration / loop >= 200.0,
         'runs': runs, 'repeats': len(runs), 'params': str(params_file), 'source': source,
-        'timer': 'loop_s: report.json wall_s (bag reading + pipeline); total_s: replay() call '
-                 'including map.yaml, output.mcap, replay.png, report.json',
+        'timer': 'loop_s: report.json wall_s (bag reading + the SLAM pass); refine_s: the '
+                 'final-map localization pass; total_s: replay() call including both passes, '
+                 'map.yaml, output.mcap, replay.png, report.json',
     }}
 
 
@@ -863,7 +866,11 @@ def run_accuracy(args: argparse.Namespace) -> dict[str, Any]:
             report = replay.replay(bag, Path(tmp) / name, values=values, progress=False,
                                    relations_path=relations)
             rel = report.get('relations', {})
-            out[name] = {'estimate': rel.get('estimate'), 'odometry': rel.get('odometry'),
+            # 'estimate' is trajectory.tum (the final-map pass), 'estimate_online' the poses
+            # the node publishes live.
+            out[name] = {'estimate': rel.get('estimate'),
+                         'estimate_online': rel.get('estimate_online'),
+                         'odometry': rel.get('odometry'),
                          'landmarks': report['landmarks'], 'p50_ms': report['step_ms']['p50'],
                          'p99_ms': report['step_ms']['p99']}
     return out
@@ -975,13 +982,17 @@ def _summary(result: dict[str, Any]) -> str:
                           f'{values["lines_per_scan"]:.2f} lines/scan')
             elif bench == 'accuracy':
                 est, odo = values['estimate'], values['odometry']
-                figure = (f'{est["count"]} relations: {est["translation_mean_m"]:.3f} ± '
-                          f'{est["translation_std_m"]:.3f} m, {est["rotation_mean_deg"]:.2f} ± '
-                          f'{est["rotation_std_deg"]:.2f} deg (odometry '
+                online = values.get('estimate_online') or est
+                figure = (f'{est["count"]} relations: final map {est["translation_mean_m"]:.3f}'
+                          f' ± {est["translation_std_m"]:.3f} m, {est["rotation_mean_deg"]:.2f}'
+                          f' ± {est["rotation_std_deg"]:.2f} deg; online '
+                          f'{online["translation_mean_m"]:.3f} m, '
+                          f'{online["rotation_mean_deg"]:.2f} deg (odometry '
                           f'{odo["translation_mean_m"]:.3f} m, {odo["rotation_mean_deg"]:.2f} '
                           f'deg), {values["landmarks"]} landmarks')
             elif bench == 'replay':
                 figure = (f'loop {values["loop_s"]:.2f} s ({values["realtime_factor"]:.1f}x), '
+                          f'final-map pass {values["refine_s"]:.2f} s, '
                           f'total {values["total_s"]:.2f} s '
                           f'({values["realtime_factor_total"]:.1f}x), '
                           f'{values["landmarks"]} landmarks')

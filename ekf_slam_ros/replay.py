@@ -17,7 +17,13 @@ started as a subprocess; the bag's messages and a ``/clock`` are published to it
 
 Outputs in ``DIR``:
 
-- ``trajectory.tum``: one line per processed scan, ``stamp x y z qx qy qz qw`` (map frame);
+- ``trajectory.tum``: one line per processed scan, ``stamp x y z qx qy qz qw`` (map frame).
+  In mapping mode in-process it is the *final-map* trajectory: after the SLAM pass the bag is
+  replayed once more in localization mode against the final map (same pipeline, map fixed),
+  so every pose benefits from the loops closed later, as the final trajectory of a smoother,
+  a particle filter's surviving particle or a pose graph does (``--no-refine`` skips it);
+- ``trajectory_online.tum``: the pose the node publishes live after each scan (the filter's
+  causal estimate), the same file as ``trajectory.tum`` when there is no refinement;
 - ``odometry.tum``: the control-only dead reckoning (odom frame) at the same stamps;
 - ``map.yaml``: the final map, in the format of the node's ``save_map``;
 - ``report.json``: counts, timings, association statistics, warnings, and the ATE (when the
@@ -36,7 +42,7 @@ from __future__ import annotations
 import argparse
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import json
 import logging
 import math
@@ -87,8 +93,8 @@ WARNINGS_LOGGED_PER_KIND = 5
 
 PERCENTILES = (50, 95, 99)
 
-OUTPUT_FILES = ('trajectory.tum', 'odometry.tum', 'map.yaml', 'report.json', 'replay.png',
-                'output.mcap')
+OUTPUT_FILES = ('trajectory.tum', 'trajectory_online.tum', 'odometry.tum', 'map.yaml',
+                'report.json', 'replay.png', 'output.mcap')
 
 EXIT_OK = 0
 EXIT_NOTHING_PROCESSED = 1
@@ -167,6 +173,10 @@ class ReplayRun:
         Dead-reckoning poses [x m, y m, θ rad] (odom frame) at the processed scans' stamps.
     gt_stamps, gt_poses : list
         Ground truth [x m, y m, θ rad] (world frame) from ``/ground_truth``.
+    refined_stamps, refined_poses : list or None
+        The final-map trajectory (map frame) of the localization pass; None without one.
+    refine_wall_s : float
+        Wall time (s) of that pass.
 
     """
 
@@ -196,6 +206,17 @@ class ReplayRun:
     segments: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))
     map_written: bool = False
     node_diagnostics: dict[str, str] = field(default_factory=dict)
+    refined_stamps: list[float] | None = None
+    refined_poses: list[np.ndarray] | None = None
+    refine_wall_s: float = 0.0
+
+    def primary(self) -> tuple[np.ndarray, np.ndarray]:
+        """Return (stamps (n,), poses (n, 3)) of ``trajectory.tum``: final-map, else online."""
+        if self.refined_poses is not None:
+            return (np.asarray(self.refined_stamps, dtype=float),
+                    np.asarray(self.refined_poses, dtype=float).reshape(-1, 3))
+        return (np.asarray(self.stamps, dtype=float),
+                np.asarray(self.poses, dtype=float).reshape(-1, 3))
 
     @property
     def scans_processed(self) -> int:
@@ -720,14 +741,15 @@ class OutputBag:
 class _WarningLog:
     """Drains pipeline warnings into :mod:`logging`, loud for the first few of each kind."""
 
-    def __init__(self, counts: Counter) -> None:
+    def __init__(self, counts: Counter, *, loud: bool = True) -> None:
         self.counts = counts
+        self.loud = loud
 
     def log(self, warnings: Sequence[Any]) -> None:
         for w in warnings:
             self.counts[w.kind] += 1
             n = self.counts[w.kind]
-            if n <= WARNINGS_LOGGED_PER_KIND:
+            if self.loud and n <= WARNINGS_LOGGED_PER_KIND:
                 suffix = (' (further warnings of this kind are logged at DEBUG level)'
                           if n == WARNINGS_LOGGED_PER_KIND else '')
                 LOG.warning('[%s] %s%s', w.kind, w.message, suffix)
@@ -737,7 +759,7 @@ class _WarningLog:
 
 ASSOCIATION_KEYS = ('matched', 'new', 'dropped_ambiguous', 'dropped_near', 'rejected',
                     'rejected_extent', 'ignored_small', 'merged', 'candidates_added',
-                    'candidates_confirmed', 'candidates_expired')
+                    'candidates_confirmed', 'candidates_expired', 'recovered')
 """Keys of the report's ``associations`` counts (totals over the processed scans)."""
 
 # Report key -> (UpdateReport attribute, whether it is a list whose length counts).
@@ -749,6 +771,7 @@ _ASSOCIATION_FIELDS = {
     'candidates_added': ('candidates_added', False),
     'candidates_confirmed': ('candidates_confirmed', False),
     'candidates_expired': ('candidates_expired', False),
+    'recovered': ('recovered', False),
 }
 
 
@@ -866,7 +889,9 @@ def load_map_file(pipeline: Any, config: Any) -> bool:
 
 def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None,
                       progress: bool | None = None,
-                      on_result: Callable[[Any], None] | None = None) -> tuple[ReplayRun, Any]:
+                      on_result: Callable[[Any], None] | None = None,
+                      map_dict: Mapping[str, Any] | None = None,
+                      loud: bool = True) -> tuple[ReplayRun, Any]:
     """
     Replay ``bag`` through the pipeline in this process.
 
@@ -882,6 +907,10 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
         Force the progress bar on or off (default: on a terminal only).
     on_result : callable, optional
         Called with each ScanResult.
+    map_dict : mapping, optional
+        A map (``EkfSlam.to_map_dict`` form) to start from instead of ``map_file``.
+    loud : bool
+        Log the pipeline's warnings (False: at DEBUG level only, for a second pass).
 
     Returns
     -------
@@ -899,7 +928,10 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
     run = ReplayRun(bag=Path(bag), storage=_storage_name(Path(bag)))
     run.associations.update(dict.fromkeys(ASSOCIATION_KEYS, 0))
     pipeline = SlamPipeline(config.slam)
-    load_map_file(pipeline, config)
+    if map_dict is not None:
+        pipeline.filter.load_map_dict(map_dict)
+    else:
+        load_map_file(pipeline, config)
     reader, damage = open_bag(Path(bag))
     if damage:
         run.error(damage)
@@ -910,7 +942,7 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
             run.error(f'bag {bag} holds no message on the scan/control topics')
         if output is not None:
             output.set_duration(_bag_duration_s(reader))
-        _run_loop(reader, plan, config, pipeline, run, output, progress, on_result)
+        _run_loop(reader, plan, config, pipeline, run, output, progress, on_result, loud)
     finally:
         try:
             reader.close()
@@ -924,9 +956,43 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
     return run, pipeline
 
 
+def refine_in_process(bag: Path, config: Any, map_dict: Mapping[str, Any], *,
+                      progress: bool | None = None) -> ReplayRun:
+    """
+    Replay ``bag`` in localization mode against a final map; return that run.
+
+    The second pass of an offline replay: the same pipeline with the map fixed (Schmidt
+    update, no new landmarks), started where the SLAM pass started, so each scan's pose is
+    the one the final, loop-closed map gives it. Its warnings were already logged by the
+    first pass and go to DEBUG.
+
+    Parameters
+    ----------
+    bag : Path
+        The bag of the SLAM pass.
+    config : NodeConfig
+        The SLAM pass's configuration; only the mode is changed.
+    map_dict : mapping
+        The SLAM pass's final map (``EkfSlam.to_map_dict``).
+    progress : bool, optional
+        Force the progress bar on or off.
+
+    Returns
+    -------
+    ReplayRun
+        The localization run (its ``stamps`` and ``poses`` are the final-map trajectory).
+
+    """
+    slam = replace(config.slam, ekf=replace(config.slam.ekf, mode='localization'))
+    loc = replace(config, mode='localization', slam=slam)
+    run, _ = replay_in_process(Path(bag), loc, progress=progress, map_dict=map_dict,
+                               loud=False)
+    return run
+
+
 def _run_loop(reader: Reader, plan: _Plan, config: Any, pipeline: Any, run: ReplayRun,
               output: OutputBag | None, progress: bool | None,
-              on_result: Callable[[Any], None] | None) -> None:
+              on_result: Callable[[Any], None] | None, loud: bool = True) -> None:
     """Read the planned connections in record order and feed the pipeline."""
     store = get_typestore(Stores.ROS2_JAZZY)
     deserialize = store.deserialize_cdr
@@ -935,7 +1001,7 @@ def _run_loop(reader: Reader, plan: _Plan, config: Any, pipeline: Any, run: Repl
     # Bound once: the loop runs per message.
     scan_input, wheel_sample = adapters.scan_input, adapters.wheel_sample
     feed_wheels, odom_pose = adapters.feed_wheels, adapters.odom_pose
-    warnings = _WarningLog(run.warnings)
+    warnings = _WarningLog(run.warnings, loud=loud)
     counts = run.message_counts
     bar = _progress(plan.total, progress)
     pending = 0
@@ -1482,23 +1548,30 @@ def score_run(run: ReplayRun, relations_path: Path | None) -> dict[str, Any]:
     -------
     dict
         Report entries: ``ate_m``, ``ate`` and ``ate_odometry_m`` with ground truth;
-        ``relations`` (estimate and odometry) with relations.
+        ``relations`` (estimate and odometry) with relations. The estimate is that of
+        ``trajectory.tum``; with a final-map pass the online trajectory is scored too
+        (``ate_online_m``, ``relations.estimate_online``).
 
     """
     out: dict[str, Any] = {}
-    if run.gt_stamps and len(run.stamps) >= 2:
+    stamps, poses = run.primary()
+    online = (np.asarray(run.stamps, dtype=float),
+              np.asarray(run.poses, dtype=float).reshape(-1, 3))
+    refined = run.refined_poses is not None
+    if run.gt_stamps and len(stamps) >= 2:
         gt_stamps, gt_poses = np.asarray(run.gt_stamps), np.asarray(run.gt_poses)
         try:
-            ate = evaluation.absolute_trajectory_error(
-                np.asarray(run.stamps), np.asarray(run.poses), gt_stamps, gt_poses)
+            ate = evaluation.absolute_trajectory_error(stamps, poses, gt_stamps, gt_poses)
             out['ate_m'] = ate.rmse
             out['ate'] = ate.summary()
             # The ground-truth frame starts on the robot, as the map frame does: without the
             # best-fit alignment a rotation of the whole map (heading drift before the first
             # landmarks) shows instead of being aligned away.
             out['ate_unaligned_m'] = evaluation.absolute_trajectory_error(
-                np.asarray(run.stamps), np.asarray(run.poses), gt_stamps, gt_poses,
-                align=False).rmse
+                stamps, poses, gt_stamps, gt_poses, align=False).rmse
+            if refined and len(online[0]) >= 2:
+                out['ate_online_m'] = evaluation.absolute_trajectory_error(
+                    *online, gt_stamps, gt_poses).rmse
             odo = evaluation.absolute_trajectory_error(
                 np.asarray(run.odom_stamps), np.asarray(run.odom_poses), gt_stamps, gt_poses)
             out['ate_odometry_m'] = odo.rmse
@@ -1510,14 +1583,16 @@ def score_run(run: ReplayRun, relations_path: Path | None) -> dict[str, Any]:
         except (OSError, ValueError) as err:
             run.error(f'relations file {relations_path} unreadable: {err}')
         else:
-            est = evaluation.relation_errors(np.asarray(run.stamps),
-                                             np.asarray(run.poses).reshape(-1, 3), relations)
+            est = evaluation.relation_errors(stamps, poses, relations)
             odo = evaluation.relation_errors(np.asarray(run.odom_stamps),
                                              np.asarray(run.odom_poses).reshape(-1, 3),
                                              relations)
             out['relations'] = {'file': str(relations_path),
                                 'estimate': _relation_summary(est),
                                 'odometry': _relation_summary(odo)}
+            if refined:
+                out['relations']['estimate_online'] = _relation_summary(
+                    evaluation.relation_errors(*online, relations))
     return out
 
 
@@ -1555,6 +1630,10 @@ def build_report(run: ReplayRun, scores: Mapping[str, Any], *,
         'wall_s': round(run.wall_s, 4),
         'realtime_factor': (round(duration / run.wall_s, 2)
                             if run.wall_s > 0.0 and duration > 0.0 else None),
+        # What trajectory.tum holds: 'final_map' (localization pass against the final map)
+        # or 'online' (the poses published live).
+        'trajectory': 'final_map' if run.refined_poses is not None else 'online',
+        'refine_wall_s': round(run.refine_wall_s, 4) if run.refined_poses is not None else None,
         'step_ms': _percentiles(run.step_ms),
         'extract_ms': _percentiles(run.extract_ms),
         'landmarks': run.landmarks,
@@ -1657,8 +1736,10 @@ def write_outputs(run: ReplayRun, out_dir: Path, *, relations_path: Path | None,
 
     """
     out_dir = Path(out_dir)
-    poses = np.asarray(run.poses, dtype=float).reshape(-1, 3)
-    evaluation.write_tum(out_dir / 'trajectory.tum', np.asarray(run.stamps), poses)
+    stamps, poses = run.primary()
+    evaluation.write_tum(out_dir / 'trajectory.tum', stamps, poses)
+    evaluation.write_tum(out_dir / 'trajectory_online.tum', np.asarray(run.stamps),
+                         np.asarray(run.poses, dtype=float).reshape(-1, 3))
     evaluation.write_tum(out_dir / 'odometry.tum', np.asarray(run.odom_stamps),
                          np.asarray(run.odom_poses, dtype=float).reshape(-1, 3))
     if filt is None and not run.map_written:
@@ -1711,12 +1792,18 @@ def summary_text(report: Mapping[str, Any]) -> str:
         odo = report.get('ate_odometry_m')
         parts.append(f'ATE {report["ate_m"]:.3f} m'
                      + (f' (odometry {odo:.3f} m)' if odo is not None else ''))
+    if report.get('ate_online_m') is not None:
+        parts.append(f'ATE online {report["ate_online_m"]:.3f} m')
     rel = report.get('relations')
     if rel and rel['estimate']['count']:
         est, odo = rel['estimate'], rel['odometry']
+        online = rel.get('estimate_online')
         parts.append(f'relations ({est["count"]}): {est["translation_mean_m"]:.3f} m / '
-                     f'{est["rotation_mean_deg"]:.2f} deg (odometry '
-                     f'{odo["translation_mean_m"]:.3f} m / {odo["rotation_mean_deg"]:.2f} deg)')
+                     f'{est["rotation_mean_deg"]:.2f} deg'
+                     + (f' (online {online["translation_mean_m"]:.3f} m / '
+                        f'{online["rotation_mean_deg"]:.2f} deg)' if online else '')
+                     + f', odometry {odo["translation_mean_m"]:.3f} m / '
+                     f'{odo["rotation_mean_deg"]:.2f} deg')
     warnings = report.get('warnings', {})
     if warnings:
         parts.append('warnings: ' + ', '.join(f'{k} {v}' for k, v in warnings.items()))
@@ -1730,7 +1817,7 @@ def summary_text(report: Mapping[str, Any]) -> str:
 
 def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
            relations_path: Path | None = None, over_dds: bool = False, rate: float = 1.0,
-           progress: bool | None = None) -> dict[str, Any]:
+           progress: bool | None = None, refine: bool = True) -> dict[str, Any]:
     """
     Replay ``bag`` and write every output into ``out_dir``.
 
@@ -1750,6 +1837,9 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
         Real-time factor of the DDS playback.
     progress : bool, optional
         Force the progress bar on or off.
+    refine : bool
+        In-process and in mapping mode, replay once more against the final map and write
+        that trajectory as ``trajectory.tum`` (see :func:`refine_in_process`).
 
     Returns
     -------
@@ -1786,12 +1876,33 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
             run, pipeline = replay_in_process(Path(bag), config, output=output,
                                               progress=progress)
             filt = pipeline.filter
+            if refine and config.mode == 'mapping' and filt.num_landmarks and run.stamps:
+                _refine(run, Path(bag), config, filt, progress)
     except ReplayError as err:
         run = ReplayRun(bag=Path(bag), mode='over_dds' if over_dds else 'in_process',
                         storage=_storage_name(Path(bag)))
         run.error(str(err))
     return write_outputs(run, out_dir, relations_path=relations_path, output=output,
                          filt=filt, started=started)
+
+
+def _refine(run: ReplayRun, bag: Path, config: Any, filt: EkfSlam,
+            progress: bool | None) -> None:
+    """Run the final-map pass and attach its trajectory to ``run`` (kept online on failure)."""
+    if run.warnings.get('clock_jump_back'):
+        # The filter was reset mid-bag: the final map covers only the last part of it.
+        LOG.info('the filter was reset during the replay (the clock jumped back): no final-map '
+                 'pass, trajectory.tum holds the online poses')
+        return
+    try:
+        second = refine_in_process(bag, config, filt.to_map_dict(full_covariance=True),
+                                   progress=progress)
+    except (ReplayError, ValueError) as err:
+        run.error(f'final-map pass failed ({err}); trajectory.tum is the online trajectory')
+        return
+    run.refined_stamps = second.stamps
+    run.refined_poses = second.poses
+    run.refine_wall_s = second.wall_s
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -1812,6 +1923,9 @@ def _build_parser() -> argparse.ArgumentParser:
                         help='run the real node and play the bag to it over DDS')
     parser.add_argument('--rate', type=float, default=1.0,
                         help='real-time factor of the --over-dds playback (default 1)')
+    parser.add_argument('--no-refine', dest='refine', action='store_false',
+                        help='skip the second, final-map pass: trajectory.tum is then the '
+                             'online trajectory (in-process mapping runs only)')
     bar = parser.add_mutually_exclusive_group()
     bar.add_argument('--progress', dest='progress', action='store_true', default=None,
                      help='always show the progress bar')
@@ -1839,7 +1953,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f'ekf_slam_replay: error: {err}', file=sys.stderr)
         return EXIT_USAGE
     report = replay(args.bag, args.out, values=values, relations_path=args.relations,
-                    over_dds=args.over_dds, rate=args.rate, progress=args.progress)
+                    over_dds=args.over_dds, rate=args.rate, progress=args.progress,
+                    refine=args.refine)
     print(summary_text(report))
     print(f'outputs in {args.out}/: ' + ', '.join(OUTPUT_FILES))
     if report['scans_processed'] == 0:

@@ -12,56 +12,84 @@ from ekf_slam_ros.datasets import read_relations
 import numpy as np
 import pytest
 
-# Achieved with config/radish.yaml on bags/intel_cut (333 relations): 0.121 m / 0.92° (raw
-# odometry 1.513 m / 18.56°). The bounds are those × 1.25: a change that loses loop closures
-# or adds doubled walls fails here.
-TRANSLATION_BOUND_M = 0.151
-ROTATION_BOUND_DEG = 1.15
+# Achieved with config/radish.yaml on bags/intel_cut (333 relations, raw odometry 1.513 m /
+# 18.56°): the final-map trajectory (trajectory.tum) 0.060 m / 0.89°, the online poses
+# 0.115 m / 0.88°. The bounds are those × 1.25: a change that loses loop closures or adds
+# doubled walls fails here.
+FINAL_TRANSLATION_BOUND_M = 0.075
+FINAL_ROTATION_BOUND_DEG = 1.12
+ONLINE_TRANSLATION_BOUND_M = 0.143
+ONLINE_ROTATION_BOUND_DEG = 1.10
 
 
 @pytest.fixture(scope='module')
 def intel_cut_run(project_root: Path, bags_dir: Path):
-    """Replay bags/intel_cut in-process with config/radish.yaml, unchanged."""
+    """Replay bags/intel_cut in-process with config/radish.yaml, unchanged, both passes."""
     values = replay.load_values(project_root / 'config' / 'radish.yaml', {})
     config = params.build_config(values)
     run, pipeline = replay.replay_in_process(bags_dir / 'intel_cut', config, progress=False)
+    final = replay.refine_in_process(bags_dir / 'intel_cut', config,
+                                     pipeline.filter.to_map_dict())
     relations = read_relations(bags_dir / 'intel_cut.relations')
-    score = evaluation.relation_errors(np.asarray(run.stamps),
-                                       np.asarray(run.poses).reshape(-1, 3), relations)
+
+    def score(r):
+        return evaluation.relation_errors(np.asarray(r.stamps),
+                                          np.asarray(r.poses).reshape(-1, 3), relations)
     odometry = evaluation.relation_errors(np.asarray(run.odom_stamps),
                                           np.asarray(run.odom_poses).reshape(-1, 3), relations)
-    return run, pipeline, score, odometry
+    return run, pipeline, {'final': score(final), 'online': score(run)}, odometry
 
 
-def test_intel_cut_relation_error_within_bound(intel_cut_run):
+@pytest.mark.parametrize('which, t_bound, r_bound', [
+    ('final', FINAL_TRANSLATION_BOUND_M, FINAL_ROTATION_BOUND_DEG),
+    ('online', ONLINE_TRANSLATION_BOUND_M, ONLINE_ROTATION_BOUND_DEG)])
+def test_intel_cut_relation_error_within_bound(intel_cut_run, which, t_bound, r_bound):
     """All 333 relations are scored and the estimate stays within the accuracy bounds."""
-    run, _, score, odometry = intel_cut_run
+    run, _, scores, odometry = intel_cut_run
+    score = scores[which]
     assert not run.errors
     assert score.n_scored == 333
-    assert score.translation_mean <= TRANSLATION_BOUND_M, score.translation_mean
-    assert score.rotation_mean_deg <= ROTATION_BOUND_DEG, score.rotation_mean_deg
+    assert score.translation_mean <= t_bound, score.translation_mean
+    assert score.rotation_mean_deg <= r_bound, score.rotation_mean_deg
     # And far better than dead reckoning on the same relations.
     assert score.translation_mean < 0.2 * odometry.translation_mean
     assert score.rotation_mean_deg < 0.2 * odometry.rotation_mean_deg
 
 
-def test_intel_cut_local_and_loop_closing_relations_within_bounds(intel_cut_run):
+def test_final_map_pass_beats_the_online_poses_on_loop_closures(intel_cut_run):
+    """The final-map pass exists for the relations across loops: it must improve those."""
+    _, _, scores, _ = intel_cut_run
+    relations = read_relations(Path(__file__).resolve().parents[1] / 'bags'
+                               / 'intel_cut.relations').subset(scores['final'].scored)
+    long = (relations.t2 - relations.t1) > 10.0
+    final, online = scores['final'], scores['online']
+    assert final.translation_errors[long].mean() < 0.5 * online.translation_errors[long].mean()
+    assert final.translation_mean < online.translation_mean
+
+
+@pytest.mark.parametrize('which, short_bounds, long_bounds', [
+    ('final', (0.026, 0.56), (0.34, 4.1)),
+    ('online', (0.024, 0.45), (0.80, 4.6))])
+def test_intel_cut_local_and_loop_closing_relations_within_bounds(
+        intel_cut_run, which, short_bounds, long_bounds):
     """
     Relations under 2 s (local accuracy) and over 10 s (loop closures) each stay in bounds.
 
-    Achieved: 265 short ones 0.018 m / 0.37°, 50 long ones 0.69 m / 3.98° (the first return
-    to the top corridor at ~390 s is closed only after ~50 s); bounds are those × 1.25.
+    Achieved (265 short, 50 long): final map 0.021 m / 0.44° and 0.27 m / 3.28°; online
+    0.020 m / 0.36° and 0.64 m / 3.69° (online, the first return to the top corridor at
+    ~390 s is closed only after ~50 s). Bounds are those × 1.25.
     """
-    _, _, score, _ = intel_cut_run
+    _, _, scores, _ = intel_cut_run
+    score = scores[which]
     relations = read_relations(Path(__file__).resolve().parents[1] / 'bags'
                                / 'intel_cut.relations').subset(score.scored)
     dt = relations.t2 - relations.t1
     short, long = dt < 2.0, dt > 10.0
     assert np.count_nonzero(short) == 265 and np.count_nonzero(long) == 50
-    assert score.translation_errors[short].mean() <= 0.023
-    assert score.rotation_errors_deg[short].mean() <= 0.46
-    assert score.translation_errors[long].mean() <= 0.86
-    assert score.rotation_errors_deg[long].mean() <= 5.0
+    assert score.translation_errors[short].mean() <= short_bounds[0]
+    assert score.rotation_errors_deg[short].mean() <= short_bounds[1]
+    assert score.translation_errors[long].mean() <= long_bounds[0]
+    assert score.rotation_errors_deg[long].mean() <= long_bounds[1]
 
 
 def test_intel_cut_map_has_few_doubled_walls(intel_cut_run):
@@ -76,5 +104,7 @@ def test_intel_cut_map_has_few_doubled_walls(intel_cut_run):
                - np.maximum(extents[:, None, 0], extents[None, :, 0]))
     doubled = ((d_alpha < np.radians(5.0)) & (d_r > 0.05) & (d_r < 0.3) & (overlap > 0.2))
     pairs = int(np.count_nonzero(np.triu(doubled, 1)))
-    assert len(lines) < 250
-    assert pairs <= 20, pairs
+    # Achieved: 137 landmarks, 3 doubled pairs (22 before same-facing overlapping lines
+    # within duplicate_alpha / duplicate_r were fused as one wall).
+    assert len(lines) < 175
+    assert pairs <= 6, pairs

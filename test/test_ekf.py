@@ -635,7 +635,10 @@ def test_large_map_update_matches_textbook_and_stays_symmetric():
     d = {'version': 1, 'landmarks': [
         {'id': j, 'alpha': float(alpha[j]), 'r': float(r[j]), 'extent': [-50.0, 50.0],
          'cov': [[1e-5, 0.0], [0.0, 1e-4]]} for j in range(m)]}
-    ekf = EkfSlam(config(), pose_cov=np.diag([1e-3, 1e-3, 1e-4]))
+    # Random lines with one huge extent: some pairs pass the physical duplicate test, and
+    # this test is about the update algebra alone (no fusion, no recovery).
+    ekf = EkfSlam(config(duplicate_alpha=0.0, recovery_xy_std=0.0, recovery_theta_std=0.0),
+                  pose_cov=np.diag([1e-3, 1e-3, 1e-4]))
     ekf.load_map_dict(d)
     truth = np.zeros(3)
     lines_true = np.column_stack([alpha, r])
@@ -827,3 +830,109 @@ def test_line_noise_floor_associates_a_wall_seen_a_bend_away():
             assert matched == set(range(len(ROOM)))
         else:
             assert 0 not in matched and len(matched) == len(ROOM) - 1
+
+
+# ------------------------------------------------------------------ odometry fault recovery
+
+def faulted_filter(**kw):
+    """Return a mapped filter whose odometry then misses 5° and 0.15 m of the motion."""
+    # Low motion noise: the fault is many σ of the motion model (σ_θ ≈ 0.6°, σ_xy ≈ 4 cm).
+    kw.setdefault('motion_noise_k', 1e-5)
+    ekf, truth, rng = mapped_filter(confirmations=1, **kw)
+    ekf.predict(0.2, 0.25)
+    truth = predict_pose(truth, 0.2, 0.25, B)
+    # The fault: the true pose moved on without the wheels telling (a slip, a bump).
+    truth = truth + np.array([0.15 * np.cos(truth[2]), 0.15 * np.sin(truth[2]), np.radians(5)])
+    return ekf, truth, rng
+
+
+@pytest.mark.parametrize('field', ['recovery_xy_std', 'recovery_theta_std', 'duplicate_alpha',
+                                   'duplicate_r', 'duplicate_overlap'])
+@pytest.mark.parametrize('value', [-0.01, float('nan'), float('inf')])
+def test_recovery_and_duplicate_options_reject_bad_values(field, value):
+    with pytest.raises(ValueError, match=field):
+        EkfConfig(**{field: value})
+
+
+def test_an_odometry_fault_is_recovered_instead_of_mapping_the_room_twice():
+    ekf, truth, rng = faulted_filter(recovery_xy_std=0.0, recovery_theta_std=0.0)
+    m0 = ekf.num_landmarks
+    lines = scan(truth, rng=rng)
+    report = ekf.update(lines)
+    # Without recovery the known walls fall outside their gates: nothing matches.
+    assert not report.recovered and len(report.matched) <= 1
+    assert len(report.new_landmarks) + len(report.dropped_near) + len(report.unmatched) >= 4
+
+    ekf, truth, rng = faulted_filter()
+    prior_sigma = np.sqrt(np.diag(ekf.pose_cov))
+    report = ekf.update(scan(truth, rng=rng))
+    assert report.recovered
+    # Most walls match at once (the far ones moved too much even for the widened gate) ...
+    assert len(report.matched) >= 4 and report.new_landmarks == []
+    # ... and all of them from the corrected pose at the next scan: nothing mapped twice.
+    report = ekf.update(scan(truth, rng=rng))
+    assert len(report.matched) == len(ROOM) and not report.recovered
+    assert ekf.num_landmarks == m0
+    err = ekf.pose - truth
+    err[2] = wrap_angle(err[2])
+    assert np.all(np.abs(err) < [0.02, 0.02, np.radians(0.5)]), err
+    # The widened covariance stays: afterwards the pose is less certain than the bare update
+    # of an unfaulted scan would leave it, but still consistent with the error.
+    assert np.all(np.sqrt(np.diag(ekf.pose_cov)) < prior_sigma + 0.01)
+    assert err @ np.linalg.solve(ekf.pose_cov, err) < chi2.ppf(0.999, 3)
+    assert_psd(ekf.P)
+
+
+def test_an_ordinary_scan_never_triggers_recovery_and_is_unchanged_by_it():
+    ekf_on, truth, rng = mapped_filter(confirmations=1)
+    ekf_off, _, _ = mapped_filter(confirmations=1, recovery_xy_std=0.0, recovery_theta_std=0.0)
+    # A new wall (unmatched, so the retry runs) next to the known room.
+    extra = np.array([[[0.0, -2.5], [1.5, -2.5]]])
+    lines = scan(truth, segments=np.concatenate([ROOM, extra]), rng=rng)
+    rep_on, rep_off = ekf_on.update(lines), ekf_off.update(lines)
+    assert not rep_on.recovered
+    assert rep_on.new_landmarks and rep_on.matched == rep_off.matched
+    np.testing.assert_array_equal(ekf_on.x, ekf_off.x)
+    np.testing.assert_array_equal(ekf_on.P, ekf_off.P)
+
+
+# --------------------------------------------------------------- physical duplicate fusion
+
+def two_copies_filter(offset, **kw):
+    """Return a map with one wall twice, ``offset`` (m) apart, each known to ~1 mm."""
+    base = line_of(ROOM[4])
+    d = {'version': 1, 'landmarks': [
+        {'id': 0, 'alpha': float(base[0]), 'r': float(base[1]), 'extent': [-2.0, 2.0],
+         'cov': [[1e-8, 0.0], [0.0, 1e-6]]},
+        {'id': 1, 'alpha': float(base[0]), 'r': float(base[1] + offset),
+         'extent': [-1.0, 1.5], 'cov': [[1e-8, 0.0], [0.0, 1e-6]]}]}
+    ekf = EkfSlam(config(**kw), pose_cov=np.diag([1e-6, 1e-6, 1e-8]))
+    ekf.load_map_dict(d)
+    return ekf
+
+
+def test_one_wall_mapped_twice_is_fused_whatever_the_covariance_says():
+    lines = scan(np.zeros(3), segments=ROOM[4:5])
+    ekf = two_copies_filter(0.12)
+    report = ekf.update(lines)
+    assert report.merged == [(0, 1)] and list(ekf.landmark_ids) == [0]
+    # The fused wall lies between the two copies and spans both extents.
+    assert line_of(ROOM[4])[1] < ekf.landmarks[0, 1] < line_of(ROOM[4])[1] + 0.12
+    np.testing.assert_allclose(ekf.extents[0], [-2.0, 2.0])
+    assert_psd(ekf.P)
+    # Switched off, or farther apart than duplicate_r, or barely overlapping: two walls.
+    for ekf in (two_copies_filter(0.12, duplicate_alpha=0.0), two_copies_filter(0.3),
+                two_copies_filter(0.12, duplicate_overlap=3.0)):
+        report = ekf.update(lines)
+        assert report.merged == [] and ekf.num_landmarks == 2
+
+
+def test_a_line_with_a_huge_variance_is_refused_and_changes_nothing():
+    # Found by the property test: a variance of 9e307 m² overflowed S and made P NaN.
+    ekf, truth, rng = mapped_filter(confirmations=1)
+    before = snapshot(ekf)
+    lines = subset(scan(truth, rng=rng), [0])
+    lines = dataclasses.replace(lines, cov=np.array([[[1.0, 0.0], [0.0, 8.98846567431158e307]]]))
+    with pytest.raises(ValueError, match='cov.0. has a variance above'):
+        ekf.update(lines)
+    assert_same(before, snapshot(ekf))

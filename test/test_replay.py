@@ -202,11 +202,33 @@ def test_output_mcap_holds_the_published_topics(sim_replay):
     np.testing.assert_allclose(stamps, traj.stamps, atol=1e-6)
 
 
+def test_final_map_pass_writes_both_trajectories(sim_bag, sim_replay, tmp_path):
+    """trajectory.tum is the final-map pass; --no-refine leaves the online poses alone."""
+    first = sim_replay[0]
+    report = _report(first)
+    assert report['trajectory'] == 'final_map' and report['refine_wall_s'] > 0.0
+    final, online = read_tum(first / 'trajectory.tum'), read_tum(first / 'trajectory_online.tum')
+    np.testing.assert_array_equal(final.stamps, online.stamps)
+    assert not np.array_equal(final.poses, online.poses)
+    # Both are scored against the ground truth; the final map is no worse than live.
+    assert report['ate_m'] <= report['ate_online_m'] + 1e-3
+    out = tmp_path / 'no_refine'
+    assert main([str(sim_bag), '--out', str(out), '--no-progress', '--no-refine',
+                 *SIM_PARAMS]) == 0
+    plain = _report(out)
+    assert plain['trajectory'] == 'online' and plain['refine_wall_s'] is None
+    assert 'ate_online_m' not in plain
+    assert plain['ate_m'] == pytest.approx(report['ate_online_m'], abs=1e-12)
+    assert ((out / 'trajectory.tum').read_bytes()
+            == (out / 'trajectory_online.tum').read_bytes()
+            == (first / 'trajectory_online.tum').read_bytes())
+
+
 def test_two_runs_are_byte_identical(sim_bag, sim_replay, tmp_path):
     out2 = tmp_path / 'run2'
     assert main([str(sim_bag), '--out', str(out2), '--no-progress', *SIM_PARAMS]) == 0
     first = sim_replay[0]
-    for name in ('trajectory.tum', 'odometry.tum', 'map.yaml'):
+    for name in ('trajectory.tum', 'trajectory_online.tum', 'odometry.tum', 'map.yaml'):
         assert (first / name).read_bytes() == (out2 / name).read_bytes(), name
 
 
@@ -403,8 +425,9 @@ def test_truncated_bag_gives_partial_result(tmp_path, sim_bag, sim_bag_mcap, sim
     assert 'damaged' in report['errors'][0] and 'recovered' in report['errors'][0]
     assert 'damaged' in capsys.readouterr().out  # the summary names the error
     # What was recovered replays exactly as the same scans of the intact bag.
-    lines = (out / 'trajectory.tum').read_text().splitlines()
-    full_lines = (sim_replay[0] / 'trajectory.tum').read_text().splitlines()
+    # The online poses: the final-map pass of a cut bag has a smaller map to localise in.
+    lines = (out / 'trajectory_online.tum').read_text().splitlines()
+    full_lines = (sim_replay[0] / 'trajectory_online.tum').read_text().splitlines()
     assert len(lines) == report['scans_processed'] + 1  # header line
     assert lines == full_lines[:len(lines)]
 
@@ -493,7 +516,7 @@ def test_over_dds(tmp_path):
     # The node ran the same pipeline: its poses match the in-process replay's.
     ref = tmp_path / 'ref'
     assert main([str(bag), '--out', str(ref), '--no-progress', *SIM_PARAMS]) == 0
-    ref_traj = read_tum(ref / 'trajectory.tum')
+    ref_traj = read_tum(ref / 'trajectory_online.tum')     # over DDS there is no second pass
     common, i, j = np.intersect1d(np.round(traj.stamps, 6), np.round(ref_traj.stamps, 6),
                                   return_indices=True)
     assert common.size >= n_scans - 2
@@ -540,7 +563,8 @@ def test_scans_recorded_before_earlier_control_are_held(tmp_path, sim_run, sim_r
     report = _report(out)
     assert report['scans_processed'] == len(sim_run.scan_index)
     assert report['warnings'] == {}
-    got, want = read_tum(out / 'trajectory.tum'), read_tum(sim_replay[0] / 'trajectory.tum')
+    got = read_tum(out / 'trajectory_online.tum')
+    want = read_tum(sim_replay[0] / 'trajectory_online.tum')
     np.testing.assert_array_equal(got.stamps, want.stamps)        # in order, none lost
     np.testing.assert_allclose(got.poses[:-1], want.poses[:-1], atol=1e-9)
     np.testing.assert_allclose(read_tum(out / 'odometry.tum').poses[:-1],

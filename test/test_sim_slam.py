@@ -371,18 +371,22 @@ def test_extracted_lines_match_their_covariance():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason='known defect: after a 4σ odometry heading jump (scan ~7000, seed 1) '
-                   'walls are mapped twice and never re-associated; needs a re-association '
-                   'step after loop closure', strict=True)
 def test_long_run_consistency():
-    """Run 40+ laps: 4000 s, 20 001 scans, 200 001 wheel samples."""
+    """
+    Run 40+ laps: 4000 s, 20 001 scans, 200 001 wheel samples.
+
+    A 4σ odometry heading jump at scan ~7000 (seed 1) used to put the walls outside their
+    gates and map them twice; the odometry fault recovery (EkfConfig.recovery_*) now
+    re-associates that scan.
+    """
     check_consistency(run_slam(4000.0, SEED))
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason='known defect: after a 4σ odometry heading jump (scan ~7000, seed 1) '
-                   'walls are mapped twice and never re-associated; needs a re-association '
-                   'step after loop closure', strict=True)
+@pytest.mark.xfail(reason='known defect: with line noise drawn from the covariance of each line '
+                   'the pose NEES runs high from the start (mean about 6, under 90 % of the '
+                   '20 000 scans in the 95 % band); the extracted-line run passes',
+                   strict=True)
 def test_long_run_consistency_with_exact_line_noise():
     """Run the long run with line noise drawn from each line's own covariance."""
     check_consistency(run_slam(4000.0, SEED, exact_line_noise=True))

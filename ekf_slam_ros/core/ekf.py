@@ -28,7 +28,8 @@ import math
 from numbers import Integral, Real
 from typing import Any
 
-from ekf_slam_ros.core.association import associate, chi2_threshold, segments_to_map
+from ekf_slam_ros.core.association import (
+    associate, Association, chi2_threshold, segments_to_map)
 from ekf_slam_ros.core.config import param_field
 from ekf_slam_ros.core.measurement import line_to_map
 from ekf_slam_ros.core.motion import (
@@ -108,6 +109,22 @@ class EkfConfig:
         clutter along it, mixed pixels at its ends): the fit's covariance shrinks as 1/n with
         its points and, counted afresh at every scan, makes the filter overconfident until
         it can no longer re-associate after a loop.
+    recovery_xy_std, recovery_theta_std : float
+        Odometry fault recovery (m, rad; ≥ 0, both 0 disables it). When some lines of a scan
+        find no landmark, association is tried again with the pose covariance widened by
+        diag(σ_xy², σ_xy², σ_θ²). The wider hypothesis is kept, with the widened covariance,
+        only if it matches at least three lines and two more than the ordinary association,
+        and the pose shift it implies is outside the χ²₃ gate of the unwidened covariance:
+        a wheel slip, a bump or an odometry glitch larger than the motion model allows, which
+        would otherwise map known walls twice.
+    duplicate_alpha, duplicate_r, duplicate_overlap : float
+        Physical duplicate test (rad, m, m; ≥ 0; duplicate_alpha or duplicate_r 0 disables
+        it). Two landmarks whose normals differ by at most duplicate_alpha, whose distances
+        differ by at most duplicate_r and whose extents overlap by at least duplicate_overlap
+        are one wall seen twice: two same-facing surfaces that close and overlapping would
+        hide one another from the laser. They are fused (as by the χ² test) even when the
+        filter's covariance, overconfident after a long loop, calls them distinct; this is
+        what closes the loop in the map when the first re-sightings fell outside the gates.
 
     """
 
@@ -158,6 +175,22 @@ class EkfConfig:
     line_noise_r: float = param_field(0.0, 'm', 'standard deviation added to the distance of '
                                       'every observed line: wall and fit error that does not '
                                       'average out over scans', low=0.0)
+    recovery_xy_std: float = param_field(0.05, 'm', 'position standard deviation added to the '
+                                         'pose when the lines fit the map only after an '
+                                         'odometry fault (slip, bump); 0 with '
+                                         'recovery_theta_std: off', low=0.0)
+    recovery_theta_std: float = param_field(0.03, 'rad', 'heading standard deviation added to '
+                                            'the pose when the lines fit the map only after an '
+                                            'odometry fault (slip, bump); 0 with '
+                                            'recovery_xy_std: off', low=0.0)
+    duplicate_alpha: float = param_field(0.05, 'rad', 'two landmarks facing the same way '
+                                         'within this angle, duplicate_r and overlapping by '
+                                         'duplicate_overlap are one wall, fused whatever '
+                                         'their covariance says; 0: off', low=0.0)
+    duplicate_r: float = param_field(0.2, 'm', 'distance within which two same-facing, '
+                                     'overlapping landmarks are one wall; 0: off', low=0.0)
+    duplicate_overlap: float = param_field(0.5, 'm', 'overlap of the extents along the line '
+                                           'that makes two near landmarks one wall', low=0.0)
 
     def __post_init__(self) -> None:
         """Validate every field, raising ValueError naming the field and the bad value."""
@@ -193,6 +226,11 @@ class EkfConfig:
         real('min_init_length', 0.0, False)
         real('line_noise_alpha', 0.0, False)
         real('line_noise_r', 0.0, False)
+        real('recovery_xy_std', 0.0, False)
+        real('duplicate_alpha', 0.0, False)
+        real('duplicate_r', 0.0, False)
+        real('duplicate_overlap', 0.0, False)
+        real('recovery_theta_std', 0.0, False)
         integer('candidate_confirmations', 1)
         integer('candidate_max_age', 1)
         integer('min_init_points', 0)
@@ -294,6 +332,9 @@ class UpdateReport:
         one observation; its members all appear in ``matched`` with the same id).
     num_landmarks : int
         Landmarks in the state after this scan.
+    recovered : bool
+        The odometry fault recovery widened the pose covariance for this scan (see
+        ``EkfConfig.recovery_xy_std``).
 
     """
 
@@ -316,6 +357,7 @@ class UpdateReport:
     merged: list[tuple[int, int]] = field(default_factory=list)
     merged_observations: list[list[int]] = field(default_factory=list)
     num_landmarks: int = 0
+    recovered: bool = False
 
 
 def _finite_or_raise(name: str, arr: np.ndarray) -> None:
@@ -323,6 +365,10 @@ def _finite_or_raise(name: str, arr: np.ndarray) -> None:
         bad = np.argwhere(~np.isfinite(arr))[0]
         index = ', '.join(str(int(i)) for i in bad)
         raise ValueError(f'{name}[{index}] must be finite, got {arr[tuple(bad)]!r}')
+
+
+MAX_LINE_VARIANCE = 1e6
+"""Largest accepted variance (rad², m²) of an observed line; beyond it the update overflows."""
 
 
 def _validate_lines(lines: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -357,6 +403,11 @@ def _validate_lines(lines: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
         i = int(np.flatnonzero(bad)[0])
         raise ValueError(f'lines.cov[{i}] must be symmetric positive definite, got '
                          f'{cov[i].tolist()!r}')
+    huge = (cov[:, 0, 0] > MAX_LINE_VARIANCE) | (cov[:, 1, 1] > MAX_LINE_VARIANCE)
+    if np.any(huge):
+        i = int(np.flatnonzero(huge)[0])
+        raise ValueError(f'lines.cov[{i}] has a variance above {MAX_LINE_VARIANCE:g} (rad² or '
+                         f'm²), got {cov[i].tolist()!r}: such a line carries no information')
     flip = r < 0.0
     if np.any(flip):
         alpha = np.where(flip, alpha + np.pi, alpha)
@@ -789,14 +840,11 @@ class EkfSlam:
             # clutter along it and the fit's bias repeat scan after scan: without this floor
             # the filter counts the same error again at every scan and grows overconfident.
             R = R + np.diag([cfg.line_noise_alpha ** 2, cfg.line_noise_r ** 2])
-        m = self._m
-        lin = self._lin[:m] if cfg.first_estimate_jacobians else None
-        assoc = associate(self._xv(), self._P, z, R, endpoints, self._ext[:m],
-                          linearisation=lin, mount=self._mount,
-                          gate_confidence=cfg.gate_confidence,
-                          joint_confidence=cfg.joint_confidence, extent_gap=cfg.extent_gap,
-                          exclusion_confidence=cfg.new_landmark_confidence,
-                          jcbb_max_pairs=cfg.jcbb_max_pairs, jcbb_max_nodes=cfg.jcbb_max_nodes)
+        assoc = self._associate(z, R, endpoints)
+        recovered = False
+        if (cfg.recovery_xy_std > 0.0 or cfg.recovery_theta_std > 0.0) and self._m \
+                and (assoc.near.size or assoc.unmatched.size):
+            assoc, recovered = self._recover(assoc, z, R, endpoints)
         matches = assoc.matches
         mapping = cfg.mode == 'mapping'
         nis = 0.0
@@ -831,9 +879,77 @@ class EkfSlam:
             ignored_small=sorted(o for i in ignored for o in groups[i]),
             merged_observations=[g for g in groups if len(g) > 1],
             rejected_extent=assoc.rejected_extent, nis=float(nis), dof=assoc.dof,
-            association_method=assoc.method, merged=merged, num_landmarks=self._m)
+            association_method=assoc.method, merged=merged, num_landmarks=self._m,
+            recovered=recovered)
         self._scan += 1
         return report
+
+    def _associate(self, z: np.ndarray, R: np.ndarray, endpoints: np.ndarray) -> Association:
+        """Associate observations (k, 2) in the laser frame with the map at the current x, P."""
+        cfg = self._config
+        m = self._m
+        return associate(self._xv(), self._P, z, R, endpoints, self._ext[:m],
+                         linearisation=self._lin[:m] if cfg.first_estimate_jacobians else None,
+                         mount=self._mount, gate_confidence=cfg.gate_confidence,
+                         joint_confidence=cfg.joint_confidence, extent_gap=cfg.extent_gap,
+                         exclusion_confidence=cfg.new_landmark_confidence,
+                         jcbb_max_pairs=cfg.jcbb_max_pairs, jcbb_max_nodes=cfg.jcbb_max_nodes)
+
+    def _recover(self, assoc: Association, z: np.ndarray, R: np.ndarray,
+                 endpoints: np.ndarray) -> tuple[Association, bool]:
+        """
+        Retry association after an odometry fault; return the association to use and whether.
+
+        The robot block of P is widened by diag(σ_xy², σ_xy², σ_θ²) and the scan associated
+        again. The widened hypothesis is kept (and P keeps the added noise, as process noise of
+        the fault) only if it matches at least three lines and two more than ``assoc`` (one
+        more line is what a wider gate gives by chance), and the pose shift its update
+        would make, δ = (P Hᵀ S⁻¹ v)_robot, has δᵀ P_rr⁻¹ δ beyond the χ²₃ gate of the
+        unwidened P_rr: the ordinary covariance could not have produced it. Otherwise P is
+        restored bit for bit and ``assoc`` is returned unchanged.
+        """
+        cfg = self._config
+        p = POSE_DIM
+        P = self._P
+        saved = P[:p, :p].copy()
+        P[:p, :p] += np.diag([cfg.recovery_xy_std ** 2, cfg.recovery_xy_std ** 2,
+                              cfg.recovery_theta_std ** 2])
+        alt = self._associate(z, R, endpoints)
+        q = alt.matches.shape[0]
+        if q >= 3 and q >= assoc.matches.shape[0] + 2:
+            idx, H = self._stacked_jacobian(alt.matches[:, 1], alt.H_pose, alt.H_landmark)
+            PHt = P[np.ix_(np.arange(p), idx)] @ H.T              # (3, 2q)
+            S = H @ P[np.ix_(idx, idx)] @ H.T
+            rows = np.arange(q)
+            S.reshape(q, 2, q, 2)[rows, :, rows, :] += alt.matched_R
+            try:
+                shift = PHt @ np.linalg.solve(S, alt.matched_v.ravel())
+                # A tiny floor keeps the test defined when the pose is still exactly known.
+                d2 = float(shift @ np.linalg.solve(saved + 1e-12 * np.eye(p), shift))
+            except np.linalg.LinAlgError:
+                d2 = 0.0
+            if d2 > chi2_threshold(cfg.gate_confidence, p):
+                return alt, True
+        P[:p, :p] = saved
+        return assoc, False
+
+    @staticmethod
+    def _stacked_jacobian(lm: np.ndarray, H_pose: np.ndarray, H_landmark: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Return the state indices (3 + 2q,) and stacked H (2q, 3 + 2q) of q matched landmarks.
+
+        ``lm`` (q,) are landmark indices; ``H_pose`` (m, 2, 3) and ``H_landmark`` (m, 2, 2) the
+        per-landmark Jacobians. Column 3 + 2i + (0, 1) of H is match i's landmark block.
+        """
+        p = POSE_DIM
+        q = lm.shape[0]
+        idx = np.concatenate([np.arange(p), (p + 2 * lm[:, None] + np.arange(2)).ravel()])
+        H = np.zeros((q, 2, p + 2 * q))
+        H[:, :, :p] = H_pose[lm]
+        rows = np.arange(q)
+        H[:, :, p:].reshape(q, 2, q, 2)[rows, :, rows, :] = H_landmark[lm]
+        return idx, H.reshape(2 * q, p + 2 * q)
 
     def _kalman_update(self, matches: np.ndarray, v: np.ndarray, R: np.ndarray,
                        H_pose: np.ndarray, H_landmark: np.ndarray, *, schmidt: bool) -> float:
@@ -846,15 +962,9 @@ class EkfSlam:
         so the Schmidt gain (landmark rows of K zero) of the localization mode uses it too.
         """
         p = POSE_DIM
-        lm = matches[:, 1]
-        q = lm.shape[0]
-        idx = np.concatenate([np.arange(p), (p + 2 * lm[:, None] + np.arange(2)).ravel()])
-        H = np.zeros((q, 2, p + 2 * q))
-        H[:, :, :p] = H_pose[lm]
+        q = matches.shape[0]
         rows = np.arange(q)
-        # Match i's landmark block: H[i, :, p + 2i + (0, 1)] = H_landmark of its landmark.
-        H[:, :, p:].reshape(q, 2, q, 2)[rows, :, rows, :] = H_landmark[lm]
-        H = H.reshape(2 * q, p + 2 * q)
+        idx, H = self._stacked_jacobian(matches[:, 1], H_pose, H_landmark)
         v = v.ravel()                                           # (2q,) stacked innovation
         x = self._xv()
         P = self._P
@@ -932,9 +1042,12 @@ class EkfSlam:
         within ``extent_gap``. That happens when two parts of a wall were first seen apart
         and grew together. The fusion is the exact constraint m_a − m_b = 0 applied as a
         noise-free measurement (Joseph form as in :meth:`_kalman_update`), after which b is a
-        copy of a and is marginalised out; the extent is the union.
+        copy of a and is marginalised out; the extent is the union. Pairs within the
+        physical duplicate bounds (``duplicate_alpha``, ``duplicate_r``, ``duplicate_overlap``)
+        are fused whatever their χ².
         """
         merged: list[tuple[int, int]] = []
+        cfg = self._config
         gate = chi2_threshold(self._config.gate_confidence, 2)
         gap = self._config.extent_gap
         p = POSE_DIM
@@ -961,7 +1074,16 @@ class EkfSlam:
             sd = np.sqrt(np.clip(np.diagonal(self._P)[p:p + 2 * m], 0.0, None)).reshape(m, 2)
             bound = (sd[pair_b] + sd[pair_a]) ** 2 * gate
             inside = (d_alpha ** 2 <= bound[:, 0]) & (d_r ** 2 <= bound[:, 1])
+            physical = np.zeros_like(inside)
+            if cfg.duplicate_alpha > 0.0 and cfg.duplicate_r > 0.0:
+                overlap = (np.minimum(ext[pair_a, 1], ext[pair_b, 1])
+                           - np.maximum(ext[pair_a, 0], ext[pair_b, 0]))
+                physical = ((np.abs(d_alpha) <= cfg.duplicate_alpha)
+                            & (np.abs(d_r) <= cfg.duplicate_r)
+                            & (overlap >= cfg.duplicate_overlap))
+            inside |= physical
             cand_a, cand_b = pair_a[inside], pair_b[inside]
+            cand_phys = physical[inside]
             d_all = np.column_stack([d_alpha[inside], d_r[inside]])
             # S = P_aa + P_bb − P_ab − P_ba of every remaining pair, solved in one batch (each
             # 2 × 2 solve is independent); a singular one sends the batch to pair-by-pair.
@@ -976,14 +1098,15 @@ class EkfSlam:
             except np.linalg.LinAlgError:
                 sol_all = [None] * cand_a.shape[0]
             fused = False
-            for a, b, d, S, sol in zip(cand_a.tolist(), cand_b.tolist(), d_all, S_all, sol_all):
+            for a, b, d, S, sol, phys in zip(cand_a.tolist(), cand_b.tolist(), d_all, S_all,
+                                             sol_all, cand_phys.tolist()):
                 if sol is None:
                     try:
                         sol = np.linalg.solve(S, d)
                     except np.linalg.LinAlgError:
                         continue
                 d2 = float(d @ sol)
-                if d2 <= gate:
+                if d2 <= gate or phys:
                     keep, drop = (a, int(b)) if ids[a] < ids[b] else (int(b), a)
                     keep_id, drop_id = int(ids[keep]), int(ids[drop])
                     if not self._fuse(keep, drop):
