@@ -96,6 +96,10 @@ PERCENTILES = (50, 95, 99)
 OUTPUT_FILES = ('trajectory.tum', 'trajectory_online.tum', 'odometry.tum', 'map.yaml',
                 'report.json', 'replay.png', 'output.mcap')
 
+REFINE_START_STD = (0.1, 0.1, 0.05)
+"""Start pose standard deviations (m, m, rad) of the final-map pass: the SLAM pass started at
+the map origin exactly, but its loop closures may have moved the final map against it."""
+
 EXIT_OK = 0
 EXIT_NOTHING_PROCESSED = 1
 EXIT_USAGE = 2
@@ -891,6 +895,7 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
                       progress: bool | None = None,
                       on_result: Callable[[Any], None] | None = None,
                       map_dict: Mapping[str, Any] | None = None,
+                      start_pose_cov: np.ndarray | None = None,
                       loud: bool = True) -> tuple[ReplayRun, Any]:
     """
     Replay ``bag`` through the pipeline in this process.
@@ -909,6 +914,8 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
         Called with each ScanResult.
     map_dict : mapping, optional
         A map (``EkfSlam.to_map_dict`` form) to start from instead of ``map_file``.
+    start_pose_cov : (3, 3) ndarray, optional
+        Covariance (m², rad²) of the start pose (the map origin); default exactly known.
     loud : bool
         Log the pipeline's warnings (False: at DEBUG level only, for a second pass).
 
@@ -930,6 +937,8 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
     pipeline = SlamPipeline(config.slam)
     if map_dict is not None:
         pipeline.filter.load_map_dict(map_dict)
+        if start_pose_cov is not None:
+            pipeline.filter.reset(pose_cov=start_pose_cov, keep_map=True)
     else:
         load_map_file(pipeline, config)
     reader, damage = open_bag(Path(bag))
@@ -963,7 +972,8 @@ def refine_in_process(bag: Path, config: Any, map_dict: Mapping[str, Any], *,
 
     The second pass of an offline replay: the same pipeline with the map fixed (Schmidt
     update, no new landmarks), started where the SLAM pass started, so each scan's pose is
-    the one the final, loop-closed map gives it. Its warnings were already logged by the
+    the one the final, loop-closed map gives it. The start pose gets the uncertainty
+    :data:`REFINE_START_STD`: the loop closures may have moved the map against it. Its warnings were already logged by the
     first pass and go to DEBUG.
 
     Parameters
@@ -986,7 +996,7 @@ def refine_in_process(bag: Path, config: Any, map_dict: Mapping[str, Any], *,
     slam = replace(config.slam, ekf=replace(config.slam.ekf, mode='localization'))
     loc = replace(config, mode='localization', slam=slam)
     run, _ = replay_in_process(Path(bag), loc, progress=progress, map_dict=map_dict,
-                               loud=False)
+                               start_pose_cov=np.diag(REFINE_START_STD) ** 2, loud=False)
     return run
 
 

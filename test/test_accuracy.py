@@ -104,7 +104,7 @@ def test_intel_cut_map_has_few_doubled_walls(intel_cut_run):
                - np.maximum(extents[:, None, 0], extents[None, :, 0]))
     doubled = ((d_alpha < np.radians(5.0)) & (d_r > 0.05) & (d_r < 0.3) & (overlap > 0.2))
     pairs = int(np.count_nonzero(np.triu(doubled, 1)))
-    # Achieved: 137 landmarks, 3 doubled pairs (22 before same-facing overlapping lines
+    # Achieved: 137 landmarks, 3 doubled pairs (148 and 6 before same-facing overlapping lines
     # within duplicate_alpha / duplicate_r were fused as one wall).
     assert len(lines) < 175
     assert pairs <= 6, pairs
