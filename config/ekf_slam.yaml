@@ -86,8 +86,8 @@ ekf_slam:
     ekf.recovery_xy_std: 0.05
     # heading standard deviation added to the pose when the lines fit the map only after an odometry fault (slip, bump); 0 with recovery_xy_std: off [rad] (default: 0.03)
     ekf.recovery_theta_std: 0.03
-    # two landmarks facing the same way within this angle, duplicate_r and overlapping by duplicate_overlap are one wall, fused whatever their covariance says; 0: off [rad] (default: 0.05)
-    ekf.duplicate_alpha: 0.05
+    # two landmarks facing the same way within this angle, duplicate_r and overlapping by duplicate_overlap are one wall, fused whatever their covariance says; 0: off [rad] (default: 0.08)
+    ekf.duplicate_alpha: 0.08
     # distance within which two same-facing, overlapping landmarks are one wall; 0: off [m] (default: 0.2)
     ekf.duplicate_r: 0.2
     # overlap of the extents along the line that makes two near landmarks one wall [m] (default: 0.5)

@@ -183,7 +183,7 @@ class EkfConfig:
                                             'the pose when the lines fit the map only after an '
                                             'odometry fault (slip, bump); 0 with '
                                             'recovery_xy_std: off', low=0.0)
-    duplicate_alpha: float = param_field(0.05, 'rad', 'two landmarks facing the same way '
+    duplicate_alpha: float = param_field(0.08, 'rad', 'two landmarks facing the same way '
                                          'within this angle, duplicate_r and overlapping by '
                                          'duplicate_overlap are one wall, fused whatever '
                                          'their covariance says; 0: off', low=0.0)
