@@ -7,7 +7,8 @@ numpy only (no rclpy, no rosbags), so the replay, the importers, the evaluation 
 share one reading of each file format. The formats are those of ``shared/datasets/README.md``:
 
 - CARMEN ``FLASER`` lines (Radish Intel Research Lab log): 180 beams of 1 degree from -90 deg,
-  raw odometry pose, ``ipc_timestamp`` on the clock of the benchmark relations.
+  raw odometry pose, ``ipc_timestamp`` on the clock of the benchmark relations; a log without
+  FLASER lines is read from its ``ROBOTLASER1`` lines (their own beam geometry).
 - Mines ParisTech ``expN.dat`` (CoreSLAM paper): µs stamp, cumulative wheel ticks, 682 Hokuyo
   URG-04LX ranges in mm.
 - Relations ``t1 t2 dx dy dz roll pitch dyaw`` (Kümmerle et al. 2009 benchmark).
@@ -267,12 +268,14 @@ def carmen_angle_increment(n_beams: int) -> float:
 
 def read_carmen_log(path: str | Path) -> CarmenLog:
     """
-    Read the FLASER lines of a CARMEN log.
+    Read the FLASER lines of a CARMEN log (or, without any, its ROBOTLASER1 lines).
 
     A FLASER line is ``FLASER n r_1 .. r_n x y theta odom_x odom_y odom_theta ipc_timestamp
     ipc_hostname logger_timestamp``. Other message types and ``#`` comments are ignored. A FLASER
     line is skipped (and counted in ``n_skipped``) when it is too short, holds a non-number or
-    non-finite value, or has a beam count different from the first good line.
+    non-finite value, or has a beam count different from the first good line. A log with no
+    FLASER line is read from its ``ROBOTLASER1`` lines instead (see
+    :func:`_read_robotlaser`).
 
     Parameters
     ----------
@@ -289,7 +292,7 @@ def read_carmen_log(path: str | Path) -> CarmenLog:
     FileNotFoundError
         When ``path`` is not a file.
     ValueError
-        When the file holds no parseable FLASER line.
+        When the file holds no parseable FLASER or ROBOTLASER1 line.
 
     """
     stamps: list[float] = []
@@ -297,7 +300,8 @@ def read_carmen_log(path: str | Path) -> CarmenLog:
     odom: list[list[float]] = []
     n_beams: int | None = None
     n_skipped = 0
-    for line in _read_lines(path):
+    lines = _read_lines(path)
+    for line in lines:
         tokens = line.split()
         if not tokens or tokens[0] != 'FLASER':
             continue
@@ -320,7 +324,11 @@ def read_carmen_log(path: str | Path) -> CarmenLog:
         odom.append(values[n + 3:n + 6])
         stamps.append(values[n + 6])
     if n_beams is None:
-        raise ValueError(f'no parseable FLASER line in {path} ({n_skipped} malformed)')
+        robot = _read_robotlaser(lines)
+        if robot is not None:
+            return robot
+        raise ValueError(f'no parseable FLASER or ROBOTLASER1 line in {path} ({n_skipped} '
+                         'malformed)')
     ranges_arr = np.asarray(ranges, dtype=float)
     ranges_arr[ranges_arr >= CARMEN_NO_RETURN_THRESHOLD] = np.inf
     stamps_arr = np.asarray(stamps, dtype=float)
@@ -329,6 +337,60 @@ def read_carmen_log(path: str | Path) -> CarmenLog:
     return CarmenLog(stamps=stamps_arr, ranges=ranges_arr, odom=odom_arr,
                      angle_min=-0.5 * math.pi, angle_increment=carmen_angle_increment(n_beams),
                      n_skipped=n_skipped)
+
+
+def _read_robotlaser(lines: list[str]) -> CarmenLog | None:
+    """
+    Read the ROBOTLASER1 lines of a CARMEN log; None when there is none.
+
+    ``ROBOTLASER1 laser_type start_angle field_of_view angular_resolution maximum_range accuracy
+    remission_mode n r_1 .. r_n n_rem rem_1 .. rem_n_rem laser_x laser_y laser_theta robot_x
+    robot_y robot_theta tv rv forward_safety side_safety turn_axis timestamp hostname
+    logger_timestamp``. The geometry comes from the first good line (lines with another beam
+    count, start angle or resolution are skipped); readings at or above ``maximum_range`` are
+    no return (+inf); the robot pose is the odometry. The laser is taken at the robot origin.
+    """
+    stamps: list[float] = []
+    ranges: list[list[float]] = []
+    odom: list[list[float]] = []
+    geometry: tuple[float, float, float] | None = None
+    n_skipped = 0
+    for line in lines:
+        tokens = line.split()
+        if not tokens or tokens[0] != 'ROBOTLASER1':
+            continue
+        try:
+            n = int(tokens[8])
+            n_rem = int(tokens[9 + n])
+            head = _floats(tokens[2:6])
+            tail = _floats(tokens[10 + n + n_rem:10 + n + n_rem + 12])
+            values = _floats(tokens[9:9 + n])
+        except (IndexError, ValueError):
+            n_skipped += 1
+            continue
+        if head is None or tail is None or values is None or len(tail) < 12 or n < 2:
+            n_skipped += 1
+            continue
+        start, _, resolution, max_range = head
+        if geometry is None:
+            geometry = (start, resolution, max_range)
+        if (n != (len(ranges[0]) if ranges else n) or abs(start - geometry[0]) > 1e-9
+                or abs(resolution - geometry[1]) > 1e-9 or resolution <= 0.0):
+            n_skipped += 1
+            continue
+        ranges.append(values)
+        odom.append(tail[3:6])
+        stamps.append(tail[11])
+    if geometry is None or not ranges:
+        return None
+    ranges_arr = np.asarray(ranges, dtype=float)
+    ranges_arr[ranges_arr >= geometry[2]] = np.inf
+    stamps_arr = np.asarray(stamps, dtype=float)
+    odom_arr = np.asarray(odom, dtype=float)
+    _freeze(stamps_arr, ranges_arr, odom_arr)
+    return CarmenLog(stamps=stamps_arr, ranges=ranges_arr, odom=odom_arr,
+                     angle_min=geometry[0], angle_increment=geometry[1],
+                     range_max=min(CARMEN_RANGE_MAX, geometry[2]), n_skipped=n_skipped)
 
 
 def read_mines_log(path: str | Path) -> MinesLog:

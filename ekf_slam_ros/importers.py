@@ -429,7 +429,8 @@ def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog='ekf_slam_import',
                                      description='Import recordings into rosbag2 bags.')
     sub = parser.add_subparsers(dest='format', required=True)
-    carmen = sub.add_parser('carmen', help='CARMEN log (FLASER scans + raw odometry)')
+    carmen = sub.add_parser('carmen',
+                            help='CARMEN log (FLASER or ROBOTLASER1 scans + raw odometry)')
     carmen.add_argument('log', type=Path, help='CARMEN .clf/.log file')
     carmen.add_argument('output', type=Path, help='bag folder to create')
     _add_cut(carmen)

@@ -973,8 +973,8 @@ def refine_in_process(bag: Path, config: Any, map_dict: Mapping[str, Any], *,
     The second pass of an offline replay: the same pipeline with the map fixed (Schmidt
     update, no new landmarks), started where the SLAM pass started, so each scan's pose is
     the one the final, loop-closed map gives it. The start pose gets the uncertainty
-    :data:`REFINE_START_STD`: the loop closures may have moved the map against it. Its warnings were already logged by the
-    first pass and go to DEBUG.
+    :data:`REFINE_START_STD`: the loop closures may have moved the map against it. Its
+    warnings were already logged by the first pass and go to DEBUG.
 
     Parameters
     ----------

@@ -74,8 +74,40 @@ def test_carmen_errors(tmp_path: Path) -> None:
         datasets.read_carmen_log(tmp_path / 'missing.clf')
     empty = tmp_path / 'empty.clf'
     empty.write_text('# nothing\nODOM 0 0 0 0 0 0 1.0 host 0.0\nFLASER 3 1 2\n')
-    with pytest.raises(ValueError, match='no parseable FLASER'):
+    with pytest.raises(ValueError, match='no parseable FLASER or ROBOTLASER1'):
         datasets.read_carmen_log(empty)
+
+
+def _robotlaser(ranges, pose, stamp, *, start=-math.pi / 2, res=math.pi / 180,
+                max_range=81.9) -> str:
+    values = ' '.join(f'{r:.2f}' for r in ranges)
+    x, y, th = pose
+    fov = res * (len(ranges) - 1)
+    return (f'ROBOTLASER1 0 {start} {fov} {res} {max_range} 0.01 0 {len(ranges)} {values} 0 '
+            f'{x} {y} {th} {x} {y} {th} 0.1 0.0 0.5 0.2 0.0 {stamp:.6f} host {stamp:.6f}\n')
+
+
+def test_carmen_robotlaser_lines_when_there_is_no_flaser(tmp_path: Path) -> None:
+    path = tmp_path / 'robot.clf'
+    path.write_text(''.join([
+        'ODOM 0 0 0 0 0 0 1000.0 host 0.0\n',
+        _robotlaser([1.0, 81.9, 2.5, 2.6, 2.7], (0.0, 0.0, 0.1), 1000.0),
+        _robotlaser([1.5, 1.6, 1.7, 1.8, 1.9], (0.5, 0.2, 0.2), 1000.2),
+        _robotlaser([1.5, 1.6, 1.7, 1.8], (0.5, 0.2, 0.2), 1000.3),   # other beam count
+        _robotlaser([1.5] * 5, (0.5, 0.2, 0.2), 1000.4, res=0.01),     # other resolution
+        'ROBOTLASER1 0 -1.57 3.14 0.0174 81.9 0.01 0 5 1 2\n',          # cut off
+    ]))
+    log = datasets.read_carmen_log(path)
+    assert len(log) == 2 and log.n_skipped == 3
+    assert log.angle_min == pytest.approx(-math.pi / 2)
+    assert log.angle_increment == pytest.approx(math.pi / 180)
+    assert np.isinf(log.ranges[0, 1]) and log.ranges[0, 2] == pytest.approx(2.5)
+    np.testing.assert_allclose(log.odom[1], [0.5, 0.2, 0.2])
+    np.testing.assert_allclose(log.stamps, [1000.0, 1000.2])
+    # FLASER lines win when a log has both.
+    both = tmp_path / 'both.clf'
+    both.write_text(path.read_text() + _flaser([1.0, 1.1, 1.2, 1.3], (0.0, 0.0, 0.0), 1001.0))
+    assert datasets.read_carmen_log(both).n_beams == 4
 
 
 def test_mines_synthetic(tmp_path: Path) -> None:

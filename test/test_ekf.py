@@ -936,3 +936,14 @@ def test_a_line_with_a_huge_variance_is_refused_and_changes_nothing():
     with pytest.raises(ValueError, match='cov.0. has a variance above'):
         ekf.update(lines)
     assert_same(before, snapshot(ekf))
+
+
+def test_duplicates_no_scan_sees_again_are_fused_by_the_periodic_whole_map_check():
+    from ekf_slam_ros.core.ekf import FULL_DUPLICATE_CHECK_PERIOD
+    ekf = two_copies_filter(0.12)
+    merged = []
+    for scan_index in range(FULL_DUPLICATE_CHECK_PERIOD):
+        assert ekf.num_landmarks == 2, scan_index
+        merged += ekf.update(Lines()).merged       # nothing seen: only the periodic check
+    assert merged == [(0, 1)] and list(ekf.landmark_ids) == [0]
+    assert_psd(ekf.P)

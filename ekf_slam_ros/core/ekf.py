@@ -367,6 +367,9 @@ def _finite_or_raise(name: str, arr: np.ndarray) -> None:
         raise ValueError(f'{name}[{index}] must be finite, got {arr[tuple(bad)]!r}')
 
 
+FULL_DUPLICATE_CHECK_PERIOD = 50
+"""Every this many scans the duplicate test runs over the whole map, not only the matched."""
+
 MAX_LINE_VARIANCE = 1e6
 """Largest accepted variance (rad², m²) of an observed line; beyond it the update overflows."""
 
@@ -854,7 +857,14 @@ class EkfSlam:
             if mapping:
                 self._grow_extents(matches[:, 1], endpoints[matches[:, 0]])
         matched = [(o, int(self._ids[j])) for i, j in matches for o in groups[i]]
-        merged = self._merge_duplicates([j for _, j in matched]) if mapping else []
+        merged: list[tuple[int, int]] = []
+        if mapping:
+            touched = [j for _, j in matched]
+            if self._scan % FULL_DUPLICATE_CHECK_PERIOD == FULL_DUPLICATE_CHECK_PERIOD - 1:
+                # Now and then every landmark: two walls a later loop closure brought together
+                # are not necessarily seen again.
+                touched = self._ids[:self._m].tolist()
+            merged = self._merge_duplicates(touched)
 
         counts = {'added': 0, 'confirmed': 0, 'expired': 0, 'reobserved': 0}
         new_ids: list[int] = []
