@@ -1092,6 +1092,8 @@ class EkfSlam:
                             & (np.abs(d_r) <= cfg.duplicate_r)
                             & (overlap >= cfg.duplicate_overlap))
             inside |= physical
+            if not np.any(inside):
+                break
             cand_a, cand_b = pair_a[inside], pair_b[inside]
             cand_phys = physical[inside]
             d_all = np.column_stack([d_alpha[inside], d_r[inside]])

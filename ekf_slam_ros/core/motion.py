@@ -17,6 +17,8 @@ import numpy as np
 POSE_DIM = 3
 """Number of robot pose entries at the head of the state vector."""
 
+_TWO_PI = 2.0 * math.pi
+
 
 def wrap_angle(angle):
     """
@@ -33,6 +35,10 @@ def wrap_angle(angle):
         The same angle(s) in (−π, π] rad.
 
     """
+    if type(angle) is float:
+        # Python's float % is numpy's np.mod (the sign of the divisor), bit for bit, at a
+        # fraction of the cost: the filter wraps scalars many times per scan.
+        return math.pi - (math.pi - angle) % _TWO_PI
     wrapped = np.pi - np.mod(np.pi - np.asarray(angle, dtype=float), 2.0 * np.pi)
     if np.ndim(wrapped) == 0:
         return float(wrapped)
