@@ -886,8 +886,8 @@ def test_an_odometry_fault_is_recovered_instead_of_mapping_the_room_twice():
 def test_an_ordinary_scan_never_triggers_recovery_and_is_unchanged_by_it():
     ekf_on, truth, rng = mapped_filter(confirmations=1)
     ekf_off, _, _ = mapped_filter(confirmations=1, recovery_xy_std=0.0, recovery_theta_std=0.0)
-    # A new wall (unmatched, so the retry runs) next to the known room.
-    extra = np.array([[[0.0, -2.5], [1.5, -2.5]]])
+    # Two new walls (unmatched, so the retry runs) inside the known room.
+    extra = np.array([[[0.0, -2.5], [1.5, -2.5]], [[-3.0, 0.0], [-3.0, 1.0]]])
     lines = scan(truth, segments=np.concatenate([ROOM, extra]), rng=rng)
     rep_on, rep_off = ekf_on.update(lines), ekf_off.update(lines)
     assert not rep_on.recovered

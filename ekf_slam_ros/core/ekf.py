@@ -845,8 +845,10 @@ class EkfSlam:
             R = R + np.diag([cfg.line_noise_alpha ** 2, cfg.line_noise_r ** 2])
         assoc = self._associate(z, R, endpoints)
         recovered = False
+        # The retry can only be kept with two more matches: it needs two unmatched lines.
         if (cfg.recovery_xy_std > 0.0 or cfg.recovery_theta_std > 0.0) and self._m \
-                and (assoc.near.size or assoc.unmatched.size):
+                and (assoc.near.size or assoc.unmatched.size) \
+                and z.shape[0] - assoc.matches.shape[0] >= 2:
             assoc, recovered = self._recover(assoc, z, R, endpoints)
         matches = assoc.matches
         mapping = cfg.mode == 'mapping'
