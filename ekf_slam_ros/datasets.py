@@ -19,7 +19,7 @@ mid-line. Stamps are kept exactly as recorded, including the ones that go backwa
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import math
 from pathlib import Path
 
@@ -112,7 +112,7 @@ class _ScanLog:
 @dataclass(frozen=True)
 class CarmenLog(_ScanLog):
     """
-    The FLASER scans of a CARMEN log.
+    The FLASER (or ROBOTLASER1) scans of a CARMEN log.
 
     Parameters
     ----------
@@ -123,13 +123,13 @@ class CarmenLog(_ScanLog):
     odom : (n, 3) ndarray
         Raw wheel-odometry pose [x m, y m, θ rad] in the odometry frame (the ``odom_*`` fields).
     angle_min : float
-        Angle (rad) of the first beam; -π/2 (right), counter-clockwise.
+        Angle (rad) of the first beam, counter-clockwise; -π/2 (right) for FLASER lines.
     angle_increment : float
         Angle (rad) between beams; π/180 for the 180-beam log.
     range_min, range_max : float
         Valid range interval (m); see :data:`CARMEN_RANGE_MAX` for the choice.
     n_skipped : int
-        Number of FLASER lines skipped as malformed.
+        Number of FLASER (and ROBOTLASER1) lines skipped as malformed.
 
     """
 
@@ -326,7 +326,7 @@ def read_carmen_log(path: str | Path) -> CarmenLog:
     if n_beams is None:
         robot = _read_robotlaser(lines)
         if robot is not None:
-            return robot
+            return replace(robot, n_skipped=robot.n_skipped + n_skipped)
         raise ValueError(f'no parseable FLASER or ROBOTLASER1 line in {path} ({n_skipped} '
                          'malformed)')
     ranges_arr = np.asarray(ranges, dtype=float)
@@ -368,14 +368,18 @@ def _read_robotlaser(lines: list[str]) -> CarmenLog | None:
         except (IndexError, ValueError):
             n_skipped += 1
             continue
-        if head is None or tail is None or values is None or len(tail) < 12 or n < 2:
+        if head is None or tail is None or values is None or len(tail) < 12 or n < 2 \
+                or n_rem < 0:
             n_skipped += 1
             continue
         start, _, resolution, max_range = head
+        if resolution <= 0.0 or max_range <= 0.0:
+            n_skipped += 1
+            continue
         if geometry is None:
             geometry = (start, resolution, max_range)
         if (n != (len(ranges[0]) if ranges else n) or abs(start - geometry[0]) > 1e-9
-                or abs(resolution - geometry[1]) > 1e-9 or resolution <= 0.0):
+                or abs(resolution - geometry[1]) > 1e-9):
             n_skipped += 1
             continue
         ranges.append(values)

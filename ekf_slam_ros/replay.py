@@ -1798,9 +1798,10 @@ def summary_text(report: Mapping[str, Any]) -> str:
     step = report.get('step_ms', {})
     if step.get('p50') is not None:
         parts.append(f'step {step["p50"]:.2f} ms median, {step["p99"]:.2f} ms p99')
+    final = 'final-map ' if report.get('trajectory') == 'final_map' else ''
     if report.get('ate_m') is not None:
         odo = report.get('ate_odometry_m')
-        parts.append(f'ATE {report["ate_m"]:.3f} m'
+        parts.append(f'{final}ATE {report["ate_m"]:.3f} m'
                      + (f' (odometry {odo:.3f} m)' if odo is not None else ''))
     if report.get('ate_online_m') is not None:
         parts.append(f'ATE online {report["ate_online_m"]:.3f} m')
@@ -1808,7 +1809,7 @@ def summary_text(report: Mapping[str, Any]) -> str:
     if rel and rel['estimate']['count']:
         est, odo = rel['estimate'], rel['odometry']
         online = rel.get('estimate_online')
-        parts.append(f'relations ({est["count"]}): {est["translation_mean_m"]:.3f} m / '
+        parts.append(f'{final}relations ({est["count"]}): {est["translation_mean_m"]:.3f} m / '
                      f'{est["rotation_mean_deg"]:.2f} deg'
                      + (f' (online {online["translation_mean_m"]:.3f} m / '
                         f'{online["rotation_mean_deg"]:.2f} deg)' if online else '')
@@ -1907,8 +1908,14 @@ def _refine(run: ReplayRun, bag: Path, config: Any, filt: EkfSlam,
     try:
         second = refine_in_process(bag, config, filt.to_map_dict(full_covariance=True),
                                    progress=progress)
-    except (ReplayError, ValueError) as err:
-        run.error(f'final-map pass failed ({err}); trajectory.tum is the online trajectory')
+    except Exception as err:  # noqa: B902 - the SLAM pass's outputs must not be lost
+        run.error(f'final-map pass failed ({type(err).__name__}: {err}); trajectory.tum is '
+                  'the online trajectory')
+        return
+    if second.errors or second.stamps != run.stamps:
+        run.error(f'final-map pass gave {len(second.stamps)} poses for {len(run.stamps)} scans'
+                  + (f' ({second.errors[0]})' if second.errors else '')
+                  + '; trajectory.tum is the online trajectory')
         return
     run.refined_stamps = second.stamps
     run.refined_poses = second.poses

@@ -14,11 +14,11 @@ import pytest
 
 # Achieved with config/radish.yaml on bags/intel_cut (333 relations, raw odometry 1.513 m /
 # 18.56°): the final-map trajectory (trajectory.tum) 0.060 m / 0.89°, the online poses
-# 0.115 m / 0.88°. The bounds are those × 1.25: a change that loses loop closures or adds
+# 0.113 m / 0.88°. The bounds are those × 1.25: a change that loses loop closures or adds
 # doubled walls fails here.
 FINAL_TRANSLATION_BOUND_M = 0.075
 FINAL_ROTATION_BOUND_DEG = 1.12
-ONLINE_TRANSLATION_BOUND_M = 0.143
+ONLINE_TRANSLATION_BOUND_M = 0.142
 ONLINE_ROTATION_BOUND_DEG = 1.10
 
 
@@ -69,14 +69,14 @@ def test_final_map_pass_beats_the_online_poses_on_loop_closures(intel_cut_run):
 
 @pytest.mark.parametrize('which, short_bounds, long_bounds', [
     ('final', (0.026, 0.56), (0.34, 4.1)),
-    ('online', (0.024, 0.45), (0.80, 4.6))])
+    ('online', (0.024, 0.46), (0.79, 4.7))])
 def test_intel_cut_local_and_loop_closing_relations_within_bounds(
         intel_cut_run, which, short_bounds, long_bounds):
     """
     Relations under 2 s (local accuracy) and over 10 s (loop closures) each stay in bounds.
 
     Achieved (265 short, 50 long): final map 0.021 m / 0.44° and 0.27 m / 3.28°; online
-    0.020 m / 0.36° and 0.64 m / 3.69° (online, the first return to the top corridor at
+    0.019 m / 0.37° and 0.63 m / 3.73° (online, the first return to the top corridor at
     ~390 s is closed only after ~50 s). Bounds are those × 1.25.
     """
     _, _, scores, _ = intel_cut_run
@@ -92,19 +92,43 @@ def test_intel_cut_local_and_loop_closing_relations_within_bounds(
     assert score.rotation_errors_deg[long].mean() <= long_bounds[1]
 
 
+def doubled_wall_pairs(lines: np.ndarray, extents: np.ndarray) -> int:
+    """
+    Count landmark pairs that look like one wall mapped twice.
+
+    Pairs facing the same way within 5°, whose segments overlap by more than 0.2 m and lie
+    5-30 cm apart there (measured where the segments are: the map-frame ends of b projected on
+    a), from (m, 2) lines [α rad, r m] and (m, 2) extents along (−sin α, cos α).
+    """
+    normal = np.column_stack([np.cos(lines[:, 0]), np.sin(lines[:, 0])])
+    along = np.column_stack([-normal[:, 1], normal[:, 0]])
+    ends = (lines[:, 1, None, None] * normal[:, None, :]
+            + extents[:, :, None] * along[:, None, :])            # (m, 2 ends, 2) map frame
+    count = 0
+    for a in range(len(lines)):
+        for b in range(len(lines)):
+            if a == b or abs(wrap_angle(lines[b, 0] - lines[a, 0])) >= np.radians(5.0):
+                continue
+            t = ends[b] @ along[a]                                 # b's ends along a
+            lo, hi = max(extents[a, 0], t.min()), min(extents[a, 1], t.max())
+            if hi - lo <= 0.2:
+                continue
+            # b's distance from line a at both ends of the overlap (linear in t).
+            dist = ends[b] @ normal[a] - lines[a, 1]
+            at = np.interp([lo, hi], np.sort(t), dist[np.argsort(t)])
+            if 0.05 < np.abs(at).max() < 0.3 and (a < b):
+                count += 1
+    return count
+
+
 def test_intel_cut_map_has_few_doubled_walls(intel_cut_run):
     """Few landmark pairs are one wall mapped twice (near-parallel, near-coincident, overlap)."""
     _, pipeline, _, _ = intel_cut_run
     filt = pipeline.filter
     lines = np.asarray(filt.landmarks).reshape(-1, 2)
     extents = np.asarray(filt.extents).reshape(-1, 2)
-    d_alpha = np.abs(wrap_angle(lines[:, None, 0] - lines[None, :, 0]))
-    d_r = np.abs(lines[:, None, 1] - lines[None, :, 1])
-    overlap = (np.minimum(extents[:, None, 1], extents[None, :, 1])
-               - np.maximum(extents[:, None, 0], extents[None, :, 0]))
-    doubled = ((d_alpha < np.radians(5.0)) & (d_r > 0.05) & (d_r < 0.3) & (overlap > 0.2))
-    pairs = int(np.count_nonzero(np.triu(doubled, 1)))
-    # Achieved: 137 landmarks, 3 doubled pairs (148 and 6 before same-facing overlapping lines
-    # within duplicate_alpha / duplicate_r were fused as one wall).
-    assert len(lines) < 175
-    assert pairs <= 6, pairs
+    pairs = doubled_wall_pairs(lines, extents)
+    # Achieved: 136 landmarks, 20 doubled pairs (148 and 22 without the fusion of same-facing
+    # overlapping lines within duplicate_alpha / duplicate_r); bounds × 1.25.
+    assert len(lines) < 170
+    assert pairs <= 25, pairs

@@ -104,6 +104,15 @@ def test_carmen_robotlaser_lines_when_there_is_no_flaser(tmp_path: Path) -> None
     assert np.isinf(log.ranges[0, 1]) and log.ranges[0, 2] == pytest.approx(2.5)
     np.testing.assert_allclose(log.odom[1], [0.5, 0.2, 0.2])
     np.testing.assert_allclose(log.stamps, [1000.0, 1000.2])
+    # A first line with a bad geometry or a negative remission count does not decide it.
+    bad = tmp_path / 'bad_first.clf'
+    negative = _robotlaser([1.0] * 5, (0.0, 0.0, 0.0), 999.5)
+    negative = negative.replace(' 0 0.0 0.0 0.0 0.0', ' -3 0.0 0.0 0.0 0.0', 1)
+    bad.write_text(_robotlaser([1.0] * 5, (0.0, 0.0, 0.0), 999.0, res=0.0) + negative
+                   + path.read_text())
+    log = datasets.read_carmen_log(bad)
+    assert len(log) == 2 and log.n_skipped == 5
+    assert log.angle_increment == pytest.approx(math.pi / 180)
     # FLASER lines win when a log has both.
     both = tmp_path / 'both.clf'
     both.write_text(path.read_text() + _flaser([1.0, 1.1, 1.2, 1.3], (0.0, 0.0, 0.0), 1001.0))

@@ -224,6 +224,24 @@ def test_final_map_pass_writes_both_trajectories(sim_bag, sim_replay, tmp_path):
             == (first / 'trajectory_online.tum').read_bytes())
 
 
+def test_a_failing_final_map_pass_keeps_the_online_outputs(sim_bag, sim_replay, tmp_path,
+                                                           monkeypatch):
+    from ekf_slam_ros import replay
+
+    def broken(*args, **kwargs):
+        raise RuntimeError('simulated failure')
+    monkeypatch.setattr(replay, 'refine_in_process', broken)
+    out = tmp_path / 'broken_refine'
+    assert main([str(sim_bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 0
+    report = _report(out)
+    assert report['trajectory'] == 'online'
+    assert any('final-map pass failed' in e and 'simulated failure' in e
+               for e in report['errors'])
+    assert ((out / 'trajectory.tum').read_bytes()
+            == (sim_replay[0] / 'trajectory_online.tum').read_bytes())
+    assert (out / 'map.yaml').is_file() and report['landmarks'] > 0
+
+
 def test_two_runs_are_byte_identical(sim_bag, sim_replay, tmp_path):
     out2 = tmp_path / 'run2'
     assert main([str(sim_bag), '--out', str(out2), '--no-progress', *SIM_PARAMS]) == 0

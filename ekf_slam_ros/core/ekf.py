@@ -120,11 +120,17 @@ class EkfConfig:
     duplicate_alpha, duplicate_r, duplicate_overlap : float
         Physical duplicate test (rad, m, m; ≥ 0; duplicate_alpha or duplicate_r 0 disables
         it). Two landmarks whose normals differ by at most duplicate_alpha, whose distances
-        differ by at most duplicate_r and whose extents overlap by at least duplicate_overlap
-        are one wall seen twice: two same-facing surfaces that close and overlapping would
-        hide one another from the laser. They are fused (as by the χ² test) even when the
-        filter's covariance, overconfident after a long loop, calls them distinct; this is
-        what closes the loop in the map when the first re-sightings fell outside the gates.
+        r_w from the map origin differ by at most duplicate_r and whose extents (each along
+        its own line) overlap by at least duplicate_overlap are taken for one wall seen twice:
+        two same-facing surfaces that close and overlapping would hide one another from the
+        laser. They are fused (as by the χ² test) even when the filter's covariance,
+        overconfident after a long loop, calls them distinct; this is what closes the loop in
+        the map when the first re-sightings fell outside the gates. The test is in (α, r),
+        not where the segments are: far from the origin a small angle moves r a lot, so there
+        it fuses less (and could take walls up to about r·duplicate_alpha apart along their
+        segments for one). Measuring the gap where the segments are was tried and fused more
+        pairs, wrongly on the Intel log (0.03 m turned into 0.5 m under small parameter
+        changes).
 
     """
 
@@ -926,7 +932,11 @@ class EkfSlam:
         saved = P[:p, :p].copy()
         P[:p, :p] += np.diag([cfg.recovery_xy_std ** 2, cfg.recovery_xy_std ** 2,
                               cfg.recovery_theta_std ** 2])
-        alt = self._associate(z, R, endpoints)
+        try:
+            alt = self._associate(z, R, endpoints)
+        except (ValueError, np.linalg.LinAlgError):
+            P[:p, :p] = saved
+            raise
         q = alt.matches.shape[0]
         if q >= 3 and q >= assoc.matches.shape[0] + 2:
             idx, H = self._stacked_jacobian(alt.matches[:, 1], alt.H_pose, alt.H_landmark)
