@@ -329,13 +329,22 @@ def read_carmen_log(path: str | Path) -> CarmenLog:
             return replace(robot, n_skipped=robot.n_skipped + n_skipped)
         raise ValueError(f'no parseable FLASER or ROBOTLASER1 line in {path} ({n_skipped} '
                          'malformed)')
+    return _carmen_log(stamps, ranges, odom, no_return=CARMEN_NO_RETURN_THRESHOLD,
+                       angle_min=-0.5 * math.pi, angle_increment=carmen_angle_increment(n_beams),
+                       range_max=CARMEN_RANGE_MAX, n_skipped=n_skipped)
+
+
+def _carmen_log(stamps: list[float], ranges: list[list[float]], odom: list[list[float]], *,
+                no_return: float, angle_min: float, angle_increment: float, range_max: float,
+                n_skipped: int) -> CarmenLog:
+    """Return the read-only CarmenLog of parsed rows; ranges >= ``no_return`` (m) become inf."""
     ranges_arr = np.asarray(ranges, dtype=float)
-    ranges_arr[ranges_arr >= CARMEN_NO_RETURN_THRESHOLD] = np.inf
+    ranges_arr[ranges_arr >= no_return] = np.inf
     stamps_arr = np.asarray(stamps, dtype=float)
     odom_arr = np.asarray(odom, dtype=float)
     _freeze(stamps_arr, ranges_arr, odom_arr)
-    return CarmenLog(stamps=stamps_arr, ranges=ranges_arr, odom=odom_arr,
-                     angle_min=-0.5 * math.pi, angle_increment=carmen_angle_increment(n_beams),
+    return CarmenLog(stamps=stamps_arr, ranges=ranges_arr, odom=odom_arr, angle_min=angle_min,
+                     angle_increment=angle_increment, range_max=range_max,
                      n_skipped=n_skipped)
 
 
@@ -387,14 +396,9 @@ def _read_robotlaser(lines: list[str]) -> CarmenLog | None:
         stamps.append(tail[11])
     if geometry is None or not ranges:
         return None
-    ranges_arr = np.asarray(ranges, dtype=float)
-    ranges_arr[ranges_arr >= geometry[2]] = np.inf
-    stamps_arr = np.asarray(stamps, dtype=float)
-    odom_arr = np.asarray(odom, dtype=float)
-    _freeze(stamps_arr, ranges_arr, odom_arr)
-    return CarmenLog(stamps=stamps_arr, ranges=ranges_arr, odom=odom_arr,
-                     angle_min=geometry[0], angle_increment=geometry[1],
-                     range_max=min(CARMEN_RANGE_MAX, geometry[2]), n_skipped=n_skipped)
+    return _carmen_log(stamps, ranges, odom, no_return=geometry[2], angle_min=geometry[0],
+                       angle_increment=geometry[1],
+                       range_max=min(CARMEN_RANGE_MAX, geometry[2]), n_skipped=n_skipped)
 
 
 def read_mines_log(path: str | Path) -> MinesLog:
