@@ -96,6 +96,10 @@ PERCENTILES = (50, 95, 99)
 OUTPUT_FILES = ('trajectory.tum', 'trajectory_online.tum', 'odometry.tum', 'map.yaml',
                 'report.json', 'replay.png', 'output.mcap')
 
+REFINE_MIN_MATCHED_RATIO = 0.8
+"""The final-map pass is kept only if it matches at least this fraction of the lines the SLAM
+pass matched (the Intel and simulated logs give 0.9-1.0; a pass that lost track, 0.25)."""
+
 REFINE_START_STD = (0.1, 0.1, 0.05)
 """Start pose standard deviations (m, m, rad) of the final-map pass: the SLAM pass started at
 the map origin exactly, but its loop closures may have moved the final map against it."""
@@ -181,6 +185,8 @@ class ReplayRun:
         The final-map trajectory (map frame) of the localization pass; None without one.
     refine_wall_s : float
         Wall time (s) of that pass.
+    refine_matched_ratio : float or None
+        Lines that pass matched over those the SLAM pass matched (None without the pass).
 
     """
 
@@ -213,6 +219,7 @@ class ReplayRun:
     refined_stamps: list[float] | None = None
     refined_poses: list[np.ndarray] | None = None
     refine_wall_s: float = 0.0
+    refine_matched_ratio: float | None = None
 
     def primary(self) -> tuple[np.ndarray, np.ndarray]:
         """Return (stamps (n,), poses (n, 3)) of ``trajectory.tum``: final-map, else online."""
@@ -1644,6 +1651,8 @@ def build_report(run: ReplayRun, scores: Mapping[str, Any], *,
         # or 'online' (the poses published live).
         'trajectory': 'final_map' if run.refined_poses is not None else 'online',
         'refine_wall_s': round(run.refine_wall_s, 4) if run.refined_poses is not None else None,
+        'refine_matched_ratio': (round(run.refine_matched_ratio, 4)
+                                 if run.refine_matched_ratio is not None else None),
         'step_ms': _percentiles(run.step_ms),
         'extract_ms': _percentiles(run.extract_ms),
         'landmarks': run.landmarks,
@@ -1916,6 +1925,16 @@ def _refine(run: ReplayRun, bag: Path, config: Any, filt: EkfSlam,
         run.error(f'final-map pass gave {len(second.stamps)} poses for {len(run.stamps)} scans'
                   + (f' ({second.errors[0]})' if second.errors else '')
                   + '; trajectory.tum is the online trajectory')
+        return
+    matched = int(second.associations['matched'])
+    run.refine_matched_ratio = matched / max(1, int(run.associations['matched']))
+    if run.refine_matched_ratio < REFINE_MIN_MATCHED_RATIO:
+        # The final map explains the scans far worse than the live map did: the pass lost
+        # track (it cannot add landmarks to find its way back), so its poses are not kept.
+        LOG.warning('final-map pass matched %d lines against %d in the SLAM pass (%.0f %%): it '
+                    'lost track; trajectory.tum holds the online poses', matched,
+                    run.associations['matched'], 100.0 * run.refine_matched_ratio)
+        run.warnings['final_map_pass_lost'] += 1
         return
     run.refined_stamps = second.stamps
     run.refined_poses = second.poses

@@ -242,6 +242,28 @@ def test_a_failing_final_map_pass_keeps_the_online_outputs(sim_bag, sim_replay, 
     assert (out / 'map.yaml').is_file() and report['landmarks'] > 0
 
 
+def test_a_final_map_pass_that_lost_track_is_not_kept(sim_bag, sim_replay, tmp_path,
+                                                       monkeypatch):
+    from ekf_slam_ros import replay
+    real = replay.refine_in_process
+
+    def lost(*args, **kwargs):
+        run = real(*args, **kwargs)
+        run.associations['matched'] //= 2           # half the lines the SLAM pass matched
+        return run
+    monkeypatch.setattr(replay, 'refine_in_process', lost)
+    out = tmp_path / 'lost'
+    assert main([str(sim_bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 0
+    report = _report(out)
+    assert report['trajectory'] == 'online' and report['errors'] == []
+    assert report['warnings']['final_map_pass_lost'] == 1
+    assert 0.4 < report['refine_matched_ratio'] < replay.REFINE_MIN_MATCHED_RATIO
+    assert ((out / 'trajectory.tum').read_bytes()
+            == (sim_replay[0] / 'trajectory_online.tum').read_bytes())
+    # The real pass on the same bag is kept.
+    assert _report(sim_replay[0])['refine_matched_ratio'] >= replay.REFINE_MIN_MATCHED_RATIO
+
+
 def test_two_runs_are_byte_identical(sim_bag, sim_replay, tmp_path):
     out2 = tmp_path / 'run2'
     assert main([str(sim_bag), '--out', str(out2), '--no-progress', *SIM_PARAMS]) == 0
