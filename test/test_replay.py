@@ -243,7 +243,7 @@ def test_a_failing_final_map_pass_keeps_the_online_outputs(sim_bag, sim_replay, 
 
 
 def test_a_final_map_pass_that_lost_track_is_not_kept(sim_bag, sim_replay, tmp_path,
-                                                       monkeypatch):
+                                                      monkeypatch):
     from ekf_slam_ros import replay
     real = replay.refine_in_process
 
