@@ -437,25 +437,38 @@ def _split_fit_merge(xy: np.ndarray, rho: np.ndarray, beam: np.ndarray, bounds: 
     ca = np.cos(alpha)
     sa = np.sin(alpha)
     if inner.shape[0]:
-        at = fine.searchsorted(v)
-        side = at + _NEIGHBOURS
-        # Distance of the split point to the line of each neighbour (centroid c, normal n).
-        c = mom.take(side, axis=1)
-        c_w = c[0]
-        dist = np.abs((x.take(v) - c[1] / c_w) * ca.take(side)
-                      + (y.take(v) - c[2] / c_w) * sa.take(side))
-        dist[fine_sizes.take(side) < 2] = np.inf
-        # Farther than min_split_dist from both (an outlier): it stays alone and is dropped.
-        near = dist <= eps
-        to_left = (dist[0] <= dist[1]) & near[0]
-        group = np.ones(fine.shape[0], dtype=bool)
-        group[at] = ~to_left
-        group[at + 1] &= to_left | ~near[1]
-        owner = at + 1
-        owner -= 2 * to_left
-        ca[at] = ca.take(owner)
-        sa[at] = sa.take(owner)
-        group = group.nonzero()[0]
+        # A few split points: plain floats beat numpy's per-call overhead here.
+        at_list = fine.searchsorted(v).tolist()
+        c_w, c_x, c_y = mom[:3].tolist()
+        ca_list = ca.tolist()
+        sa_list = sa.tolist()
+        sizes_list = fine_sizes.tolist()
+        inf = math.inf
+        decisions = []
+        for at, px, py in zip(at_list, x.take(v).tolist(), y.take(v).tolist()):
+            # Distance of the split point to the line of each neighbour (centroid, normal).
+            d = [inf, inf]
+            for k, side in enumerate((at - 1, at + 1)):
+                if sizes_list[side] >= 2:
+                    d[k] = abs((px - c_x[side] / c_w[side]) * ca_list[side]
+                               + (py - c_y[side] / c_w[side]) * sa_list[side])
+            # Farther than min_split_dist from both (an outlier): it stays alone, dropped.
+            to_left = d[0] <= d[1] and d[0] <= eps
+            decisions.append((at, to_left, to_left or not d[1] <= eps))
+        # Applied after all are decided, from the unchanged directions (adjacent split points).
+        group_list = [True] * fine.shape[0]
+        new_ca = ca_list.copy()
+        new_sa = sa_list.copy()
+        for at, to_left, _ in decisions:
+            group_list[at] = not to_left
+            owner = at - 1 if to_left else at + 1
+            new_ca[at] = ca_list[owner]
+            new_sa[at] = sa_list[owner]
+        for at, _, keep_next in decisions:
+            group_list[at + 1] = group_list[at + 1] and keep_next
+        ca = np.array(new_ca)
+        sa = np.array(new_sa)
+        group = np.flatnonzero(group_list)
         breaks = fine.take(group)
         sizes = np.empty(breaks.shape[0], dtype=np.intp)
         sizes[:-1] = breaks[1:] - breaks[:-1]
