@@ -523,18 +523,18 @@ def test_state_views_are_read_only_and_segments_lie_on_their_lines():
 
 # ------------------------------------------------------------------------- consistency
 
-def test_pose_nees_on_a_toy_world_is_consistent():
-    # Wheel noise and step length of a real robot at 10 Hz (heading σ ≈ 0.01 rad per step): in
-    # that regime the linearised filter is consistent. (With much larger heading noise per step
-    # EKF-SLAM is known to turn overconfident; that is the filter, not these checks.) The path
-    # is a 1.8 m-radius circle that passes through the inner wall's line, so the laser also sees
-    # a line from both sides and edge-on.
-    runs, steps = 20, 150
-    k_noise = 2e-4
-    u_true = np.array([0.04, 0.05])
+def toy_world_nees(*, runs, steps, k_noise, u_true, seed):
+    """
+    Run the room with noisy wheel travel; return pose NEES (runs, steps) and the filters.
+
+    Each run starts from a true pose drawn from the filter's prior and drives a constant
+    (Δs_l, Δs_r) = ``u_true`` (m) with wheel noise of variance k|Δs|, seeing every wall.
+    """
+    u_true = np.asarray(u_true, dtype=float)
     nees = np.zeros((runs, steps))
+    filters = []
     for run in range(runs):
-        rng = np.random.default_rng(100 + run)
+        rng = np.random.default_rng(seed + run)
         P0 = np.diag([1e-4, 1e-4, 2e-5])
         truth = rng.multivariate_normal([0.0, 0.0, 0.0], P0)
         ekf = EkfSlam(config(motion_noise_k=k_noise), pose=np.zeros(3), pose_cov=P0)
@@ -546,7 +546,20 @@ def test_pose_nees_on_a_toy_world_is_consistent():
             e = ekf.pose - truth
             e[2] = wrap_angle(e[2])
             nees[run, t] = e @ np.linalg.solve(ekf.pose_cov, e)
-        assert ekf.num_landmarks == len(ROOM)
+        filters.append(ekf)
+    return nees, filters
+
+
+def test_pose_nees_on_a_toy_world_is_consistent():
+    # Wheel noise and step length of a real robot at 10 Hz (heading σ ≈ 0.01 rad per step): in
+    # that regime the linearised filter is consistent. (With much larger heading noise per step
+    # EKF-SLAM is known to turn overconfident; that is the filter, not these checks.) The path
+    # is a 1.8 m-radius circle that passes through the inner wall's line, so the laser also sees
+    # a line from both sides and edge-on.
+    runs = 20
+    nees, filters = toy_world_nees(runs=runs, steps=150, k_noise=2e-4, u_true=(0.04, 0.05),
+                                   seed=100)
+    assert all(ekf.num_landmarks == len(ROOM) for ekf in filters)
     # Average NEES over the runs inside its two-sided 95 % band at most steps.
     lo, hi = chi2.ppf([0.025, 0.975], 3 * runs) / runs
     anees = nees.mean(axis=0)
@@ -730,24 +743,9 @@ def test_first_estimate_jacobians_keep_a_noisy_run_consistent():
     # Heading noise of ≈ 0.05 rad per step with lines known to a few mrad: the textbook EKF
     # grows overconfident (its average NEES climbs past 10 within 100 steps here), the FEJ
     # filter stays near the χ²(3) mean.
-    runs, steps = 20, 100
-    k_noise = 0.002
-    u_true = np.array([0.08, 0.11])
-    nees = np.zeros((runs, steps))
-    for run in range(runs):
-        rng = np.random.default_rng(300 + run)
-        P0 = np.diag([1e-4, 1e-4, 2e-5])
-        truth = rng.multivariate_normal([0.0, 0.0, 0.0], P0)
-        ekf = EkfSlam(config(motion_noise_k=k_noise), pose=np.zeros(3), pose_cov=P0)
-        assert ekf.config.first_estimate_jacobians
-        for t in range(steps):
-            truth = predict_pose(truth, *u_true, B)
-            u = u_true + rng.normal(0.0, np.sqrt(k_noise * np.abs(u_true)))
-            ekf.predict(*u)
-            ekf.update(scan(truth, rng=rng))
-            e = ekf.pose - truth
-            e[2] = wrap_angle(e[2])
-            nees[run, t] = e @ np.linalg.solve(ekf.pose_cov, e)
+    nees, filters = toy_world_nees(runs=20, steps=100, k_noise=0.002, u_true=(0.08, 0.11),
+                                   seed=300)
+    assert all(ekf.config.first_estimate_jacobians for ekf in filters)
     anees = nees.mean(axis=0)
     assert anees.mean() < 5.0 and anees.max() < 8.0, np.round(anees[::10], 2)
 
