@@ -311,17 +311,17 @@ def extract_lines(ranges: np.ndarray, angle_min: float, angle_increment: float,
         np.sqrt(step2, out=path[:-1])
         path[bounds[1:] - 1] = 0.0      # the steps across gaps (and past the end)
         keep &= np.add.reduceat(path, bounds[:-1]) >= cfg.min_line_length
-    if not keep.all():
+    kept = keep.nonzero()[0]
+    if kept.shape[0] < keep.shape[0]:
         # Pieces too small for a line take no further part.
-        if not keep.any():
+        if not kept.shape[0]:
             return Lines()
-        sizes = lengths.take(keep.nonzero()[0])
         idx = keep.repeat(lengths).nonzero()[0]
         xy = xy.take(idx, axis=1)
         rho = rho.take(idx)
         beam = beam.take(idx)
-        bounds = np.zeros(sizes.shape[0] + 1, dtype=np.intp)
-        np.cumsum(sizes, out=bounds[1:])
+        bounds = np.zeros(kept.shape[0] + 1, dtype=np.intp)
+        bounds[1:] = lengths.take(kept).cumsum()
     return _split_fit_merge(xy, rho, beam, bounds, n, angle_min, inc, circular, cfg)
 
 
@@ -468,8 +468,7 @@ def _split_fit_merge(xy: np.ndarray, rho: np.ndarray, beam: np.ndarray, bounds: 
             group_list[at + 1] = group_list[at + 1] and keep_next
         ca = np.array(new_ca)
         sa = np.array(new_sa)
-        group = np.flatnonzero(group_list)
-        breaks = fine.take(group)
+        breaks = fine[np.array(group_list)]
         sizes = np.empty(breaks.shape[0], dtype=np.intp)
         sizes[:-1] = breaks[1:] - breaks[:-1]
         sizes[-1] = m - breaks[-1]
@@ -510,7 +509,7 @@ def _split_fit_merge(xy: np.ndarray, rho: np.ndarray, beam: np.ndarray, bounds: 
     lasts = [f + c - 1 for f, c in zip(firsts, counts)]
     moms = mom.take(keep, axis=1).T.tolist()
     scale = cfg.scale_by_residual
-    fits = [_fit_one(*mo, c, scale) for mo, c in zip(moms, counts)]
+    fits = [_fit_one(mo, c, scale) for mo, c in zip(moms, counts)]
     chi2_max = cfg.merge_chi2
     k = len(fits)
     chi2 = [_chi2_one(fits[i], fits[i + 1]) if piece_of[i] == piece_of[i + 1] else math.inf
@@ -524,7 +523,7 @@ def _split_fit_merge(xy: np.ndarray, rho: np.ndarray, beam: np.ndarray, bounds: 
         counts[i] += counts.pop(i + 1)
         lasts[i] = lasts.pop(i + 1)
         del firsts[i + 1], piece_of[i + 1], fits[i + 1], chi2[i]
-        fits[i] = _fit_one(*moms[i], counts[i], scale)
+        fits[i] = _fit_one(moms[i], counts[i], scale)
         if i > 0 and piece_of[i - 1] == piece_of[i]:
             chi2[i - 1] = _chi2_one(fits[i - 1], fits[i])
         if i < len(chi2):
@@ -535,7 +534,7 @@ def _split_fit_merge(xy: np.ndarray, rho: np.ndarray, beam: np.ndarray, bounds: 
         counts[0] += counts.pop()
         firsts[0] = firsts.pop()
         del lasts[-1], fits[-1]
-        fits[0] = _fit_one(*moms[0], counts[0], scale)
+        fits[0] = _fit_one(moms[0], counts[0], scale)
 
     # 5. Endpoints on the fitted line, then the length and sanity filters.
     k = len(fits)
@@ -562,12 +561,11 @@ def _split_fit_merge(xy: np.ndarray, rho: np.ndarray, beam: np.ndarray, bounds: 
     if not rows:
         return Lines()
     table = np.array(rows)
-    return Lines(alpha=table[:, 0], r=table[:, 1], cov=table[:, 2:6].reshape(-1, 2, 2),
-                 endpoints=table[:, 6:].reshape(-1, 2, 2), n_points=np.array(counts_out))
+    return Lines(table[:, 0], table[:, 1], table[:, 2:6].reshape(-1, 2, 2),
+                 table[:, 6:].reshape(-1, 2, 2), np.array(counts_out))
 
 
-def _fit_one(w: float, sx: float, sy: float, sxx: float, syy: float, sxy: float, n: int,
-             scale: bool) -> tuple[float, ...] | None:
+def _fit_one(moments: list[float], n: int, scale: bool) -> tuple[float, ...] | None:
     """
     Fit one line to weighted point moments and give its covariance.
 
@@ -580,8 +578,8 @@ def _fit_one(w: float, sx: float, sy: float, sxx: float, syy: float, sxy: float,
 
     Parameters
     ----------
-    w, sx, sy, sxx, syy, sxy : float
-        Σw, Σw x, Σw y, Σw x², Σw y², Σw xy of the points (m, laser frame; w in m⁻²).
+    moments : list of float
+        [Σw, Σw x, Σw y, Σw x², Σw y², Σw xy] of the points (m, laser frame; w in m⁻²).
     n : int
         Number of points.
     scale : bool
@@ -595,6 +593,7 @@ def _fit_one(w: float, sx: float, sy: float, sxx: float, syy: float, sxy: float,
         when the points do not define a line.
 
     """
+    w, sx, sy, sxx, syy, sxy = moments
     inv_w = 1.0 / w
     mx = sx * inv_w
     my = sy * inv_w
