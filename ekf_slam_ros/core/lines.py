@@ -444,28 +444,32 @@ def _split_fit_merge(xy: np.ndarray, rho: np.ndarray, beam: np.ndarray, bounds: 
         sa_list = sa.tolist()
         sizes_list = fine_sizes.tolist()
         inf = math.inf
-        decisions = []
-        for at, px, py in zip(at_list, x.take(v).tolist(), y.take(v).tolist()):
-            # Distance of the split point to the line of each neighbour (centroid, normal).
-            d = [inf, inf]
-            for k, side in enumerate((at - 1, at + 1)):
-                if sizes_list[side] >= 2:
-                    d[k] = abs((px - c_x[side] / c_w[side]) * ca_list[side]
-                               + (py - c_y[side] / c_w[side]) * sa_list[side])
-            # Farther than min_split_dist from both (an outlier): it stays alone, dropped.
-            to_left = d[0] <= d[1] and d[0] <= eps
-            decisions.append((at, to_left, to_left or not d[1] <= eps))
-        # Applied after all are decided, from the unchanged directions (adjacent split points).
+        # Each split point's neighbours are judged from the unchanged directions (ca_list,
+        # sa_list); the piece after it is dropped only once all are decided (adjacent ones).
         group_list = [True] * fine.shape[0]
         new_ca = ca_list.copy()
         new_sa = sa_list.copy()
-        for at, to_left, _ in decisions:
-            group_list[at] = not to_left
-            owner = at - 1 if to_left else at + 1
+        drop_next = []
+        for at, px, py in zip(at_list, x.take(v).tolist(), y.take(v).tolist()):
+            # Distance of the split point to the line of each neighbour (centroid, normal).
+            s = at - 1
+            d_left = abs((px - c_x[s] / c_w[s]) * ca_list[s]
+                         + (py - c_y[s] / c_w[s]) * sa_list[s]) if sizes_list[s] >= 2 else inf
+            s = at + 1
+            d_right = abs((px - c_x[s] / c_w[s]) * ca_list[s]
+                          + (py - c_y[s] / c_w[s]) * sa_list[s]) if sizes_list[s] >= 2 else inf
+            if d_left <= d_right and d_left <= eps:
+                group_list[at] = False          # it ends the piece before
+                owner = at - 1
+            else:
+                owner = at + 1
+                if d_right <= eps:
+                    drop_next.append(owner)     # it starts the piece after
+                # Else farther than min_split_dist from both (an outlier): alone, dropped.
             new_ca[at] = ca_list[owner]
             new_sa[at] = sa_list[owner]
-        for at, _, keep_next in decisions:
-            group_list[at + 1] = group_list[at + 1] and keep_next
+        for at in drop_next:
+            group_list[at] = False
         ca = np.array(new_ca)
         sa = np.array(new_sa)
         breaks = fine[np.array(group_list)]
