@@ -355,9 +355,9 @@ def time_step(drive: StepDrive, n_landmarks: int, *, scans: int) -> dict[str, An
                         wheel_radius=0.033)
     pipeline = SlamPipeline(config)
     pipeline.filter.load_map_dict(_map_dict(walls))
-    predict = _Timed(pipeline.filter.predict)
+    predict = _Timed(pipeline.filter.predict_travels)
     update = _Timed(pipeline.filter.update)
-    pipeline.filter.predict = predict  # type: ignore[method-assign]
+    pipeline.filter.predict_travels = predict  # type: ignore[method-assign]
     pipeline.filter.update = update  # type: ignore[method-assign]
     per_scan = (drive.wheel_stamps.shape[0] - 1) // drive.scan_stamps.shape[0]
     geometry = (0.0, 2.0 * math.pi / 360.0, 0.12, 8.0)

@@ -142,6 +142,30 @@ def test_config_rejects_bad_values_naming_field(field, value):
 
 # ------------------------------------------------------------------------------- update
 
+def test_predict_travels_equals_one_prediction_per_step():
+    """Several steps at once give the pose and P of as many predict() calls (FEJ included)."""
+    steps = [(0.05, 0.07), (0.0, 0.02), (-0.01, 0.03), (0.1, 0.08)]
+    one, _, _ = mapped_filter(moves=1)
+    many, _, _ = mapped_filter(moves=1)
+    for ds_l, ds_r in steps:
+        one.predict(ds_l, ds_r)
+    many.predict_travels(steps)
+    np.testing.assert_array_equal(many.pose, one.pose)
+    np.testing.assert_allclose(many.P, one.P, rtol=1e-12, atol=1e-15)
+    assert np.array_equal(many.P, many.P.T)
+    # The map and its covariance are untouched by motion.
+    np.testing.assert_array_equal(many.P[3:, 3:], mapped_filter(moves=1)[0].P[3:, 3:])
+
+
+@pytest.mark.parametrize('travels', [[(0.1, float('nan'))], [(0.1, 0.2, 0.3)], 'fast', [[]]])
+def test_predict_travels_rejects_bad_input_and_changes_nothing(travels):
+    ekf, _, _ = mapped_filter(moves=1)
+    before = snapshot(ekf)
+    with pytest.raises(ValueError, match='travels'):
+        ekf.predict_travels(travels)
+    assert_same(snapshot(ekf), before)
+
+
 def test_perfect_observation_shrinks_pose_variance_and_keeps_P_symmetric_psd():
     ekf, truth, _ = mapped_filter()
     before = np.diag(ekf.pose_cov).copy()

@@ -6,8 +6,9 @@ from __future__ import annotations
 
 from ekf_slam_ros.core.measurement import line_to_map, predict_lines
 from ekf_slam_ros.core.motion import (
-    compose_pose, motion_jacobians, motion_noise, predict_pose, propagate_covariance,
-    relative_pose, wheel_travel_from_pose_delta, wrap_angle)
+    compose_motion, compose_pose, motion_jacobians, motion_noise, predict_pose,
+    propagate_composed, propagate_covariance, relative_pose, wheel_travel_from_pose_delta,
+    wrap_angle)
 import numpy as np
 import pytest
 
@@ -70,6 +71,50 @@ def test_motion_noise_and_covariance_propagation_match_dense_form():
     propagate_covariance(P, F_x, F_u, Q)
     np.testing.assert_allclose(P, expected, rtol=1e-12, atol=1e-12)
     assert np.array_equal(P, P.T)
+
+
+@pytest.mark.parametrize('steps', [1, 2, 7])
+def test_composed_motion_equals_the_steps_one_by_one(steps):
+    """compose_motion + propagate_composed give the pose and P of sequential predictions."""
+    rng = np.random.default_rng(steps)
+    n = 3 + 2 * 5
+    A = rng.normal(size=(n, n))
+    P_seq = 0.01 * A @ A.T
+    P_seq = 0.5 * (P_seq + P_seq.T)
+    P_comp = P_seq.copy()
+    pose = np.array([0.4, -1.1, 3.05])                  # the heading crosses ±π on the way
+    travels = rng.uniform(-0.02, 0.05, size=(steps, 2))
+    correction = (0.003, -0.004)
+    seq = pose.copy()
+    for i, (ds_l, ds_r) in enumerate(travels):
+        F_x, F_u = motion_jacobians(seq, ds_l, ds_r, B)
+        if i == 0:                                      # the FEJ column correction, once
+            F_x[0, 2] -= correction[1]
+            F_x[1, 2] += correction[0]
+        propagate_covariance(P_seq, F_x, F_u, motion_noise(ds_l, ds_r, 0.01))
+        seq = predict_pose(seq, ds_l, ds_r, B)
+    composed, F, Q = compose_motion(pose, travels, B, 0.01, first_correction=correction)
+    propagate_composed(P_comp, F, Q)
+    np.testing.assert_array_equal(composed, seq)        # the same float operations
+    np.testing.assert_allclose(P_comp, P_seq, rtol=1e-12, atol=1e-14)
+    assert np.array_equal(P_comp, P_comp.T)
+    np.testing.assert_allclose(Q, Q.T, rtol=0, atol=0)
+
+
+def test_composed_motion_jacobian_matches_finite_differences():
+    travels = np.array([[0.05, 0.07], [-0.02, 0.04], [0.1, 0.1]])
+    pose = np.array([1.0, 2.0, -3.0])
+    _, F, _ = compose_motion(pose, travels, B, 0.0)
+    num = numeric_jacobian(lambda p: compose_motion(p, travels, B, 0.0)[0], pose,
+                           angle_rows=(2,))
+    np.testing.assert_allclose(F, num, atol=1e-7)
+
+
+def test_composed_motion_of_no_step_is_the_identity():
+    pose, F, Q = compose_motion(np.array([1.0, 2.0, 0.5]), np.zeros((0, 2)), B, 0.01)
+    np.testing.assert_array_equal(pose, [1.0, 2.0, 0.5])
+    np.testing.assert_array_equal(F, np.eye(3))
+    np.testing.assert_array_equal(Q, np.zeros((3, 3)))
 
 
 @pytest.mark.parametrize('delta', [np.array([0.3, 0.02, 0.1]), np.array([-0.2, 0.01, -0.05]),

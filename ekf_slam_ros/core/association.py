@@ -43,7 +43,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
-from ekf_slam_ros.core.measurement import laser_pose, predict_lines
+from ekf_slam_ros.core.measurement import laser_pose, line_jacobians
 from ekf_slam_ros.core.motion import POSE_DIM, wrap_angle
 import numpy as np
 from scipy.linalg.lapack import dtrtrs
@@ -223,29 +223,28 @@ def _predict_at(pose: np.ndarray, landmarks: np.ndarray, linearisation: np.ndarr
     """
     ẑ at the estimate and the Jacobians at the linearisation point, on the estimate's side.
 
-    ẑ is computed as in :func:`predict_lines` (same operations, so the same values) without
-    building the Jacobians at the estimate, which FEJ does not use. Also returns the laser
-    (x_s m, y_s m, heading rad) and cos α_w, sin α_w of the estimate, reused by the extent test.
+    ẑ is computed as in :func:`~ekf_slam_ros.core.measurement.predict_lines` (same operations,
+    so the same values) and the Jacobians only once, at the linearisation point. Also returns
+    the laser (x_s m, y_s m, heading rad) and cos α_w, sin α_w of the estimate, reused by the
+    extent test.
     """
-    xs, ys, _, _, heading = laser_pose(pose, mount)
+    laser = laser_pose(pose, mount)
+    xs, ys, _, _, heading = laser
     ca, sa = np.cos(landmarks[:, 0]), np.sin(landmarks[:, 0])
-    if linearisation is None:
-        z_hat, H_pose, H_landmark = predict_lines(pose, landmarks, mount)
-        return z_hat, H_pose, H_landmark, (xs, ys, heading), ca, sa
     alpha = landmarks[:, 0] - heading
     r = landmarks[:, 1] - xs * ca - ys * sa
     seen_behind = r < 0.0
+    if linearisation is None:
+        H_pose, H_landmark = line_jacobians(laser, ca, sa, seen_behind)
+    else:
+        # At the linearisation point, with the r-rows signed by the side the estimate is
+        # seen from (the innovation uses the estimate's side).
+        H_pose, H_landmark = line_jacobians(laser, np.cos(linearisation[:, 0]),
+                                            np.sin(linearisation[:, 0]), seen_behind)
     if np.any(seen_behind):
         alpha = np.where(seen_behind, alpha + np.pi, alpha)
         r = np.abs(r)
     z_hat = np.column_stack([wrap_angle(alpha), r]) if landmarks.shape[0] else np.zeros((0, 2))
-    _, H_pose, H_landmark = predict_lines(pose, linearisation, mount)
-    # predict_lines flipped the r-rows (∂r̂/∂r_w = −1) where the linearisation point is seen
-    # from its other side; the innovation uses the estimate's side.
-    other = seen_behind != (H_landmark[:, 1, 1] < 0.0)
-    if np.any(other):
-        H_pose[other, 1, :] *= -1.0
-        H_landmark[other, 1, :] *= -1.0
     return z_hat, H_pose, H_landmark, (xs, ys, heading), ca, sa
 
 

@@ -33,7 +33,7 @@ from ekf_slam_ros.core.association import (
 from ekf_slam_ros.core.config import param_field
 from ekf_slam_ros.core.measurement import line_to_map
 from ekf_slam_ros.core.motion import (
-    motion_jacobians, motion_noise, POSE_DIM, predict_pose, propagate_covariance, wrap_angle)
+    compose_motion, POSE_DIM, propagate_composed, wrap_angle)
 import numpy as np
 from scipy.linalg import blas
 
@@ -402,23 +402,26 @@ def _validate_lines(lines: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
             raise ValueError(f'lines.{name} must have shape {shape}, got {arr.shape}')
     for name, arr in (('alpha', alpha), ('r', r), ('cov', cov), ('endpoints', endpoints)):
         _finite_or_raise(f'lines.{name}', arr)
-    if np.any(np.isnan(n_points)) or np.any(n_points < 0):
+    if not (n_points >= 0).all():       # NaN fails the comparison too
         raise ValueError(f'lines.n_points must be >= 0, got {n_points.tolist()!r}')
-    asym = np.abs(cov[:, 0, 1] - cov[:, 1, 0])
-    det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] * cov[:, 1, 0]
-    bad = (cov[:, 0, 0] <= 0.0) | (cov[:, 1, 1] <= 0.0) | (det <= 0.0) | (
-        asym > 1e-9 * np.sqrt(np.abs(cov[:, 0, 0] * cov[:, 1, 1])) + 1e-300)
-    if np.any(bad):
-        i = int(np.flatnonzero(bad)[0])
-        raise ValueError(f'lines.cov[{i}] must be symmetric positive definite, got '
-                         f'{cov[i].tolist()!r}')
-    huge = (cov[:, 0, 0] > MAX_LINE_VARIANCE) | (cov[:, 1, 1] > MAX_LINE_VARIANCE)
-    if np.any(huge):
+    c00 = cov[:, 0, 0]
+    c11 = cov[:, 1, 1]
+    # The variance bound first: below it the products that follow cannot overflow.
+    huge = np.maximum(c00, c11) > MAX_LINE_VARIANCE
+    if huge.any():
         i = int(np.flatnonzero(huge)[0])
         raise ValueError(f'lines.cov[{i}] has a variance above {MAX_LINE_VARIANCE:g} (rad² or '
                          f'm²), got {cov[i].tolist()!r}: such a line carries no information')
+    asym = np.abs(cov[:, 0, 1] - cov[:, 1, 0])
+    det = c00 * c11 - cov[:, 0, 1] * cov[:, 1, 0]
+    bad = (c00 <= 0.0) | (c11 <= 0.0) | (det <= 0.0) | (
+        asym > 1e-9 * np.sqrt(np.abs(c00 * c11)) + 1e-300)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise ValueError(f'lines.cov[{i}] must be symmetric positive definite, got '
+                         f'{cov[i].tolist()!r}')
     flip = r < 0.0
-    if np.any(flip):
+    if flip.any():
         alpha = np.where(flip, alpha + np.pi, alpha)
         r = np.abs(r)
         cov[flip, 0, 1] *= -1.0
@@ -806,20 +809,48 @@ class EkfSlam:
                 raise ValueError(f'{name} must be a finite number (m), got {value!r}') from err
             if not math.isfinite(v):
                 raise ValueError(f'{name} must be a finite number (m), got {value!r}')
-        ds_l, ds_r = float(ds_l), float(ds_r)
-        b = self._config.wheel_separation
-        pose = self._xbuf[:POSE_DIM]
-        F_x, F_u = motion_jacobians(pose, ds_l, ds_r, b)
-        if self._config.first_estimate_jacobians:
-            # FEJ (Huang, Mourikis, Roumeliotis 2010): Φ's position/heading column from the
-            # propagated estimates, p̂(k+1|k) − p̂(k|k−1) rotated by 90°, i.e. the textbook
-            # column plus the last update's position correction.
-            F_x[0, 2] -= self._fej_offset[1]
-            F_x[1, 2] += self._fej_offset[0]
+        self.predict_travels([(float(ds_l), float(ds_r))])
+
+    def predict_travels(self, travels: Any) -> None:
+        """
+        Propagate the pose through consecutive wheel travels, as many :meth:`predict` calls.
+
+        The steps are composed (:func:`~ekf_slam_ros.core.motion.compose_motion`), so the
+        robot/landmark block of P, O(n), is updated once whatever the number of steps.
+
+        Parameters
+        ----------
+        travels : (k, 2) array_like
+            [Δs_l, Δs_r] (m) of each step, in order.
+
+        Raises
+        ------
+        ValueError
+            If travels is not (k, 2) or holds a value that is not finite.
+
+        """
+        try:
+            steps = np.asarray(travels, dtype=float)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f'travels must be numbers (m), got {travels!r}') from err
+        if steps.ndim != 2 or steps.shape[1] != 2:
+            raise ValueError(f'travels must have shape (k, 2), got {steps.shape}')
+        if not steps.shape[0]:
+            return
+        if not np.isfinite(steps).all():
+            row = int(np.flatnonzero(~np.isfinite(steps).all(axis=1))[0])
+            raise ValueError(f'travels[{row}] must be finite (m), got {steps[row].tolist()!r}')
+        cfg = self._config
+        # FEJ (Huang, Mourikis, Roumeliotis 2010): Φ's position/heading column from the
+        # propagated estimates, p̂(k+1|k) − p̂(k|k−1) rotated by 90°, i.e. the textbook column
+        # plus the last update's position correction (in the first step).
+        correction = (float(self._fej_offset[0]), float(self._fej_offset[1])) \
+            if cfg.first_estimate_jacobians else (0.0, 0.0)
         self._fej_offset[:] = 0.0
-        Q = motion_noise(ds_l, ds_r, self._config.motion_noise_k)
-        self._xbuf[:POSE_DIM] = predict_pose(pose, ds_l, ds_r, b)
-        propagate_covariance(self._P, F_x, F_u, Q)
+        pose, F, Q = compose_motion(self._xbuf[:POSE_DIM], steps, cfg.wheel_separation,
+                                    cfg.motion_noise_k, first_correction=correction)
+        self._xbuf[:POSE_DIM] = pose
+        propagate_composed(self._P, F, Q)
 
     # ----------------------------------------------------------------------------- update
 

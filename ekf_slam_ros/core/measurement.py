@@ -74,27 +74,58 @@ def predict_lines(pose: np.ndarray, landmarks: np.ndarray,
     """
     landmarks = np.asarray(landmarks, dtype=float).reshape(-1, 2)
     n = landmarks.shape[0]
-    xs, ys, dxs, dys, heading = laser_pose(pose, mount)
+    laser = laser_pose(pose, mount)
+    xs, ys, _, _, heading = laser
     ca, sa = np.cos(landmarks[:, 0]), np.sin(landmarks[:, 0])
     alpha = landmarks[:, 0] - heading
     r = landmarks[:, 1] - xs * ca - ys * sa
-    H_pose = np.zeros((n, 2, 3))
-    H_landmark = np.zeros((n, 2, 2))
-    H_pose[:, 0, 2] = -1.0
-    H_pose[:, 1, 0] = -ca
-    H_pose[:, 1, 1] = -sa
-    H_pose[:, 1, 2] = -(dxs * ca + dys * sa)
-    H_landmark[:, 0, 0] = 1.0
-    H_landmark[:, 1, 0] = xs * sa - ys * ca
-    H_landmark[:, 1, 1] = 1.0
     flip = r < 0.0
+    H_pose, H_landmark = line_jacobians(laser, ca, sa, flip)
     if np.any(flip):
         alpha = np.where(flip, alpha + np.pi, alpha)
         r = np.abs(r)
-        H_pose[flip, 1, :] *= -1.0
-        H_landmark[flip, 1, :] *= -1.0
     z_hat = np.column_stack([wrap_angle(alpha), r]) if n else np.zeros((0, 2))
     return z_hat, H_pose, H_landmark
+
+
+def line_jacobians(laser: tuple[float, float, float, float, float], cos_a: np.ndarray,
+                   sin_a: np.ndarray, flip: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Jacobians of the predicted observations of map lines (seed §2).
+
+    Parameters
+    ----------
+    laser : tuple of float
+        (x_s m, y_s m, ∂x_s/∂θ m/rad, ∂y_s/∂θ m/rad, heading rad) from :func:`laser_pose`.
+    cos_a, sin_a : (m,) ndarray
+        cos α_w and sin α_w of the lines at which the Jacobians are evaluated.
+    flip : (m,) ndarray of bool
+        Lines seen from their other side (r̂ < 0 before normalisation): their r-rows change
+        sign.
+
+    Returns
+    -------
+    H_pose : (m, 2, 3) ndarray
+        ∂ẑ/∂(x, y, θ).
+    H_landmark : (m, 2, 2) ndarray
+        ∂ẑ/∂(α_w, r_w).
+
+    """
+    xs, ys, dxs, dys, _ = laser
+    n = cos_a.shape[0]
+    H_pose = np.zeros((n, 2, 3))
+    H_landmark = np.zeros((n, 2, 2))
+    H_pose[:, 0, 2] = -1.0
+    H_pose[:, 1, 0] = -cos_a
+    H_pose[:, 1, 1] = -sin_a
+    H_pose[:, 1, 2] = -(dxs * cos_a + dys * sin_a)
+    H_landmark[:, 0, 0] = 1.0
+    H_landmark[:, 1, 0] = xs * sin_a - ys * cos_a
+    H_landmark[:, 1, 1] = 1.0
+    if np.any(flip):
+        H_pose[flip, 1, :] *= -1.0
+        H_landmark[flip, 1, :] *= -1.0
+    return H_pose, H_landmark
 
 
 def line_to_map(pose: np.ndarray, z: np.ndarray, mount: np.ndarray = ZERO_MOUNT

@@ -251,3 +251,108 @@ def yaw_from_quaternion(qx, qy, qz, qw):
     """
     # w² + x² − y² − z² instead of 1 − 2(y² + z²): the same for unit quaternions, and scale-free.
     return np.arctan2(2.0 * (qw * qz + qx * qy), qw * qw + qx * qx - qy * qy - qz * qz)
+
+
+def compose_motion(pose: np.ndarray, travels: np.ndarray, wheel_separation: float, k: float,
+                   *, first_correction: tuple[float, float] = (0.0, 0.0)
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Several consecutive steps of :func:`predict_pose` as one: pose, Jacobian and noise.
+
+    The steps' pose Jacobians F_i = I + a_i e_x e_θᵀ + b_i e_y e_θᵀ multiply to
+    F = I + (Σa_i) e_x e_θᵀ + (Σb_i) e_y e_θᵀ, and the noise accumulates as
+    Q_c ← F_i Q_c F_iᵀ + F_u,i Q_i F_u,iᵀ, so P_rr ← F P_rr Fᵀ + Q_c and P_rm ← F P_rm give
+    the same covariance as applying the steps one by one (seed §1), while the O(n)
+    robot/landmark block is touched once. Evaluated in plain floats (the 3 × 3 algebra of a
+    step costs less than one numpy call).
+
+    Parameters
+    ----------
+    pose : (3,) ndarray
+        [x m, y m, θ rad] before the first step, map frame.
+    travels : (k, 2) array_like
+        Left and right wheel travel (m) of each step, in order.
+    wheel_separation : float
+        b (m).
+    k : float
+        Noise growth (m), as in :func:`motion_noise`.
+    first_correction : tuple of float
+        (δx, δy) (m) added to the first step's position/heading Jacobian column as
+        (−δy, δx): the first-estimates correction of the last update (zero without FEJ).
+
+    Returns
+    -------
+    pose : (3,) ndarray
+        The pose after the last step, θ wrapped to (−π, π].
+    F : (3, 3) ndarray
+        ∂pose_k/∂pose_0.
+    Q : (3, 3) ndarray
+        Accumulated control noise (m², m·rad, rad²) in the frame of the last step.
+
+    """
+    b = float(wheel_separation)
+    half_b = 2.0 * b
+    x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
+    sum_a = sum_b = 0.0
+    q00 = q01 = q02 = q11 = q12 = q22 = 0.0
+    cx, cy = float(first_correction[0]), float(first_correction[1])
+    for ds_l, ds_r in np.asarray(travels, dtype=float).reshape(-1, 2).tolist():
+        ds = 0.5 * (ds_l + ds_r)
+        dth = (ds_r - ds_l) / b
+        heading = th + 0.5 * dth
+        c, s = math.cos(heading), math.sin(heading)
+        a = -ds * s - cy
+        bb = ds * c + cx
+        cx = cy = 0.0
+        # Q_c ← F_i Q_c F_iᵀ, F_i = I + a e_x e_θᵀ + bb e_y e_θᵀ.
+        q00 += 2.0 * a * q02 + a * a * q22
+        q01 += a * q12 + bb * q02 + a * bb * q22
+        q11 += 2.0 * bb * q12 + bb * bb * q22
+        q02 += a * q22
+        q12 += bb * q22
+        # + F_u Q_i F_uᵀ with Q_i = diag(k|Δs_l|, k|Δs_r|).
+        u00 = 0.5 * c + ds * s / half_b
+        u01 = 0.5 * c - ds * s / half_b
+        u10 = 0.5 * s - ds * c / half_b
+        u11 = 0.5 * s + ds * c / half_b
+        u20 = -1.0 / b
+        u21 = 1.0 / b
+        ql = k * abs(ds_l)
+        qr = k * abs(ds_r)
+        q00 += u00 * u00 * ql + u01 * u01 * qr
+        q01 += u00 * u10 * ql + u01 * u11 * qr
+        q02 += u00 * u20 * ql + u01 * u21 * qr
+        q11 += u10 * u10 * ql + u11 * u11 * qr
+        q12 += u10 * u20 * ql + u11 * u21 * qr
+        q22 += u20 * u20 * ql + u21 * u21 * qr
+        sum_a += a
+        sum_b += bb
+        x += ds * c
+        y += ds * s
+        th = wrap_angle(th + dth)
+    F = np.array([[1.0, 0.0, sum_a], [0.0, 1.0, sum_b], [0.0, 0.0, 1.0]])
+    Q = np.array([[q00, q01, q02], [q01, q11, q12], [q02, q12, q22]])
+    return np.array([x, y, th]), F, Q
+
+
+def propagate_composed(P: np.ndarray, F: np.ndarray, Q: np.ndarray) -> None:
+    """
+    Apply P ← F P Fᵀ + Q in place to the robot rows and columns (F, Q from compose_motion).
+
+    Parameters
+    ----------
+    P : (3 + 2m, 3 + 2m) ndarray
+        State covariance in the map frame (modified in place, kept symmetric).
+    F : (3, 3) ndarray
+        Pose Jacobian of the composed motion.
+    Q : (3, 3) ndarray
+        Its accumulated noise (symmetric).
+
+    """
+    p = POSE_DIM
+    P_rr = F @ P[:p, :p] @ F.T + Q
+    P[:p, :p] = 0.5 * (P_rr + P_rr.T)
+    if P.shape[0] > p:
+        P_rm = F @ P[:p, p:]
+        P[:p, p:] = P_rm
+        P[p:, :p] = P_rm.T

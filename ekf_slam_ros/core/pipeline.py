@@ -552,6 +552,7 @@ class SlamPipeline:
         odom = self.config.control_source == 'odom'
         samples = self._track.take_until(stamp, _lerp_pose if odom else _lerp)
         b = self.config.ekf.wheel_separation
+        steps = []
         for (_, v0), (_, v1) in zip(samples[:-1], samples[1:]):
             if odom:
                 ds_l, ds_r = wheel_travel_from_pose_delta(relative_pose(v0, v1), b)
@@ -559,9 +560,11 @@ class SlamPipeline:
                 ds_l, ds_r = float(v1[0] - v0[0]), float(v1[1] - v0[1])
             if ds_l == 0.0 and ds_r == 0.0:
                 continue
-            self.filter.predict(ds_l, ds_r)
+            steps.append((ds_l, ds_r))
             if not odom:
                 self._odom_pose = predict_pose(self._odom_pose, ds_l, ds_r, b)
+        if steps:
+            self.filter.predict_travels(steps)
         if odom and samples:
             # The robot's own odom frame: the (interpolated) odometry pose itself.
             self._odom_pose = samples[-1][1].copy()
