@@ -314,6 +314,37 @@ def _extent_overlap(segments_map: np.ndarray, directions: np.ndarray, extents: n
     return (t_hi >= extents[None, :, 0] - gap) & (t_lo <= extents[None, :, 1] + gap)
 
 
+def mahalanobis_2x2(S: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """
+    dᵀ S⁻¹ d of many 2-vectors at once, from the closed-form inverse of each 2 × 2 S.
+
+    Parameters
+    ----------
+    S : (..., 2, 2) ndarray
+        Covariances (for lines: rad², rad·m, m²).
+    d : (..., 2) ndarray
+        Differences in the same units (rad, m).
+
+    Returns
+    -------
+    (...,) ndarray
+        The squared Mahalanobis distances; inf where S is singular (det S = 0) and NaN where
+        S is not finite.
+
+    """
+    a = S[..., 0, 0]
+    e = S[..., 1, 1]
+    off = S[..., 0, 1] + S[..., 1, 0]
+    det = a * e - S[..., 0, 1] * S[..., 1, 0]
+    d0 = d[..., 0]
+    d1 = d[..., 1]
+    num = e * d0 * d0 - off * d0 * d1 + a * d1 * d1
+    if (det > 0.0).all():
+        return num / det
+    with np.errstate(divide='ignore', invalid='ignore'):
+        return np.where(det == 0.0, np.inf, num / det)
+
+
 def joint_mahalanobis(v: np.ndarray, S: np.ndarray) -> float:
     """
     Squared Mahalanobis distance vᵀ S⁻¹ v by a linear solve.
@@ -663,7 +694,7 @@ def associate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray,
     if ii.size:
         S = HPH[jj] + _pair_covariance(R, np.column_stack([ii, jj]), flipped)
         vv = v[ii, jj]
-        d2[ii, jj] = np.einsum('ij,ij->i', vv, np.linalg.solve(S, vv[..., None])[..., 0])
+        d2[ii, jj] = mahalanobis_2x2(S, vv)
     gated = d2 <= gate
     extent_ok = _extent_overlap(_segments_from_laser(endpoints, *laser),
                                 np.vstack([-sin_a, cos_a]), extents, extent_gap)

@@ -29,13 +29,13 @@ from numbers import Integral, Real
 from typing import Any
 
 from ekf_slam_ros.core.association import (
-    associate, Association, chi2_threshold, segments_to_map)
+    associate, Association, chi2_threshold, mahalanobis_2x2, segments_to_map)
 from ekf_slam_ros.core.config import param_field
 from ekf_slam_ros.core.measurement import line_to_map
 from ekf_slam_ros.core.motion import (
     compose_motion, POSE_DIM, propagate_composed, wrap_angle)
 import numpy as np
-from scipy.linalg import blas
+from scipy.linalg import blas, lapack
 
 MODES = ('mapping', 'localization')
 """Filter modes: build the map, or localise against a fixed one."""
@@ -497,7 +497,7 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
             break
         d_near = d[uu, vv]
         S = R[idx[uu]] + R[idx[vv]]
-        d2_near = np.einsum('uk,uk->u', d_near, np.linalg.solve(S, d_near[..., None])[..., 0])
+        d2_near = mahalanobis_2x2(S, d_near)
         ok = d2_near <= gate
         if not ok.any():
             break
@@ -526,6 +526,19 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
         alive[j] = False
     keep = np.flatnonzero(alive)
     return z[keep], R[keep], endpoints[keep], n_points[keep], [groups[i] for i in keep]
+
+
+def _solve_spd(S: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """
+    S⁻¹ B for a symmetric positive definite S (d, d) and B (d, k), by Cholesky (LAPACK posv).
+
+    Falls back to the LU solve when the factorisation fails (S not numerically positive
+    definite), which raises numpy.linalg.LinAlgError for a singular S as before.
+    """
+    _, sol, info = lapack.dposv(S, B)
+    if info != 0:
+        return np.linalg.solve(S, B)
+    return sol
 
 
 def _subtract_product(P: np.ndarray, A: np.ndarray, B: np.ndarray) -> None:
@@ -1028,7 +1041,7 @@ class EkfSlam:
         S = 0.5 * (S + S.T)
         if schmidt:
             # Schmidt–Kalman: only the robot rows of K are non-zero; the map stays fixed.
-            sol = np.linalg.solve(S, np.column_stack([PHt[:p].T, v]))
+            sol = _solve_spd(S, np.column_stack([PHt[:p].T, v]))
             K_r = sol[:, :p].T                                   # (3, 2q)
             nis = float(v @ sol[:, p])
             x[:p] += K_r @ v
@@ -1038,7 +1051,7 @@ class EkfSlam:
             P[:p, :] -= D_r
             P[:, :p] -= D_r.T
         else:
-            sol = np.linalg.solve(S, np.column_stack([PHt.T, v]))
+            sol = _solve_spd(S, np.column_stack([PHt.T, v]))
             K = sol[:, :-1].T                                    # (n, 2q)
             nis = float(v @ sol[:, -1])
             x += K @ v
