@@ -406,16 +406,22 @@ def _validate_lines(lines: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
         raise ValueError(f'lines.n_points must be >= 0, got {n_points.tolist()!r}')
     c00 = cov[:, 0, 0]
     c11 = cov[:, 1, 1]
-    # The variance bound first: below it the products that follow cannot overflow.
-    huge = np.maximum(c00, c11) > MAX_LINE_VARIANCE
+    not_positive = (c00 <= 0.0) | (c11 <= 0.0)
+    if not_positive.any():
+        i = int(np.flatnonzero(not_positive)[0])
+        raise ValueError(f'lines.cov[{i}] must be symmetric positive definite, got '
+                         f'{cov[i].tolist()!r}')
+    # The bound before any product, which then cannot overflow (an off-diagonal entry beyond
+    # it cannot belong to a positive definite matrix of smaller variances either).
+    huge = np.abs(cov).reshape(-1, 4).max(axis=1) > MAX_LINE_VARIANCE
     if huge.any():
         i = int(np.flatnonzero(huge)[0])
         raise ValueError(f'lines.cov[{i}] has a variance above {MAX_LINE_VARIANCE:g} (rad² or '
-                         f'm²), got {cov[i].tolist()!r}: such a line carries no information')
+                         f'm²) or an entry beyond it, got {cov[i].tolist()!r}: such a line '
+                         'carries no information')
     asym = np.abs(cov[:, 0, 1] - cov[:, 1, 0])
     det = c00 * c11 - cov[:, 0, 1] * cov[:, 1, 0]
-    bad = (c00 <= 0.0) | (c11 <= 0.0) | (det <= 0.0) | (
-        asym > 1e-9 * np.sqrt(np.abs(c00 * c11)) + 1e-300)
+    bad = (det <= 0.0) | (asym > 1e-9 * np.sqrt(c00 * c11) + 1e-300)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise ValueError(f'lines.cov[{i}] must be symmetric positive definite, got '
