@@ -28,7 +28,7 @@ import time
 
 from ekf_slam_ros.core.ekf import EkfConfig, EkfSlam, UpdateReport
 from ekf_slam_ros.core.lines import extract_lines, LineExtractionConfig, Lines
-from ekf_slam_ros.core.motion import (compose_pose, predict_pose, relative_pose,
+from ekf_slam_ros.core.motion import (compose_motion, compose_pose, relative_pose,
                                       wheel_travel_from_pose_delta)
 import numpy as np
 
@@ -283,7 +283,7 @@ class SlamPipeline:
         self._track = _ControlTrack()
         self._velocity: tuple[float, np.ndarray] | None = None
         self._odom_pose = np.zeros(3)
-        self._wheel_offset = np.zeros(2)
+        self._wheel_offset = (0.0, 0.0)
         self._odom_offset = np.zeros(3)
         self._last_scan_stamp: float | None = None
         self._last_control_stamp: float | None = None
@@ -299,7 +299,7 @@ class SlamPipeline:
         self._track.clear()
         self._velocity = None
         self._odom_pose = np.zeros(3)
-        self._wheel_offset = np.zeros(2)
+        self._wheel_offset = (0.0, 0.0)
         self._odom_offset = np.zeros(3)
         self._last_scan_stamp = None
         self._last_control_stamp = None
@@ -471,19 +471,25 @@ class SlamPipeline:
         used = self._accept_control(stamp, 'wheel')
         if used is None:
             return
-        travel = self.config.wheel_radius * np.array([left, right], dtype=float)
+        # Plain floats: a few operations per sample, at the encoders' rate.
+        radius = self.config.wheel_radius
+        travel_l = radius * float(left)
+        travel_r = radius * float(right)
+        offset_l, offset_r = self._wheel_offset
         last = self._track.last
         if last is not None:
             dt = self._jump_dt
-            jump = float(np.max(np.abs(travel + self._wheel_offset - last[1])))
+            last_l, last_r = last[1].tolist()
+            jump = max(abs(travel_l + offset_l - last_l), abs(travel_r + offset_r - last_r))
             if jump > self.config.max_wheel_speed * dt + 0.05:
                 # An encoder reset or wrap: continue from the last reading without moving.
                 self._warn('wheel_jump',
                            f'wheel travel jumped {jump:.3f} m in {dt:.3f} s (more than '
                            f'max_wheel_speed = {self.config.max_wheel_speed} m/s): encoder '
                            'reset or wrap; the jump is ignored')
-                self._wheel_offset = last[1] - travel
-        self._track.append(used, travel + self._wheel_offset)
+                offset_l, offset_r = last_l - travel_l, last_r - travel_r
+                self._wheel_offset = (offset_l, offset_r)
+        self._track.append(used, np.array([travel_l + offset_l, travel_r + offset_r]))
         self._release_held()
 
     def add_wheel_velocities(self, stamp: float, left: float, right: float) -> None:
@@ -561,10 +567,11 @@ class SlamPipeline:
             if ds_l == 0.0 and ds_r == 0.0:
                 continue
             steps.append((ds_l, ds_r))
-            if not odom:
-                self._odom_pose = predict_pose(self._odom_pose, ds_l, ds_r, b)
         if steps:
             self.filter.predict_travels(steps)
+            if not odom:
+                # Dead reckoning: the same steps, the pose alone (no noise).
+                self._odom_pose = compose_motion(self._odom_pose, steps, b, 0.0)[0]
         if odom and samples:
             # The robot's own odom frame: the (interpolated) odometry pose itself.
             self._odom_pose = samples[-1][1].copy()
