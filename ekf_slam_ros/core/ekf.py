@@ -483,21 +483,27 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
     groups = [[i] for i in range(k)]
     if k < 2:
         return z, R, endpoints, n_points, groups
-    z, R, endpoints, n_points = z.copy(), R.copy(), endpoints.copy(), n_points.copy()
     alive = np.ones(k, dtype=bool)
+    copied = False
     while True:
         idx = np.flatnonzero(alive)
         d = z[idx, None, :] - z[None, idx, :]
         d[..., 0] = wrap_angle(d[..., 0])
+        # Necessary for the χ² gate (d² ≥ d_α² / S_αα for a positive definite S): checked
+        # first, it usually leaves no pair and the geometry is not needed.
+        r_aa = R[idx, 0, 0]
+        near = (d[..., 0] ** 2 <= gate * (r_aa[:, None] + r_aa[None, :]))
+        np.fill_diagonal(near, False)
+        if not near.any():
+            break
         direction = np.column_stack([-np.sin(z[idx, 0]), np.cos(z[idx, 0])])     # (u, 2)
         # t[v, u, e]: end e of piece u along the direction of line v.
         t = np.einsum('uek,vk->vue', endpoints[idx], direction)
         lo, hi = t.min(axis=2), t.max(axis=2)
         apart = np.maximum(lo - hi.diagonal()[:, None], lo.diagonal()[:, None] - hi)
-        near = (np.abs(d[..., 0]) < 0.5 * np.pi) & (apart <= gap)
-        np.fill_diagonal(near, False)
-        # The χ² test only where the cheap geometric tests pass; each 2 × 2 solve is
-        # independent, so the d² values are those a solve over all pairs gives.
+        near &= (np.abs(d[..., 0]) < 0.5 * np.pi) & (apart <= gap)
+        # The χ² test only where the cheap tests pass; each 2 × 2 solve is independent, so
+        # the d² values are those a solve over all pairs gives.
         uu, vv = np.nonzero(near)
         if uu.size == 0:
             break
@@ -507,6 +513,10 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
         ok = d2_near <= gate
         if not ok.any():
             break
+        if not copied:
+            # The inputs are left as they were: the fusions write into copies.
+            z, R, endpoints, n_points = z.copy(), R.copy(), endpoints.copy(), n_points.copy()
+            copied = True
         flat = np.full(near.shape, np.inf)
         flat[uu[ok], vv[ok]] = d2_near[ok]
         u, v = np.unravel_index(int(np.argmin(flat)), flat.shape)
@@ -530,6 +540,8 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
         n_points[i] = n_points[i] + n_points[j]
         groups[i] = groups[i] + groups[j]
         alive[j] = False
+    if not copied:
+        return z, R, endpoints, n_points, groups
     keep = np.flatnonzero(alive)
     return z[keep], R[keep], endpoints[keep], n_points[keep], [groups[i] for i in keep]
 
@@ -1146,15 +1158,16 @@ class EkfSlam:
             sd = np.sqrt(np.clip(np.diagonal(self._P)[p:p + 2 * m], 0.0, None)).reshape(m, 2)
             bound = (sd[pair_b] + sd[pair_a]) ** 2 * gate
             inside = (d_alpha ** 2 <= bound[:, 0]) & (d_r ** 2 <= bound[:, 1])
-            physical = np.zeros_like(inside)
             if cfg.duplicate_alpha > 0.0 and cfg.duplicate_r > 0.0:
                 overlap = (np.minimum(ext[pair_a, 1], ext[pair_b, 1])
                            - np.maximum(ext[pair_a, 0], ext[pair_b, 0]))
                 physical = ((np.abs(d_alpha) <= cfg.duplicate_alpha)
                             & (np.abs(d_r) <= cfg.duplicate_r)
                             & (overlap >= cfg.duplicate_overlap))
-            inside |= physical
-            if not np.any(inside):
+                inside |= physical
+            else:
+                physical = np.zeros_like(inside)
+            if not inside.any():
                 break
             cand_a, cand_b = pair_a[inside], pair_b[inside]
             cand_phys = physical[inside]
