@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from ekf_slam_ros.core.association import (
     associate, chi2_threshold, extent_compatibility, innovations, landmark_blocks,
-    predicted_covariance, segments_to_map)
+    mahalanobis_2x2, predicted_covariance, segments_to_map)
 from ekf_slam_ros.core.measurement import predict_lines
 from ekf_slam_ros.core.motion import wrap_angle
 import numpy as np
@@ -84,6 +84,19 @@ def test_chi2_threshold_and_innovation_wrapping():
         chi2_threshold(1.0, 2)
     v = innovations(np.array([[np.pi - 0.01, 1.0]]), np.array([[-np.pi + 0.01, 0.5]]))
     np.testing.assert_allclose(v[0, 0], [-0.02, 0.5], atol=1e-12)
+
+
+def test_closed_form_2x2_mahalanobis_matches_a_solve_and_flags_singular():
+    rng = np.random.default_rng(4)
+    A = rng.normal(size=(50, 2, 2))
+    S = A @ A.transpose(0, 2, 1) + 1e-3 * np.eye(2)
+    d = rng.normal(size=(50, 2))
+    expected = np.einsum('ij,ij->i', d, np.linalg.solve(S, d[..., None])[..., 0])
+    np.testing.assert_allclose(mahalanobis_2x2(S, d), expected, rtol=1e-10)
+    S[7] = [[1.0, 2.0], [2.0, 4.0]]                    # singular: no finite distance
+    out = mahalanobis_2x2(S, d)
+    assert out[7] == np.inf
+    np.testing.assert_allclose(np.delete(out, 7), np.delete(expected, 7), rtol=1e-10)
 
 
 def test_sparse_blocks_match_dense_H_P_Ht():
