@@ -391,8 +391,9 @@ def _validate_lines(lines: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
         r = np.array(lines.r, dtype=float).reshape(-1)
         cov = np.array(lines.cov, dtype=float)
         endpoints = np.array(lines.endpoints, dtype=float)
-        n_points = np.array(getattr(lines, 'n_points', np.full(alpha.shape, np.inf)),
-                            dtype=float).reshape(-1)
+        n_points = getattr(lines, 'n_points', None)
+        n_points = np.full(alpha.shape, np.inf) if n_points is None else np.array(
+            n_points, dtype=float).reshape(-1)
     except (AttributeError, TypeError, ValueError) as err:
         raise ValueError(f'lines must provide numeric alpha, r, cov, endpoints: {err}') from err
     k = alpha.shape[0]
@@ -400,8 +401,9 @@ def _validate_lines(lines: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
                              ('endpoints', endpoints, (k, 2, 2)), ('n_points', n_points, (k,))):
         if arr.shape != shape:
             raise ValueError(f'lines.{name} must have shape {shape}, got {arr.shape}')
-    for name, arr in (('alpha', alpha), ('r', r), ('cov', cov), ('endpoints', endpoints)):
-        _finite_or_raise(f'lines.{name}', arr)
+    if not np.isfinite(np.concatenate((alpha, r, cov.reshape(-1), endpoints.reshape(-1)))).all():
+        for name, arr in (('alpha', alpha), ('r', r), ('cov', cov), ('endpoints', endpoints)):
+            _finite_or_raise(f'lines.{name}', arr)
     if not (n_points >= 0).all():       # NaN fails the comparison too
         raise ValueError(f'lines.n_points must be >= 0, got {n_points.tolist()!r}')
     c00 = cov[:, 0, 0]
@@ -433,7 +435,10 @@ def _validate_lines(lines: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
         cov[flip, 0, 1] *= -1.0
         cov[flip, 1, 0] *= -1.0
     cov = 0.5 * (cov + cov.transpose(0, 2, 1))
-    z = np.column_stack([wrap_angle(alpha), r]) if k else np.zeros((0, 2))
+    z = np.empty((k, 2))
+    if k:
+        z[:, 0] = wrap_angle(alpha)
+        z[:, 1] = r
     return z, cov, endpoints, n_points
 
 
