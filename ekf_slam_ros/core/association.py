@@ -46,7 +46,7 @@ from functools import lru_cache
 from ekf_slam_ros.core.measurement import laser_pose, line_jacobians
 from ekf_slam_ros.core.motion import POSE_DIM, wrap_angle
 import numpy as np
-from scipy.linalg.lapack import dtrtrs
+from scipy.linalg.lapack import dposv, dtrtrs
 from scipy.optimize import linear_sum_assignment
 from scipy.stats import chi2
 
@@ -347,7 +347,7 @@ def mahalanobis_2x2(S: np.ndarray, d: np.ndarray) -> np.ndarray:
 
 def joint_mahalanobis(v: np.ndarray, S: np.ndarray) -> float:
     """
-    Squared Mahalanobis distance vᵀ S⁻¹ v by a linear solve.
+    Squared Mahalanobis distance vᵀ S⁻¹ v by a Cholesky solve (LU if S is not positive definite).
 
     Parameters
     ----------
@@ -364,6 +364,10 @@ def joint_mahalanobis(v: np.ndarray, S: np.ndarray) -> float:
     """
     if v.shape[0] == 0:
         return 0.0
+    # Cholesky first (S is a covariance); LU when it is not numerically positive definite.
+    _, sol, info = dposv(S, v)
+    if info == 0:
+        return float(v @ sol)
     try:
         return float(v @ np.linalg.solve(S, v))
     except np.linalg.LinAlgError:
