@@ -383,7 +383,7 @@ def time_step(drive: StepDrive, n_landmarks: int, *, scans: int) -> dict[str, An
     return {'step_ms': step_ms, 'predict_ms': predict_ms, 'update_ms': update_ms,
             'extract_ms': extract_ms, 'matched': matched, 'new_landmarks': new,
             'landmarks_end': pipeline.filter.num_landmarks,
-            'predicts_per_scan': per_scan, 'warnings': len(pipeline.drain_warnings())}
+            'control_steps_per_scan': per_scan, 'warnings': len(pipeline.drain_warnings())}
 
 
 def _percentile_ms(values: list[float], q: float) -> float | None:
@@ -462,8 +462,9 @@ def run_step(args: argparse.Namespace) -> dict[str, Any]:
             'landmarks': n, 'state_dim': 3 + 2 * n,
             'p50_ms': per_run('step_ms', 50), 'p99_ms': per_run('step_ms', 99),
             'predict_p50_ms': per_run('predict_ms', 50),
-            'predict_single_p50_ms': round(per_run('predict_ms', 50)
-                                           / max(1, runs[0]['predicts_per_scan']), 4),
+            # The wheel steps of a scan are composed into one prediction: its time per step.
+            'predict_per_step_p50_ms': round(per_run('predict_ms', 50)
+                                             / max(1, runs[0]['control_steps_per_scan']), 4),
             'update_p50_ms': update_p50, 'update_p99_ms': per_run('update_ms', 99),
             'extract_p50_ms': per_run('extract_ms', 50),
             'update_per_observation_p50_ms': round(update_p50 / obs, 4) if obs else None,

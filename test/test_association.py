@@ -97,6 +97,12 @@ def test_closed_form_2x2_mahalanobis_matches_a_solve_and_flags_singular():
     out = mahalanobis_2x2(S, d)
     assert out[7] == np.inf
     np.testing.assert_allclose(np.delete(out, 7), np.delete(expected, 7), rtol=1e-10)
+    # Any leading shape, and a matrix that is not symmetric.
+    S = (A @ A.transpose(0, 2, 1) + np.eye(2)).reshape(5, 10, 2, 2)
+    S[..., 0, 1] += 0.3
+    d = d.reshape(5, 10, 2)
+    expected = np.einsum('...i,...i->...', d, np.linalg.solve(S, d[..., None])[..., 0])
+    np.testing.assert_allclose(mahalanobis_2x2(S, d), expected, rtol=1e-10)
 
 
 def test_sparse_blocks_match_dense_H_P_Ht():

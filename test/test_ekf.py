@@ -142,19 +142,33 @@ def test_config_rejects_bad_values_naming_field(field, value):
 
 # ------------------------------------------------------------------------------- update
 
+def _after_update():
+    """Return a mapped filter just after an update (its FEJ correction is non-zero)."""
+    ekf, truth, rng = mapped_filter(moves=1)
+    ekf.update(scan(truth, rng=rng))
+    return ekf
+
+
 def test_predict_travels_equals_one_prediction_per_step():
-    """Several steps at once give the pose and P of as many predict() calls (FEJ included)."""
+    """Several steps at once give the pose and P of as many predict() calls, FEJ included."""
     steps = [(0.05, 0.07), (0.0, 0.02), (-0.01, 0.03), (0.1, 0.08)]
-    one, _, _ = mapped_filter(moves=1)
-    many, _, _ = mapped_filter(moves=1)
+    one = _after_update()
+    many = _after_update()
+    plain = _after_update()
+    landmarks_before = one.P[3:, 3:].copy()
     for ds_l, ds_r in steps:
         one.predict(ds_l, ds_r)
-    many.predict_travels(steps)
+    many.predict_travels(steps[:2])             # the correction is used by the first step only
+    many.predict_travels(steps[2:])
     np.testing.assert_array_equal(many.pose, one.pose)
     np.testing.assert_allclose(many.P, one.P, rtol=1e-12, atol=1e-15)
     assert np.array_equal(many.P, many.P.T)
     # The map and its covariance are untouched by motion.
-    np.testing.assert_array_equal(many.P[3:, 3:], mapped_filter(moves=1)[0].P[3:, 3:])
+    np.testing.assert_array_equal(many.P[3:, 3:], landmarks_before)
+    # The FEJ correction matters here: without it the composed P differs.
+    plain._fej_offset[:] = 0.0
+    plain.predict_travels(steps)
+    assert np.abs(plain.P[:3] - one.P[:3]).max() > 1e3 * np.abs(many.P[:3] - one.P[:3]).max()
 
 
 @pytest.mark.parametrize('travels', [[(0.1, float('nan'))], [(0.1, 0.2, 0.3)], 'fast', [[]]])
@@ -958,6 +972,25 @@ def test_a_line_with_a_huge_variance_is_refused_and_changes_nothing():
     with pytest.raises(ValueError, match='cov.0. has a variance above'):
         ekf.update(lines)
     assert_same(before, snapshot(ekf))
+    # Small variances with an off-diagonal entry beyond the bound: refused before any product.
+    lines = dataclasses.replace(lines, cov=np.array([[[1e-4, 3e300], [3e300, 1e-4]]]))
+    with np.errstate(all='raise'):
+        with pytest.raises(ValueError, match='entry beyond it'):
+            ekf.update(lines)
+    assert_same(before, snapshot(ekf))
+
+
+def test_gain_solve_falls_back_to_lu_when_cholesky_fails():
+    from ekf_slam_ros.core.ekf import _solve_spd
+    rng = np.random.default_rng(2)
+    B = rng.normal(size=(3, 4))
+    spd = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 0.5], [0.0, 0.5, 2.0]])
+    np.testing.assert_allclose(_solve_spd(spd, B), np.linalg.solve(spd, B), rtol=1e-12)
+    indefinite = np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(_solve_spd(indefinite, B), np.linalg.solve(indefinite, B),
+                               rtol=1e-12)
+    with pytest.raises(np.linalg.LinAlgError):
+        _solve_spd(np.zeros((3, 3)), B)
 
 
 def test_duplicates_no_scan_sees_again_are_fused_by_the_periodic_whole_map_check():

@@ -124,6 +124,34 @@ def test_encoder_reset_is_ignored_with_a_warning():
     assert result.odom_pose[0] == pytest.approx(1.005, abs=1e-9)
 
 
+def test_wheel_steps_between_scans_predict_as_one_step_at_a_time():
+    """The composed prediction of a scan's wheel steps equals predict() per sample."""
+    from ekf_slam_ros.core.ekf import EkfSlam
+    pipe = SlamPipeline(_config())
+    blind = np.full(360, np.inf)                        # scans that see nothing: pure motion
+    pipe.process_scan(_scan(1.0, ranges=blind))
+    reference = EkfSlam(_config().ekf)
+    t = np.arange(1.01, 2.0, 0.01)
+    left = np.cumsum(np.full(t.shape, 0.004)) / WHEEL_RADIUS
+    right = np.cumsum(0.004 + 0.002 * np.sin(t)) / WHEEL_RADIUS
+    left[50:] -= 40.0                                   # an encoder reset: 2 m back
+    right[50:] -= 40.0
+    for stamp, a_l, a_r in zip(t, left, right):
+        pipe.add_wheel_positions(float(stamp), float(a_l), float(a_r))
+    result = pipe.process_scan(_scan(float(t[-1]), ranges=blind))
+    assert pipe.warning_counts['wheel_jump'] == 1
+    # The reference: one predict() per sample, the reset sample moving nothing.
+    travel = WHEEL_RADIUS * np.column_stack([left, right])
+    steps = np.diff(travel, axis=0)
+    steps[49] = 0.0
+    for step in steps:
+        if step.any():
+            reference.predict(*step)
+    np.testing.assert_allclose(result.pose, reference.pose, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(result.pose_cov, reference.P[:3, :3], rtol=1e-10, atol=1e-16)
+    np.testing.assert_allclose(result.odom_pose, reference.pose, rtol=0, atol=1e-12)
+
+
 def test_odometry_teleport_is_ignored_with_a_warning():
     """An odometry jump of metres in one message does not move the robot."""
     pipe = SlamPipeline(_config(control_source='odom'))

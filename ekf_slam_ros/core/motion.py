@@ -291,7 +291,7 @@ def compose_motion(pose: np.ndarray, travels: np.ndarray, wheel_separation: floa
 
     """
     b = float(wheel_separation)
-    half_b = 2.0 * b
+    two_b = 2.0 * b
     x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
     sum_a = sum_b = 0.0
     q00 = q01 = q02 = q11 = q12 = q22 = 0.0
@@ -311,10 +311,10 @@ def compose_motion(pose: np.ndarray, travels: np.ndarray, wheel_separation: floa
         q02 += a * q22
         q12 += bb * q22
         # + F_u Q_i F_uᵀ with Q_i = diag(k|Δs_l|, k|Δs_r|).
-        u00 = 0.5 * c + ds * s / half_b
-        u01 = 0.5 * c - ds * s / half_b
-        u10 = 0.5 * s - ds * c / half_b
-        u11 = 0.5 * s + ds * c / half_b
+        u00 = 0.5 * c + ds * s / two_b
+        u01 = 0.5 * c - ds * s / two_b
+        u10 = 0.5 * s - ds * c / two_b
+        u11 = 0.5 * s + ds * c / two_b
         u20 = -1.0 / b
         u21 = 1.0 / b
         ql = k * abs(ds_l)
