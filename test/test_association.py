@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from ekf_slam_ros.core.association import (
     associate, chi2_threshold, extent_compatibility, innovations, landmark_blocks,
-    mahalanobis_2x2, predicted_covariance, segments_to_map)
+    mahalanobis_2x2, predicted_covariance, segments_to_map, solve_spd)
 from ekf_slam_ros.core.measurement import predict_lines
 from ekf_slam_ros.core.motion import wrap_angle
 import numpy as np
@@ -105,6 +105,18 @@ def test_closed_form_2x2_mahalanobis_matches_a_solve_and_flags_singular():
     np.testing.assert_allclose(mahalanobis_2x2(S, d), expected, rtol=1e-10)
 
 
+def test_gain_solve_falls_back_to_lu_when_cholesky_fails():
+    rng = np.random.default_rng(2)
+    B = rng.normal(size=(3, 4))
+    spd = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 0.5], [0.0, 0.5, 2.0]])
+    np.testing.assert_allclose(solve_spd(spd, B), np.linalg.solve(spd, B), rtol=1e-12)
+    indefinite = np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(solve_spd(indefinite, B), np.linalg.solve(indefinite, B),
+                               rtol=1e-12)
+    with pytest.raises(np.linalg.LinAlgError):
+        solve_spd(np.zeros((3, 3)), B)
+
+
 def test_sparse_blocks_match_dense_H_P_Ht():
     pose = np.array([1.0, -0.5, 0.4])
     lines = [[0.3, 4.0], [2.0, 3.0], [-1.2, 5.0], [2.9, 0.7]]
@@ -149,6 +161,48 @@ def test_individual_d2_matches_dense_computation():
     v[0::2] = wrap_angle(v[0::2])
     assert a.nis == pytest.approx(float(v @ np.linalg.solve(S, v)), rel=1e-9)
     assert a.dof == 8
+
+
+def _room_association(dr=0.0, **kw):
+    """Three walls seen once each (no conflict); the two opposite ones observed dr farther."""
+    pose = np.array([0.2, -0.1, 0.3])
+    walls = [([3.0, -2.0], [3.0, 2.0]), ([-2.0, 2.5], [2.0, 2.5]), ([-2.0, -1.5], [-2.0, 1.5])]
+    lines = [line_through(*w) for w in walls]
+    x, P = state(pose, lines)
+    obs = [observe(pose, lines[i], walls[i], dz=(0.0, dr if i != 1 else 0.0))
+           for i in range(3)]
+    extents = [[-2.0, 2.0], [-2.0, 2.0], [-1.5, 1.5]]
+    return x, P, run(x, P, obs, extents, **kw)
+
+
+def test_joint_test_from_the_update_products_agrees_with_jcbb():
+    """With no conflict the joint test is the update's NIS; its products are returned."""
+    x, P, plain = _room_association()
+    _, _, prepared = _room_association(prepare_update=True)
+    assert plain.gain is None and prepared.gain is not None
+    np.testing.assert_array_equal(prepared.matches, plain.matches)
+    assert prepared.matches.shape[0] == 3 and prepared.method == plain.method == 'jcbb'
+    assert prepared.nis == pytest.approx(plain.nis, rel=1e-10)
+    assert prepared.gain.nis == prepared.nis
+    # The products are those of the stacked update for these matches.
+    H = np.vstack([dense_H(x, j, prepared.H_pose, prepared.H_landmark)
+                   for j in prepared.matches[:, 1]])
+    S = H @ P @ H.T + np.kron(np.eye(3), R_LINE)
+    np.testing.assert_allclose(prepared.gain.S, S, rtol=1e-10)
+    np.testing.assert_allclose(prepared.gain.PHt, P @ H.T, rtol=1e-10, atol=1e-15)
+    K = np.linalg.solve(S, (P @ H.T).T).T
+    np.testing.assert_allclose(prepared.gain.solution[:, :-1].T, K, rtol=1e-8, atol=1e-12)
+
+
+def test_jointly_incompatible_full_hypothesis_falls_back_to_the_search():
+    """Opposite walls both seen 10 cm farther: each gate accepts, jointly they cannot be."""
+    _, _, plain = _room_association(dr=0.1)
+    _, _, prepared = _room_association(dr=0.1, prepare_update=True)
+    assert plain.compatible[[0, 1, 2], [0, 1, 2]].all()
+    assert plain.matches.shape[0] == 2                  # JCBB left one of the two out
+    np.testing.assert_array_equal(prepared.matches, plain.matches)
+    assert prepared.nis == pytest.approx(plain.nis, rel=1e-10)
+    assert prepared.gain is None                        # the products were not those used
 
 
 def test_two_observations_never_share_a_landmark():

@@ -180,6 +180,29 @@ def test_predict_travels_rejects_bad_input_and_changes_nothing(travels):
     assert_same(snapshot(ekf), before)
 
 
+def test_update_reusing_the_association_products_is_the_same_update(monkeypatch):
+    """The association's joint-test products, reused by the update, change nothing."""
+    import ekf_slam_ros.core.ekf as ekf_module
+    reusing, truth, rng = mapped_filter(moves=1)
+    fresh, _, _ = mapped_filter(moves=1)
+    lines = scan(truth, rng=rng)
+    used = []
+    original = ekf_module.associate
+
+    def spy(*args, **kwargs):
+        result = original(*args, **kwargs)
+        used.append(result.gain is not None)
+        return result
+
+    monkeypatch.setattr(ekf_module, 'associate', spy)
+    reusing.update(lines)
+    assert used == [True]
+    monkeypatch.setattr(ekf_module, 'associate',
+                        lambda *a, **kw: original(*a, **{**kw, 'prepare_update': False}))
+    fresh.update(lines)
+    assert_same(snapshot(reusing), snapshot(fresh))
+
+
 def test_perfect_observation_shrinks_pose_variance_and_keeps_P_symmetric_psd():
     ekf, truth, _ = mapped_filter()
     before = np.diag(ekf.pose_cov).copy()
@@ -978,19 +1001,6 @@ def test_a_line_with_a_huge_variance_is_refused_and_changes_nothing():
         with pytest.raises(ValueError, match='entry beyond it'):
             ekf.update(lines)
     assert_same(before, snapshot(ekf))
-
-
-def test_gain_solve_falls_back_to_lu_when_cholesky_fails():
-    from ekf_slam_ros.core.ekf import _solve_spd
-    rng = np.random.default_rng(2)
-    B = rng.normal(size=(3, 4))
-    spd = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 0.5], [0.0, 0.5, 2.0]])
-    np.testing.assert_allclose(_solve_spd(spd, B), np.linalg.solve(spd, B), rtol=1e-12)
-    indefinite = np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-    np.testing.assert_allclose(_solve_spd(indefinite, B), np.linalg.solve(indefinite, B),
-                               rtol=1e-12)
-    with pytest.raises(np.linalg.LinAlgError):
-        _solve_spd(np.zeros((3, 3)), B)
 
 
 def test_duplicates_no_scan_sees_again_are_fused_by_the_periodic_whole_map_check():

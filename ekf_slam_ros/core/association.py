@@ -314,6 +314,119 @@ def _extent_overlap(segments_map: np.ndarray, directions: np.ndarray, extents: n
     return (t_hi >= extents[None, :, 0] - gap) & (t_lo <= extents[None, :, 1] + gap)
 
 
+def stacked_jacobian(lm: np.ndarray, H_pose: np.ndarray, H_landmark: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """
+    State indices and stacked measurement Jacobian of q matched landmarks (seed §4).
+
+    Parameters
+    ----------
+    lm : (q,) ndarray of int
+        Landmark indices (state order) of the matches.
+    H_pose : (m, 2, 3) ndarray
+        ∂ẑ_j/∂(x, y, θ) of every landmark.
+    H_landmark : (m, 2, 2) ndarray
+        ∂ẑ_j/∂(α_j, r_j) of every landmark.
+
+    Returns
+    -------
+    idx : (3 + 2q,) ndarray of int
+        The state entries H touches: the pose, then each match's (α, r).
+    H : (2q, 3 + 2q) ndarray
+        The stacked Jacobian on those entries; columns 3 + 2i + (0, 1) are match i's
+        landmark block.
+
+    """
+    p = POSE_DIM
+    q = lm.shape[0]
+    idx = np.concatenate([np.arange(p), (p + 2 * lm[:, None] + np.arange(2)).ravel()])
+    H = np.zeros((q, 2, p + 2 * q))
+    H[:, :, :p] = H_pose[lm]
+    rows = np.arange(q)
+    H[:, :, p:].reshape(q, 2, q, 2)[rows, :, rows, :] = H_landmark[lm]
+    return idx, H.reshape(2 * q, p + 2 * q)
+
+
+def solve_spd(S: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """
+    S⁻¹ B for a symmetric positive definite S (d, d) and B (d, ...), by Cholesky (LAPACK posv).
+
+    Falls back to the LU solve when the factorisation fails (S not numerically positive
+    definite), which raises numpy.linalg.LinAlgError for a singular S.
+    """
+    _, sol, info = dposv(S, B)
+    if info != 0:
+        return np.linalg.solve(S, B)
+    return sol
+
+
+@dataclass(frozen=True)
+class GainParts:
+    """
+    The stacked update's products for a set of matches, shared by the joint test and the update.
+
+    Attributes
+    ----------
+    idx : (3 + 2q,) ndarray of int
+        State entries the stacked H touches (see :func:`stacked_jacobian`).
+    H : (2q, 3 + 2q) ndarray
+        Stacked Jacobian on those entries.
+    PHt : (n, 2q) ndarray
+        P Hᵀ over the whole state.
+    S : (2q, 2q) ndarray
+        H P Hᵀ + R, exactly symmetric.
+    solution : (2q, n + 1) ndarray
+        S⁻¹ [P Hᵀ)ᵀ, v]: the gain's transpose and S⁻¹ v.
+    nis : float
+        vᵀ S⁻¹ v, the joint squared Mahalanobis distance.
+
+    """
+
+    idx: np.ndarray
+    H: np.ndarray
+    PHt: np.ndarray
+    S: np.ndarray
+    solution: np.ndarray
+    nis: float
+
+
+def gain_parts(matches: np.ndarray, v: np.ndarray, R: np.ndarray, P: np.ndarray,
+               H_pose: np.ndarray, H_landmark: np.ndarray) -> GainParts:
+    """
+    Stacked P Hᵀ, S = H P Hᵀ + R and S⁻¹ [(P Hᵀ)ᵀ, v] of q matches (seed §4), O(n q²).
+
+    Parameters
+    ----------
+    matches : (q, 2) ndarray of int
+        [observation, landmark] pairs.
+    v : (q, 2) ndarray
+        Their innovations [rad, m].
+    R : (q, 2, 2) ndarray
+        Their observation covariances, in the innovations' form.
+    P : (n, n) ndarray
+        State covariance.
+    H_pose, H_landmark : ndarray
+        Per-landmark Jacobians, as for :func:`stacked_jacobian`.
+
+    Returns
+    -------
+    GainParts
+        The products; raises numpy.linalg.LinAlgError when S is singular.
+
+    """
+    q = matches.shape[0]
+    rows = np.arange(q)
+    idx, H = stacked_jacobian(matches[:, 1], H_pose, H_landmark)
+    v = v.ravel()
+    PHt = P[:, idx] @ H.T
+    S = H @ PHt[idx]
+    S.reshape(q, 2, q, 2)[rows, :, rows, :] += R
+    S = 0.5 * (S + S.T)
+    solution = solve_spd(S, np.column_stack([PHt.T, v]))
+    return GainParts(idx=idx, H=H, PHt=PHt, S=S, solution=solution,
+                     nis=float(v @ solution[:, -1]))
+
+
 def mahalanobis_2x2(S: np.ndarray, d: np.ndarray) -> np.ndarray:
     """
     dᵀ S⁻¹ d of many 2-vectors at once, from the closed-form inverse of each 2 × 2 S.
@@ -365,11 +478,8 @@ def joint_mahalanobis(v: np.ndarray, S: np.ndarray) -> float:
     if v.shape[0] == 0:
         return 0.0
     # Cholesky first (S is a covariance); LU when it is not numerically positive definite.
-    _, sol, info = dposv(S, v)
-    if info == 0:
-        return float(v @ sol)
     try:
-        return float(v @ np.linalg.solve(S, v))
+        return float(v @ solve_spd(S, v))
     except np.linalg.LinAlgError:
         return float('inf')
 
@@ -419,6 +529,9 @@ class Association:
         ∂ẑ/∂(x, y, θ) of every landmark.
     H_landmark : (m, 2, 2) ndarray
         ∂ẑ/∂(α_w, r_w) of every landmark.
+    gain : GainParts or None
+        The stacked update's products for ``matches`` when :func:`associate` formed them for
+        its joint test (``prepare_update``), else None.
 
     """
 
@@ -439,6 +552,7 @@ class Association:
     z_hat: np.ndarray
     H_pose: np.ndarray
     H_landmark: np.ndarray
+    gain: GainParts | None = None
 
 
 class _Budget(Exception):
@@ -531,6 +645,12 @@ class _JointModel:
         return float(self._d2[h + 1])
 
 
+def _no_conflict(pair_obs: np.ndarray, pair_lm: np.ndarray) -> bool:
+    """Whether every observation and every landmark appears in at most one candidate pair."""
+    n_pairs = pair_obs.shape[0]
+    return len(set(pair_obs.tolist())) == n_pairs and len(set(pair_lm.tolist())) == n_pairs
+
+
 def _jcbb(pair_obs: np.ndarray, pair_lm: np.ndarray, pair_d2: np.ndarray, model: _JointModel,
           joint_confidence: float, max_nodes: int) -> tuple[list[int], float, bool]:
     """
@@ -541,7 +661,7 @@ def _jcbb(pair_obs: np.ndarray, pair_lm: np.ndarray, pair_d2: np.ndarray, model:
     n_pairs = pair_obs.shape[0]
     # No conflicts (one option per observation, distinct landmarks): the full hypothesis is the
     # only one of maximal size, so when it is jointly compatible it is JCBB's answer.
-    if len(set(pair_obs.tolist())) == n_pairs and len(set(pair_lm.tolist())) == n_pairs:
+    if _no_conflict(pair_obs, pair_lm):
         d2 = joint_mahalanobis(model.v, model.S)
         if d2 <= chi2_threshold(joint_confidence, 2 * n_pairs):
             return list(range(n_pairs)), d2, True
@@ -624,7 +744,8 @@ def associate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray,
               linearisation: np.ndarray | None = None,
               gate_confidence: float = 0.99, joint_confidence: float = 0.99,
               extent_gap: float = 1.0, exclusion_confidence: float | None = None,
-              jcbb_max_pairs: int = 40, jcbb_max_nodes: int = 500) -> Association:
+              jcbb_max_pairs: int = 40, jcbb_max_nodes: int = 500,
+              prepare_update: bool = False) -> Association:
     """
     Associate one scan's lines with the map (seed §3).
 
@@ -661,6 +782,9 @@ def associate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray,
         Above this many compatible pairs, use assignment + joint test instead of JCBB.
     jcbb_max_nodes : int
         Node budget of the JCBB search.
+    prepare_update : bool
+        When no observation and no landmark has two candidate pairs, form the joint test from
+        the stacked update's products (:func:`gain_parts`) and return them for the update.
 
     Returns
     -------
@@ -710,10 +834,27 @@ def associate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray,
     chosen: list[int] = []
     nis = 0.0
     method = 'none'
+    gain: GainParts | None = None
     if pair_obs.size:
         pair_d2 = d2[pair_obs, pair_lm]
         pairs = np.column_stack([pair_obs, pair_lm])
-        if pair_obs.size <= jcbb_max_pairs:
+        if prepare_update and pair_obs.size <= jcbb_max_pairs and _no_conflict(pair_obs,
+                                                                               pair_lm):
+            # JCBB's answer is then the full hypothesis if it is jointly compatible. Its joint
+            # d² is the update's NIS: the update's products decide it, and are kept for it.
+            try:
+                gain = gain_parts(pairs, v[pair_obs, pair_lm],
+                                  _pair_covariance(R, pairs, flipped), P, H_pose, H_landmark)
+            except np.linalg.LinAlgError:
+                gain = None
+            if gain is not None and gain.nis > chi2_threshold(joint_confidence,
+                                                              2 * pair_obs.size):
+                gain = None
+            if gain is not None:
+                chosen, nis, method = list(range(pair_obs.size)), gain.nis, 'jcbb'
+        if gain is not None:
+            pass                                        # decided above
+        elif pair_obs.size <= jcbb_max_pairs:
             model = _JointModel(pairs, v, _pair_covariance(R, pairs, flipped), P, H_pose,
                                 H_landmark)
             chosen, nis, finished = _jcbb(pair_obs, pair_lm, pair_d2, model, joint_confidence,
@@ -750,4 +891,4 @@ def associate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray,
                        dof=2 * int(matches.shape[0]), method=method,
                        matched_v=v[matches[:, 0], matches[:, 1]],
                        matched_R=_pair_covariance(R, matches, flipped),
-                       z_hat=z_hat, H_pose=H_pose, H_landmark=H_landmark)
+                       z_hat=z_hat, H_pose=H_pose, H_landmark=H_landmark, gain=gain)

@@ -29,13 +29,14 @@ from numbers import Integral, Real
 from typing import Any
 
 from ekf_slam_ros.core.association import (
-    associate, Association, chi2_threshold, mahalanobis_2x2, segments_to_map)
+    associate, Association, chi2_threshold, gain_parts, GainParts, mahalanobis_2x2,
+    segments_to_map, solve_spd, stacked_jacobian)
 from ekf_slam_ros.core.config import param_field
 from ekf_slam_ros.core.measurement import line_to_map
 from ekf_slam_ros.core.motion import (
     compose_motion, POSE_DIM, propagate_composed, wrap_angle)
 import numpy as np
-from scipy.linalg import blas, lapack
+from scipy.linalg import blas
 
 MODES = ('mapping', 'localization')
 """Filter modes: build the map, or localise against a fixed one."""
@@ -551,19 +552,6 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
     return z[keep], R[keep], endpoints[keep], n_points[keep], [groups[i] for i in keep]
 
 
-def _solve_spd(S: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """
-    S⁻¹ B for a symmetric positive definite S (d, d) and B (d, k), by Cholesky (LAPACK posv).
-
-    Falls back to the LU solve when the factorisation fails (S not numerically positive
-    definite), which raises numpy.linalg.LinAlgError for a singular S as before.
-    """
-    _, sol, info = lapack.dposv(S, B)
-    if info != 0:
-        return np.linalg.solve(S, B)
-    return sol
-
-
 def _subtract_product(P: np.ndarray, A: np.ndarray, B: np.ndarray) -> None:
     """
     P ← P − A Bᵀ in place, P (n, n) C-contiguous, A and B (n, k), in one BLAS call.
@@ -928,7 +916,8 @@ class EkfSlam:
         nis = 0.0
         if matches.shape[0]:
             nis = self._kalman_update(matches, assoc.matched_v, assoc.matched_R,
-                                      assoc.H_pose, assoc.H_landmark, schmidt=not mapping)
+                                      assoc.H_pose, assoc.H_landmark, schmidt=not mapping,
+                                      gain=assoc.gain)
             if mapping:
                 self._grow_extents(matches[:, 1], endpoints[matches[:, 0]])
         matched = [(o, int(self._ids[j])) for i, j in matches for o in groups[i]]
@@ -978,7 +967,8 @@ class EkfSlam:
                          mount=self._mount, gate_confidence=cfg.gate_confidence,
                          joint_confidence=cfg.joint_confidence, extent_gap=cfg.extent_gap,
                          exclusion_confidence=cfg.new_landmark_confidence,
-                         jcbb_max_pairs=cfg.jcbb_max_pairs, jcbb_max_nodes=cfg.jcbb_max_nodes)
+                         jcbb_max_pairs=cfg.jcbb_max_pairs, jcbb_max_nodes=cfg.jcbb_max_nodes,
+                         prepare_update=cfg.mode == 'mapping')
 
     def _recover(self, assoc: Association, z: np.ndarray, R: np.ndarray,
                  endpoints: np.ndarray) -> tuple[Association, bool]:
@@ -1006,7 +996,7 @@ class EkfSlam:
             raise
         q = alt.matches.shape[0]
         if q >= 3 and q >= assoc.matches.shape[0] + 2:
-            idx, H = self._stacked_jacobian(alt.matches[:, 1], alt.H_pose, alt.H_landmark)
+            idx, H = stacked_jacobian(alt.matches[:, 1], alt.H_pose, alt.H_landmark)
             PHt = P[np.ix_(np.arange(p), idx)] @ H.T              # (3, 2q)
             S = H @ P[np.ix_(idx, idx)] @ H.T
             rows = np.arange(q)
@@ -1022,26 +1012,9 @@ class EkfSlam:
         P[:p, :p] = saved
         return assoc, False
 
-    @staticmethod
-    def _stacked_jacobian(lm: np.ndarray, H_pose: np.ndarray, H_landmark: np.ndarray
-                          ) -> tuple[np.ndarray, np.ndarray]:
-        """
-        Return the state indices (3 + 2q,) and stacked H (2q, 3 + 2q) of q matched landmarks.
-
-        ``lm`` (q,) are landmark indices; ``H_pose`` (m, 2, 3) and ``H_landmark`` (m, 2, 2) the
-        per-landmark Jacobians. Column 3 + 2i + (0, 1) of H is match i's landmark block.
-        """
-        p = POSE_DIM
-        q = lm.shape[0]
-        idx = np.concatenate([np.arange(p), (p + 2 * lm[:, None] + np.arange(2)).ravel()])
-        H = np.zeros((q, 2, p + 2 * q))
-        H[:, :, :p] = H_pose[lm]
-        rows = np.arange(q)
-        H[:, :, p:].reshape(q, 2, q, 2)[rows, :, rows, :] = H_landmark[lm]
-        return idx, H.reshape(2 * q, p + 2 * q)
-
     def _kalman_update(self, matches: np.ndarray, v: np.ndarray, R: np.ndarray,
-                       H_pose: np.ndarray, H_landmark: np.ndarray, *, schmidt: bool) -> float:
+                       H_pose: np.ndarray, H_landmark: np.ndarray, *, schmidt: bool,
+                       gain: GainParts | None = None) -> float:
         """
         Stacked EKF update on the matched pairs; returns the joint NIS (seed §4).
 
@@ -1049,22 +1022,24 @@ class EkfSlam:
         The Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ is applied as the algebraically equal
         P − K(HP) − (HP)ᵀKᵀ + K S Kᵀ = P − (D + Dᵀ), D = K (HP − ½ S Kᵀ), valid for any gain,
         so the Schmidt gain (landmark rows of K zero) of the localization mode uses it too.
+        ``gain``: the products :func:`~ekf_slam_ros.core.association.gain_parts` gives for these
+        matches at the current P, when the association formed them (mapping mode only).
         """
         p = POSE_DIM
-        q = matches.shape[0]
-        rows = np.arange(q)
-        idx, H = self._stacked_jacobian(matches[:, 1], H_pose, H_landmark)
-        v = v.ravel()                                           # (2q,) stacked innovation
         x = self._xv()
         P = self._P
         prior_xy = x[:2].copy()
-        PHt = P[:, idx] @ H.T                                   # (n, 2q)
-        S = H @ PHt[idx]
-        S.reshape(q, 2, q, 2)[rows, :, rows, :] += R
-        S = 0.5 * (S + S.T)
         if schmidt:
             # Schmidt–Kalman: only the robot rows of K are non-zero; the map stays fixed.
-            sol = _solve_spd(S, np.column_stack([PHt[:p].T, v]))
+            v = v.ravel()                                       # (2q,) stacked innovation
+            q = matches.shape[0]
+            rows = np.arange(q)
+            idx, H = stacked_jacobian(matches[:, 1], H_pose, H_landmark)
+            PHt = P[:, idx] @ H.T                               # (n, 2q)
+            S = H @ PHt[idx]
+            S.reshape(q, 2, q, 2)[rows, :, rows, :] += R
+            S = 0.5 * (S + S.T)
+            sol = solve_spd(S, np.column_stack([PHt[:p].T, v]))
             K_r = sol[:, :p].T                                   # (3, 2q)
             nis = float(v @ sol[:, p])
             x[:p] += K_r @ v
@@ -1074,11 +1049,12 @@ class EkfSlam:
             P[:p, :] -= D_r
             P[:, :p] -= D_r.T
         else:
-            sol = _solve_spd(S, np.column_stack([PHt.T, v]))
-            K = sol[:, :-1].T                                    # (n, 2q)
-            nis = float(v @ sol[:, -1])
-            x += K @ v
-            C = PHt - 0.5 * (K @ S)
+            if gain is None:
+                gain = gain_parts(matches, v, R, P, H_pose, H_landmark)
+            K = gain.solution[:, :-1].T                          # (n, 2q)
+            nis = gain.nis
+            x += K @ v.ravel()
+            C = gain.PHt - 0.5 * (K @ gain.S)
             # Joseph form, P ← P − (K Cᵀ + C Kᵀ), as one rank-4q product: [K C] [C K]ᵀ. The
             # shorter P − K S Kᵀ is equal only for the exact optimal gain; this form stays
             # right (and symmetric PSD to first order) for a gain with rounding error in it.
