@@ -1153,38 +1153,27 @@ class EkfSlam:
             cand_a, cand_b = pair_a[inside], pair_b[inside]
             cand_phys = physical[inside]
             d_all = np.column_stack([d_alpha[inside], d_r[inside]])
-            # S = P_aa + P_bb − P_ab − P_ba of every remaining pair, solved in one batch (each
-            # 2 × 2 solve is independent); a singular one sends the batch to pair-by-pair.
+            # S = P_aa + P_bb − P_ab − P_ba of every remaining pair; d² in closed form, each
+            # 2 × 2 on its own (a singular S, det 0, gives no distance and no fusion).
             ia = p + 2 * cand_a[:, None] + np.arange(2)
             ib = p + 2 * cand_b[:, None] + np.arange(2)
             P = self._P
             S_all = (P[ia[:, :, None], ia[:, None, :]] + P[ib[:, :, None], ib[:, None, :]]
                      - P[ia[:, :, None], ib[:, None, :]] - P[ib[:, :, None], ia[:, None, :]])
-            try:
-                sol_all: list[np.ndarray | None] = list(
-                    np.linalg.solve(S_all, d_all[..., None])[..., 0])
-            except np.linalg.LinAlgError:
-                sol_all = [None] * cand_a.shape[0]
+            d2_all = mahalanobis_2x2(S_all, d_all)
+            fuse = np.isfinite(d2_all) & ((d2_all <= gate) | cand_phys)
             fused = False
-            for a, b, d, S, sol, phys in zip(cand_a.tolist(), cand_b.tolist(), d_all, S_all,
-                                             sol_all, cand_phys.tolist()):
-                if sol is None:
-                    try:
-                        sol = np.linalg.solve(S, d)
-                    except np.linalg.LinAlgError:
-                        continue
-                d2 = float(d @ sol)
-                if d2 <= gate or phys:
-                    keep, drop = (a, int(b)) if ids[a] < ids[b] else (int(b), a)
-                    keep_id, drop_id = int(ids[keep]), int(ids[drop])
-                    if not self._fuse(keep, drop):
-                        continue
-                    merged.append((keep_id, drop_id))
-                    pending.discard(drop_id)
-                    # The kept landmark moved and grew: compare it with the others again.
-                    pending.add(keep_id)
-                    fused = True
-                    break           # indices changed: screen again
+            for a, b in zip(cand_a[fuse].tolist(), cand_b[fuse].tolist()):
+                keep, drop = (a, b) if ids[a] < ids[b] else (b, a)
+                keep_id, drop_id = int(ids[keep]), int(ids[drop])
+                if not self._fuse(keep, drop):
+                    continue
+                merged.append((keep_id, drop_id))
+                pending.discard(drop_id)
+                # The kept landmark moved and grew: compare it with the others again.
+                pending.add(keep_id)
+                fused = True
+                break           # indices changed: screen again
             if not fused:
                 break
         return merged
