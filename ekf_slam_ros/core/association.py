@@ -20,11 +20,13 @@ Pure functions over the filter state. The pipeline for one scan is
    observation's options in order of increasing d², so among hypotheses of equal size the first
    found is the nearest-first one. The joint d² is grown incrementally with the Cholesky factor
    of the hypothesis' S (O(h²) per node). When no observation has a rival, the full hypothesis
-   is tested once. The search is capped at ``jcbb_max_nodes`` nodes; when the cap is hit, the
-   better of the best hypothesis found so far and the assignment below is kept (both jointly
-   compatible). Above ``jcbb_max_pairs`` the optimal assignment
-   on d² (Hungarian, ``scipy.optimize.linear_sum_assignment``) is followed by a joint test that
-   drops the pair with the largest individual d² until the rest is jointly compatible.
+   is tested once (with ``prepare_update``, from the stacked update's own P Hᵀ, S and its
+   Cholesky solve, which the update then reuses: :func:`gain_parts`). The search is capped
+   at ``jcbb_max_nodes`` nodes; when the cap is hit, the better of the best hypothesis found
+   so far and the assignment below is kept (both jointly compatible). Above
+   ``jcbb_max_pairs`` the optimal assignment on d² (Hungarian,
+   ``scipy.optimize.linear_sum_assignment``) is followed by a joint test that drops the pair
+   with the largest individual d² until the rest is jointly compatible.
 
 Observations are then classified: matched; ambiguous (compatible with some landmark but left
 unassigned — dropped, never mapped); near (outside every individual gate but inside a wider
@@ -376,7 +378,7 @@ class GainParts:
     S : (2q, 2q) ndarray
         H P Hᵀ + R, exactly symmetric.
     solution : (2q, n + 1) ndarray
-        S⁻¹ [P Hᵀ)ᵀ, v]: the gain's transpose and S⁻¹ v.
+        S⁻¹ [(P Hᵀ)ᵀ, v]: the transposed gain Kᵀ and S⁻¹ v.
     nis : float
         vᵀ S⁻¹ v, the joint squared Mahalanobis distance.
 
