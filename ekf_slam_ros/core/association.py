@@ -45,7 +45,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
-from ekf_slam_ros.core.measurement import laser_pose, line_jacobians
+from ekf_slam_ros.core.measurement import laser_pose, line_jacobians, predict_observations
 from ekf_slam_ros.core.motion import POSE_DIM, wrap_angle
 import numpy as np
 from scipy.linalg.lapack import dposv, dtrtrs
@@ -225,17 +225,14 @@ def _predict_at(pose: np.ndarray, landmarks: np.ndarray, linearisation: np.ndarr
     """
     ẑ at the estimate and the Jacobians at the linearisation point, on the estimate's side.
 
-    ẑ is computed as in :func:`~ekf_slam_ros.core.measurement.predict_lines` (same operations,
-    so the same values) and the Jacobians only once, at the linearisation point. Also returns
+    ẑ comes from :func:`~ekf_slam_ros.core.measurement.predict_observations`, as in
+    ``predict_lines``, and the Jacobians only once, at the linearisation point. Also returns
     the laser (x_s m, y_s m, heading rad) and cos α_w, sin α_w of the estimate, reused by the
     extent test.
     """
     laser = laser_pose(pose, mount)
-    xs, ys, _, _, heading = laser
     ca, sa = np.cos(landmarks[:, 0]), np.sin(landmarks[:, 0])
-    alpha = landmarks[:, 0] - heading
-    r = landmarks[:, 1] - xs * ca - ys * sa
-    seen_behind = r < 0.0
+    z_hat, seen_behind = predict_observations(laser, landmarks, ca, sa)
     if linearisation is None:
         H_pose, H_landmark = line_jacobians(laser, ca, sa, seen_behind)
     else:
@@ -243,11 +240,7 @@ def _predict_at(pose: np.ndarray, landmarks: np.ndarray, linearisation: np.ndarr
         # seen from (the innovation uses the estimate's side).
         H_pose, H_landmark = line_jacobians(laser, np.cos(linearisation[:, 0]),
                                             np.sin(linearisation[:, 0]), seen_behind)
-    if np.any(seen_behind):
-        alpha = np.where(seen_behind, alpha + np.pi, alpha)
-        r = np.abs(r)
-    z_hat = np.column_stack([wrap_angle(alpha), r]) if landmarks.shape[0] else np.zeros((0, 2))
-    return z_hat, H_pose, H_landmark, (xs, ys, heading), ca, sa
+    return z_hat, H_pose, H_landmark, (laser[0], laser[1], laser[4]), ca, sa
 
 
 def segments_to_map(pose: np.ndarray, endpoints: np.ndarray, mount: np.ndarray) -> np.ndarray:

@@ -73,19 +73,44 @@ def predict_lines(pose: np.ndarray, landmarks: np.ndarray,
 
     """
     landmarks = np.asarray(landmarks, dtype=float).reshape(-1, 2)
-    n = landmarks.shape[0]
     laser = laser_pose(pose, mount)
-    xs, ys, _, _, heading = laser
     ca, sa = np.cos(landmarks[:, 0]), np.sin(landmarks[:, 0])
-    alpha = landmarks[:, 0] - heading
-    r = landmarks[:, 1] - xs * ca - ys * sa
-    flip = r < 0.0
+    z_hat, flip = predict_observations(laser, landmarks, ca, sa)
     H_pose, H_landmark = line_jacobians(laser, ca, sa, flip)
+    return z_hat, H_pose, H_landmark
+
+
+def predict_observations(laser: tuple[float, float, float, float, float], landmarks: np.ndarray,
+                         cos_a: np.ndarray, sin_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Predicted observations of map lines from a laser pose (seed §2), without Jacobians.
+
+    Parameters
+    ----------
+    laser : tuple of float
+        (x_s m, y_s m, ∂x_s/∂θ, ∂y_s/∂θ, heading rad) from :func:`laser_pose`, map frame.
+    landmarks : (m, 2) ndarray
+        Lines [α_w rad, r_w m] in the map frame.
+    cos_a, sin_a : (m,) ndarray
+        cos α_w and sin α_w of the lines.
+
+    Returns
+    -------
+    z_hat : (m, 2) ndarray
+        Predicted [α rad in (−π, π], r m ≥ 0] in the laser frame.
+    flip : (m,) ndarray of bool
+        Lines seen from their other side (α̂ += π, r̂ = −r̂ applied).
+
+    """
+    xs, ys, _, _, heading = laser
+    alpha = landmarks[:, 0] - heading
+    r = landmarks[:, 1] - xs * cos_a - ys * sin_a
+    flip = r < 0.0
     if np.any(flip):
         alpha = np.where(flip, alpha + np.pi, alpha)
         r = np.abs(r)
-    z_hat = np.column_stack([wrap_angle(alpha), r]) if n else np.zeros((0, 2))
-    return z_hat, H_pose, H_landmark
+    z_hat = np.column_stack([wrap_angle(alpha), r]) if landmarks.shape[0] else np.zeros((0, 2))
+    return z_hat, flip
 
 
 def line_jacobians(laser: tuple[float, float, float, float, float], cos_a: np.ndarray,
