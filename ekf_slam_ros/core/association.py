@@ -385,6 +385,44 @@ class GainParts:
     nis: float
 
 
+def stacked_innovation(matches: np.ndarray, R: np.ndarray, P: np.ndarray,
+                       H_pose: np.ndarray, H_landmark: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Stacked H, P Hᵀ and S = H P Hᵀ + R of q matches (seed §4), on the touched columns of P.
+
+    Parameters
+    ----------
+    matches : (q, 2) ndarray of int
+        [observation, landmark] pairs.
+    R : (q, 2, 2) ndarray
+        Their observation covariances, in the innovations' form.
+    P : (n, n) ndarray
+        State covariance.
+    H_pose, H_landmark : ndarray
+        Per-landmark Jacobians, as for :func:`stacked_jacobian`.
+
+    Returns
+    -------
+    idx : (3 + 2q,) ndarray of int
+        State entries H touches.
+    H : (2q, 3 + 2q) ndarray
+        Stacked Jacobian on those entries.
+    PHt : (n, 2q) ndarray
+        P Hᵀ over the whole state.
+    S : (2q, 2q) ndarray
+        H P Hᵀ + R, exactly symmetric.
+
+    """
+    q = matches.shape[0]
+    rows = np.arange(q)
+    idx, H = stacked_jacobian(matches[:, 1], H_pose, H_landmark)
+    PHt = P[:, idx] @ H.T
+    S = H @ PHt[idx]
+    S.reshape(q, 2, q, 2)[rows, :, rows, :] += R
+    return idx, H, PHt, 0.5 * (S + S.T)
+
+
 def gain_parts(matches: np.ndarray, v: np.ndarray, R: np.ndarray, P: np.ndarray,
                H_pose: np.ndarray, H_landmark: np.ndarray) -> GainParts:
     """
@@ -409,14 +447,8 @@ def gain_parts(matches: np.ndarray, v: np.ndarray, R: np.ndarray, P: np.ndarray,
         The products; raises numpy.linalg.LinAlgError when S is singular.
 
     """
-    q = matches.shape[0]
-    rows = np.arange(q)
-    idx, H = stacked_jacobian(matches[:, 1], H_pose, H_landmark)
+    idx, H, PHt, S = stacked_innovation(matches, R, P, H_pose, H_landmark)
     v = v.ravel()
-    PHt = P[:, idx] @ H.T
-    S = H @ PHt[idx]
-    S.reshape(q, 2, q, 2)[rows, :, rows, :] += R
-    S = 0.5 * (S + S.T)
     solution = solve_spd(S, np.column_stack([PHt.T, v]))
     return GainParts(idx=idx, H=H, PHt=PHt, S=S, solution=solution,
                      nis=float(v @ solution[:, -1]))

@@ -30,7 +30,7 @@ from typing import Any
 
 from ekf_slam_ros.core.association import (
     associate, Association, chi2_threshold, gain_parts, GainParts, mahalanobis_2x2,
-    segments_to_map, solve_spd, stacked_jacobian)
+    segments_to_map, solve_spd, stacked_innovation)
 from ekf_slam_ros.core.config import param_field
 from ekf_slam_ros.core.measurement import line_to_map
 from ekf_slam_ros.core.motion import (
@@ -996,19 +996,19 @@ class EkfSlam:
             raise
         q = alt.matches.shape[0]
         if q >= 3 and q >= assoc.matches.shape[0] + 2:
-            idx, H = stacked_jacobian(alt.matches[:, 1], alt.H_pose, alt.H_landmark)
-            PHt = P[np.ix_(np.arange(p), idx)] @ H.T              # (3, 2q)
-            S = H @ P[np.ix_(idx, idx)] @ H.T
-            rows = np.arange(q)
-            S.reshape(q, 2, q, 2)[rows, :, rows, :] += alt.matched_R
+            # The update's own products give the shift; kept with the association for it.
+            gain = alt.gain
             try:
-                shift = PHt @ np.linalg.solve(S, alt.matched_v.ravel())
+                if gain is None:
+                    gain = gain_parts(alt.matches, alt.matched_v, alt.matched_R, P,
+                                      alt.H_pose, alt.H_landmark)
+                shift = gain.PHt[:p] @ gain.solution[:, -1]
                 # A tiny floor keeps the test defined when the pose is still exactly known.
                 d2 = float(shift @ np.linalg.solve(saved + 1e-12 * np.eye(p), shift))
             except np.linalg.LinAlgError:
                 d2 = 0.0
             if d2 > chi2_threshold(cfg.gate_confidence, p):
-                return alt, True
+                return replace(alt, gain=gain), True
         P[:p, :p] = saved
         return assoc, False
 
@@ -1032,13 +1032,7 @@ class EkfSlam:
         if schmidt:
             # Schmidt–Kalman: only the robot rows of K are non-zero; the map stays fixed.
             v = v.ravel()                                       # (2q,) stacked innovation
-            q = matches.shape[0]
-            rows = np.arange(q)
-            idx, H = stacked_jacobian(matches[:, 1], H_pose, H_landmark)
-            PHt = P[:, idx] @ H.T                               # (n, 2q)
-            S = H @ PHt[idx]
-            S.reshape(q, 2, q, 2)[rows, :, rows, :] += R
-            S = 0.5 * (S + S.T)
+            _, _, PHt, S = stacked_innovation(matches, R, P, H_pose, H_landmark)
             sol = solve_spd(S, np.column_stack([PHt[:p].T, v]))
             K_r = sol[:, :p].T                                   # (3, 2q)
             nis = float(v @ sol[:, p])

@@ -6,6 +6,11 @@ Differential-drive motion model (seed section 1): prediction, Jacobians and nois
 State layout: ``x = [x, y, θ, α_1, r_1, ..., α_m, r_m]`` in the map frame, with the robot pose in
 the first :data:`POSE_DIM` entries. Control ``u = (Δs_l, Δs_r)``: the distances (m) travelled by
 the left and right wheels since the last prediction.
+
+:func:`predict_pose`, :func:`motion_jacobians`, :func:`motion_noise` and
+:func:`propagate_covariance` are the model of one step; the filter applies the steps up to a
+scan at once with :func:`compose_motion` and :func:`propagate_composed`, which the tests check
+against them step by step.
 """
 
 from __future__ import annotations
