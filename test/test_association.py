@@ -5,8 +5,9 @@
 from __future__ import annotations
 
 from ekf_slam_ros.core.association import (
-    associate, chi2_threshold, extent_compatibility, innovations, landmark_blocks,
-    mahalanobis_2x2, predicted_covariance, segments_to_map, solve_spd)
+    associate, chi2_threshold, extent_compatibility, innovations, innovations_nearest,
+    landmark_blocks, mahalanobis_2x2, predicted_covariance, reachable_landmarks, segments_to_map,
+    solve_spd)
 from ekf_slam_ros.core.measurement import predict_lines
 from ekf_slam_ros.core.motion import wrap_angle
 import numpy as np
@@ -126,6 +127,72 @@ def test_sparse_blocks_match_dense_H_P_Ht():
     for j in range(4):
         H = dense_H(x, j, H_pose, H_lm)
         np.testing.assert_allclose(S[j], H @ P @ H.T, rtol=1e-12, atol=1e-15)
+
+
+def test_reach_screen_never_drops_a_landmark_inside_the_gate():
+    # Dense random correlations, wide and narrow spreads, lines near and far, observations
+    # on either side of r = 0: every landmark the screen leaves out fails the exact gate for
+    # every observation, and in a map that stretches far beyond the observed ranges most do.
+    rng = np.random.default_rng(11)
+    gate = chi2_threshold(0.999, 2)
+    dropped = kept = 0
+    for trial in range(60):
+        m, k = int(rng.integers(1, 40)), int(rng.integers(1, 12))
+        pose = rng.normal(0.0, 2.0, 3)
+        lines = np.column_stack([rng.uniform(-np.pi, np.pi, m),
+                                 rng.uniform(0.0, 4.0 if trial % 3 else 60.0, m)])
+        spread = 10.0 ** rng.uniform(-3, 0)
+        x, P = state(pose, lines, pose_std=(spread, spread, 0.3 * spread),
+                     lm_std=(spread, 2 * spread), seed=trial)
+        z = np.column_stack([rng.uniform(-np.pi, np.pi, k), rng.uniform(-0.5, 5.0, k)])
+        R = np.repeat((R_LINE * 10.0 ** rng.uniform(-1, 2))[None], k, axis=0)
+        z_hat, H_pose, H_lm = predict_lines(pose, lines, MOUNT)
+        # Some observations lie inside the gate of a landmark, up to its edge (d² ≤ gate).
+        inside = rng.choice(m, size=min(m, k // 2), replace=False)
+        for i, j in enumerate(inside):
+            H = dense_H(x, j, H_pose, H_lm)
+            w = rng.normal(size=2)
+            w *= np.sqrt(gate) * rng.uniform(0.9, 1.0) / np.linalg.norm(w)
+            z[i] = z_hat[j] + np.linalg.cholesky(H @ P @ H.T + R[i]) @ w
+        reach = reachable_landmarks(z, R, z_hat, H_pose, H_lm, P, gate)
+        assert np.all(np.diff(reach) > 0)
+        assert set(inside.tolist()) <= set(reach.tolist())
+        v, flipped = innovations_nearest(z, z_hat)
+        for j in np.setdiff1d(np.arange(m), reach):
+            H = dense_H(x, j, H_pose, H_lm)
+            for i in range(k):
+                Ri = R[i].copy()
+                if flipped[i, j]:
+                    Ri[0, 1] = Ri[1, 0] = -Ri[0, 1]
+                S = H @ P @ H.T + Ri
+                assert v[i, j] @ np.linalg.solve(S, v[i, j]) > gate
+        dropped += m - reach.size
+        kept += reach.size
+    assert dropped > kept / 4      # the screen does leave lines out
+
+
+def test_association_is_unchanged_by_far_lines_in_the_map():
+    # The same scan against a map with and without lines out of the laser's reach: same
+    # matches, d², gating and extent decisions on the near lines.
+    pose = np.array([0.5, -0.2, 0.3])
+    near = np.array([[0.0, 3.0], [np.pi / 2, 2.5], [np.pi, 4.0], [-np.pi / 2, 3.5]])
+    rng = np.random.default_rng(5)
+    far = np.column_stack([rng.uniform(-np.pi, np.pi, 30), rng.uniform(40.0, 90.0, 30)])
+    big = [[-100.0, -100.0], [100.0, 100.0]]
+    obs = [observe(pose, near[j], big, dz=rng.normal(0, [0.01, 0.02])) for j in range(4)]
+    x_near, P_near = state(pose, near, seed=2)
+    x_all = np.concatenate([x_near, far.ravel()])
+    P_all = np.zeros((x_all.shape[0],) * 2)
+    P_all[:11, :11] = P_near
+    P_all[11:, 11:] = state(pose, far, seed=3)[1][3:, 3:]
+    a = run(x_near, P_near, obs, np.tile([-200.0, 200.0], (4, 1)))
+    b = run(x_all, P_all, obs, np.tile([-200.0, 200.0], (34, 1)))
+    np.testing.assert_array_equal(a.matches, b.matches)
+    np.testing.assert_array_equal(a.d2, b.d2[:, :4])
+    assert np.isinf(b.d2[:, 4:]).all() and not b.gated[:, 4:].any()
+    np.testing.assert_array_equal(a.compatible, b.compatible[:, :4])
+    np.testing.assert_array_equal(a.flipped, b.flipped[:, :4])
+    assert a.rejected_extent == b.rejected_extent and a.nis == pytest.approx(b.nis, rel=1e-9)
 
 
 def test_individual_d2_matches_dense_computation():

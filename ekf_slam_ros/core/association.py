@@ -146,7 +146,8 @@ def _pair_covariance(R: np.ndarray, pairs: np.ndarray, flipped: np.ndarray) -> n
     return R_pairs
 
 
-def landmark_blocks(P: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def landmark_blocks(P: np.ndarray, m: int, which: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     Blocks of P needed by the sparse measurement Jacobians.
 
@@ -156,14 +157,16 @@ def landmark_blocks(P: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.n
         State covariance in the map frame.
     m : int
         Number of landmarks.
+    which : (w,) ndarray of int, optional
+        Landmark indices to return the blocks of, in this order; None: all m.
 
     Returns
     -------
     P_rr : (3, 3) ndarray
         Robot block.
-    P_rl : (m, 3, 2) ndarray
+    P_rl : (w, 3, 2) ndarray
         Robot/landmark cross blocks, one per landmark.
-    P_ll : (m, 2, 2) ndarray
+    P_ll : (w, 2, 2) ndarray
         Diagonal landmark blocks.
 
     """
@@ -171,14 +174,61 @@ def landmark_blocks(P: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray, np.n
     n = p + 2 * m
     P_rr = P[:p, :p]
     P_rl = P[:p, p:n].reshape(p, m, 2).transpose(1, 0, 2)
-    diag = np.diagonal(P)[p:n]
+    diag = np.diagonal(P)[p:n].reshape(m, 2)
     off = np.diagonal(P, offset=1)[p:n:2]
+    if which is not None and which.shape[0] < m:
+        P_rl, diag, off = P_rl[which], diag[which], off[which]
+    m = off.shape[0]
+    diag = diag.ravel()
     P_ll = np.empty((m, 2, 2))
     P_ll[:, 0, 0] = diag[0::2]
     P_ll[:, 1, 1] = diag[1::2]
     P_ll[:, 0, 1] = off
     P_ll[:, 1, 0] = off
     return P_rr, P_rl, P_ll
+
+
+def reachable_landmarks(z: np.ndarray, R: np.ndarray, z_hat: np.ndarray, H_pose: np.ndarray,
+                        H_landmark: np.ndarray, P: np.ndarray, gate: float) -> np.ndarray:
+    """
+    Landmarks some observation may be inside the χ² gate of, from a bound on the r-innovation.
+
+    A pair can only be inside the gate if v_r² ≤ gate (S_rr + R_rr). The bound uses
+    √S_rr ≤ Σ_i |h_i| σ_i (the r-row h of H at the five entries it touches and their standard
+    deviations: |cov(a, b)| ≤ σ_a σ_b), and |v_r| ≥ ||r| − r̂| in either form of the
+    observation. It needs only the diagonal of P, so it costs O(m) while the exact S_rr costs a
+    5 × 5 product per landmark. Every landmark it leaves out fails the exact gate too.
+
+    Parameters
+    ----------
+    z : (k, 2) ndarray
+        Observed [α rad, r m] in the laser frame.
+    R : (k, 2, 2) ndarray
+        Observation covariances (rad², rad·m, m²).
+    z_hat : (m, 2) ndarray
+        Predicted [α rad, r m ≥ 0] in the laser frame.
+    H_pose, H_landmark : ndarray
+        (m, 2, 3) ∂ẑ/∂(x, y, θ) and (m, 2, 2) ∂ẑ/∂(α_w, r_w) of every landmark.
+    P : (3 + 2m, 3 + 2m) ndarray
+        State covariance.
+    gate : float
+        χ²₂ threshold.
+
+    Returns
+    -------
+    (w,) ndarray of int
+        Increasing landmark indices that pass.
+
+    """
+    p = POSE_DIM
+    m = z_hat.shape[0]
+    sd = np.sqrt(np.maximum(np.diagonal(P)[:p + 2 * m], 0.0))
+    bound = (np.abs(H_pose[:, 1, :]) @ sd[:p]
+             + (np.abs(H_landmark[:, 1, :]) * sd[p:].reshape(m, 2)).sum(axis=1))
+    # A relative slack covers the rounding of the exact S_rr against this bound.
+    limit = gate * (1.0 + 1e-9) * ((bound * bound)[None, :] + R[:, None, 1, 1])
+    gap = np.abs(z[:, None, 1]) - z_hat[None, :, 1]
+    return np.flatnonzero((gap * gap <= limit).any(axis=0))
 
 
 def predicted_covariance(H_pose: np.ndarray, H_landmark: np.ndarray, P_rr: np.ndarray,
@@ -417,7 +467,8 @@ def stacked_innovation(matches: np.ndarray, R: np.ndarray, P: np.ndarray,
     q = matches.shape[0]
     rows = np.arange(q)
     idx, H = stacked_jacobian(matches[:, 1], H_pose, H_landmark)
-    PHt = P[:, idx] @ H.T
+    # P is symmetric: its touched rows are contiguous where its touched columns are strided.
+    PHt = np.ascontiguousarray((H @ P[idx]).T)
     S = H @ PHt[idx]
     S.reshape(q, 2, q, 2)[rows, :, rows, :] += R
     return idx, H, PHt, 0.5 * (S + S.T)
@@ -536,7 +587,7 @@ class Association:
         Pairs inside the gate that also pass the extent test.
     flipped : (k, m) ndarray of bool
         Pairs compared with the observation written as (α + π, −r), see
-        :func:`innovations_nearest`.
+        :func:`innovations_nearest` (False for landmarks :func:`reachable_landmarks` left out).
     rejected_extent : int
         Pairs inside the gate rejected by the extent test.
     nis : float
@@ -840,19 +891,35 @@ def associate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray,
     gate = chi2_threshold(gate_confidence, 2)
     outer = gate if exclusion_confidence is None else max(
         gate, chi2_threshold(exclusion_confidence, 2))
-    HPH = predicted_covariance(H_pose, H_landmark, *landmark_blocks(P, m))
-    v, flipped = innovations_nearest(z, z_hat)
+    # Only the landmarks some observation could be inside the outer gate of get the exact
+    # H P Hᵀ, innovations and extent test: in a large map most lines are out of reach.
+    reach = reachable_landmarks(z, R, z_hat, H_pose, H_landmark, P, outer)
+    sub = reach if reach.size < m else slice(None)
+    HPH = predicted_covariance(H_pose[sub], H_landmark[sub], *landmark_blocks(P, m, reach))
+    v_sub, flipped_sub = innovations_nearest(z, z_hat[sub])
     # vᵀS⁻¹v ≥ v_a²/S_aa for SPD S: pairs failing either bound are outside the outer gate.
-    maybe = ((v[..., 0] ** 2 <= outer * (HPH[None, :, 0, 0] + R[:, None, 0, 0]))
-             & (v[..., 1] ** 2 <= outer * (HPH[None, :, 1, 1] + R[:, None, 1, 1])))
-    ii, jj = np.nonzero(maybe)
+    maybe = ((v_sub[..., 0] ** 2 <= outer * (HPH[None, :, 0, 0] + R[:, None, 0, 0]))
+             & (v_sub[..., 1] ** 2 <= outer * (HPH[None, :, 1, 1] + R[:, None, 1, 1])))
+    if reach.size < m:
+        v = np.zeros((k, m, 2))
+        v[:, reach] = v_sub
+        flipped = np.zeros((k, m), dtype=bool)
+        flipped[:, reach] = flipped_sub
+    else:
+        v, flipped = v_sub, flipped_sub
+    ii, jj_sub = np.nonzero(maybe)
     if ii.size:
-        S = HPH[jj] + _pair_covariance(R, np.column_stack([ii, jj]), flipped)
-        vv = v[ii, jj]
-        d2[ii, jj] = mahalanobis_2x2(S, vv)
+        jj = reach[jj_sub]
+        S = HPH[jj_sub] + _pair_covariance(R, np.column_stack([ii, jj]), flipped)
+        d2[ii, jj] = mahalanobis_2x2(S, v[ii, jj])
     gated = d2 <= gate
-    extent_ok = _extent_overlap(_segments_from_laser(endpoints, *laser),
-                                np.vstack([-sin_a, cos_a]), extents, extent_gap)
+    extent_sub = _extent_overlap(_segments_from_laser(endpoints, *laser),
+                                 np.vstack([-sin_a[sub], cos_a[sub]]), extents[sub], extent_gap)
+    if reach.size < m:
+        extent_ok = np.zeros((k, m), dtype=bool)
+        extent_ok[:, reach] = extent_sub
+    else:
+        extent_ok = extent_sub
     compatible = gated & extent_ok
     rejected_extent = int(np.count_nonzero(gated & ~extent_ok))
 
