@@ -1130,7 +1130,7 @@ class EkfSlam:
             pair_a = rows[pair_i]
             d_alpha = wrap_angle(lines[pair_b, 0] - lines[pair_a, 0])
             d_r = lines[pair_b, 1] - lines[pair_a, 1]
-            sd = np.sqrt(np.clip(np.diagonal(self._P)[p:p + 2 * m], 0.0, None)).reshape(m, 2)
+            sd = np.sqrt(np.maximum(np.diagonal(self._P)[p:p + 2 * m], 0.0)).reshape(m, 2)
             bound = (sd[pair_b] + sd[pair_a]) ** 2 * gate
             inside = (d_alpha ** 2 <= bound[:, 0]) & (d_r ** 2 <= bound[:, 1])
             if cfg.duplicate_alpha > 0.0 and cfg.duplicate_r > 0.0:
