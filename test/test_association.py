@@ -172,12 +172,12 @@ def test_reach_screen_never_drops_a_landmark_inside_the_gate():
 
 
 def test_association_is_unchanged_by_far_lines_in_the_map():
-    # The same scan against a map with and without lines out of the laser's reach: same
-    # matches, d², gating and extent decisions on the near lines.
+    # The same scan against a map with and without lines out of the laser's reach (enough of
+    # them for the reach screen to run): same matches, d², gating and extent decisions.
     pose = np.array([0.5, -0.2, 0.3])
     near = np.array([[0.0, 3.0], [np.pi / 2, 2.5], [np.pi, 4.0], [-np.pi / 2, 3.5]])
     rng = np.random.default_rng(5)
-    far = np.column_stack([rng.uniform(-np.pi, np.pi, 30), rng.uniform(40.0, 90.0, 30)])
+    far = np.column_stack([rng.uniform(-np.pi, np.pi, 150), rng.uniform(40.0, 90.0, 150)])
     big = [[-100.0, -100.0], [100.0, 100.0]]
     obs = [observe(pose, near[j], big, dz=rng.normal(0, [0.01, 0.02])) for j in range(4)]
     x_near, P_near = state(pose, near, seed=2)
@@ -186,7 +186,7 @@ def test_association_is_unchanged_by_far_lines_in_the_map():
     P_all[:11, :11] = P_near
     P_all[11:, 11:] = state(pose, far, seed=3)[1][3:, 3:]
     a = run(x_near, P_near, obs, np.tile([-200.0, 200.0], (4, 1)))
-    b = run(x_all, P_all, obs, np.tile([-200.0, 200.0], (34, 1)))
+    b = run(x_all, P_all, obs, np.tile([-200.0, 200.0], (154, 1)))
     np.testing.assert_array_equal(a.matches, b.matches)
     np.testing.assert_array_equal(a.d2, b.d2[:, :4])
     assert np.isinf(b.d2[:, 4:]).all() and not b.gated[:, 4:].any()

@@ -53,6 +53,8 @@ from scipy.optimize import linear_sum_assignment
 from scipy.stats import chi2
 
 _BIG_COST = 1e12
+# Below this many landmarks the exact H P Hᵀ of all of them costs less than the reach screen.
+_SCREEN_MIN_LANDMARKS = 128
 """Assignment cost of an incompatible pair (finite, so the Hungarian solver always succeeds)."""
 
 
@@ -893,7 +895,8 @@ def associate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray,
         gate, chi2_threshold(exclusion_confidence, 2))
     # Only the landmarks some observation could be inside the outer gate of get the exact
     # H P Hᵀ, innovations and extent test: in a large map most lines are out of reach.
-    reach = reachable_landmarks(z, R, z_hat, H_pose, H_landmark, P, outer)
+    reach = (reachable_landmarks(z, R, z_hat, H_pose, H_landmark, P, outer)
+             if m >= _SCREEN_MIN_LANDMARKS else np.arange(m))
     sub = reach if reach.size < m else slice(None)
     HPH = predicted_covariance(H_pose[sub], H_landmark[sub], *landmark_blocks(P, m, reach))
     v_sub, flipped_sub = innovations_nearest(z, z_hat[sub])
