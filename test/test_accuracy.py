@@ -132,3 +132,27 @@ def test_intel_cut_map_has_few_doubled_walls(intel_cut_run):
     # overlapping lines within duplicate_alpha / duplicate_r); bounds × 1.25.
     assert len(lines) < 170
     assert pairs <= 25, pairs
+
+
+def test_mines_exp2_map_and_final_map_pass(project_root: Path, bags_dir: Path):
+    """
+    The bundled Mines exp2 bag (real wheel ticks, 682-beam laser) with config/mines.yaml.
+
+    There is no ground truth: the guards are that the final-map pass keeps track (it would be
+    dropped below REFINE_MIN_MATCHED_RATIO), and the map size and doubled-wall count.
+    """
+    values = replay.load_values(project_root / 'config' / 'mines.yaml', {})
+    config = params.build_config(values)
+    run, pipeline = replay.replay_in_process(bags_dir / 'mines_exp2', config, progress=False)
+    assert not run.errors
+    final = replay.refine_in_process(bags_dir / 'mines_exp2', config,
+                                     pipeline.filter.to_map_dict())
+    ratio = final.associations['matched'] / run.associations['matched']
+    assert ratio >= replay.REFINE_MIN_MATCHED_RATIO, ratio
+    filt = pipeline.filter
+    lines = np.asarray(filt.landmarks).reshape(-1, 2)
+    pairs = doubled_wall_pairs(lines, np.asarray(filt.extents).reshape(-1, 2))
+    # Achieved: 116 landmarks, 5 pairs (2 of them two real surfaces seen at once), final-map
+    # ratio 1.19; bounds × 1.25.
+    assert len(lines) <= 145, len(lines)
+    assert pairs <= 6, pairs
