@@ -471,6 +471,24 @@ def test_malformed_covariance_and_shapes_raise():
     assert_same(snapshot(ekf), before)
 
 
+@pytest.mark.parametrize('field, index', [('r', (2,)), ('r', (0,)), ('endpoints', (1, 1, 0))])
+def test_lines_beyond_any_laser_range_raise_and_leave_state_unchanged(field, index):
+    # A line 1e300 m away would square to inf in the gate; it is refused, not mapped.
+    ekf, truth, rng = mapped_filter()
+    before = snapshot(ekf)
+    lines = scan(truth, rng=rng)
+    arr = getattr(lines, field).astype(float)
+    arr[index] = -1e300 if index == (0,) else 1e300
+    with pytest.raises(ValueError, match='no laser sees that far'):
+        ekf.update(dataclasses.replace(lines, **{field: arr}))
+    assert_same(snapshot(ekf), before)
+    lines = scan(truth, rng=rng)
+    arr = getattr(lines, field).astype(float)
+    arr[index] = 9e5                                  # far, but within the bound
+    ekf.update(dataclasses.replace(lines, **{field: arr}))
+    assert np.all(np.isfinite(ekf.x)) and np.all(np.isfinite(ekf.P))
+
+
 # ------------------------------------------------------------------------------- maps
 
 def test_map_dict_round_trip_through_yaml():

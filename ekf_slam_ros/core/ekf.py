@@ -380,6 +380,10 @@ FULL_DUPLICATE_CHECK_PERIOD = 50
 MAX_LINE_VARIANCE = 1e6
 """Largest accepted variance (rad², m²) of an observed line; beyond it the update overflows."""
 
+MAX_LINE_DISTANCE = 1e6
+"""Largest accepted |r| and segment-end coordinate (m) of an observed line: no laser sees
+farther, and the squares of larger values overflow in the gate."""
+
 
 def _validate_lines(lines: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """
@@ -405,6 +409,12 @@ def _validate_lines(lines: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     if not np.isfinite(np.concatenate((alpha, r, cov.reshape(-1), endpoints.reshape(-1)))).all():
         for name, arr in (('alpha', alpha), ('r', r), ('cov', cov), ('endpoints', endpoints)):
             _finite_or_raise(f'lines.{name}', arr)
+    far = (np.abs(r) > MAX_LINE_DISTANCE) | (
+        np.abs(endpoints).reshape(-1, 4).max(axis=1, initial=0.0) > MAX_LINE_DISTANCE)
+    if far.any():
+        i = int(np.flatnonzero(far)[0])
+        raise ValueError(f'lines[{i}] lies beyond {MAX_LINE_DISTANCE:g} m (r {r[i]!r}, '
+                         f'endpoints {endpoints[i].tolist()!r}): no laser sees that far')
     if not (n_points >= 0).all():       # NaN fails the comparison too
         raise ValueError(f'lines.n_points must be >= 0, got {n_points.tolist()!r}')
     c00 = cov[:, 0, 0]
