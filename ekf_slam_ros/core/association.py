@@ -53,9 +53,11 @@ from scipy.optimize import linear_sum_assignment
 from scipy.stats import chi2
 
 _BIG_COST = 1e12
-# Below this many landmarks the exact H P Hᵀ of all of them costs less than the reach screen.
-_SCREEN_MIN_LANDMARKS = 128
 """Assignment cost of an incompatible pair (finite, so the Hungarian solver always succeeds)."""
+
+_SCREEN_MIN_LANDMARKS = 128
+"""From this many landmarks on, :func:`reachable_landmarks` runs before the exact H P Hᵀ
+(below it, the exact products of all landmarks cost less than the screen)."""
 
 
 @lru_cache(maxsize=256)
@@ -231,6 +233,15 @@ def reachable_landmarks(z: np.ndarray, R: np.ndarray, z_hat: np.ndarray, H_pose:
     limit = gate * (1.0 + 1e-9) * ((bound * bound)[None, :] + R[:, None, 1, 1])
     gap = np.abs(z[:, None, 1]) - z_hat[None, :, 1]
     return np.flatnonzero((gap * gap <= limit).any(axis=0))
+
+
+def _on_all_landmarks(values: np.ndarray, reach: np.ndarray, m: int) -> np.ndarray:
+    """Spread (k, w, ...) values of the landmarks ``reach`` to (k, m, ...), zero elsewhere."""
+    if reach.shape[0] == m:
+        return values
+    out = np.zeros((values.shape[0], m) + values.shape[2:], dtype=values.dtype)
+    out[:, reach] = values
+    return out
 
 
 def predicted_covariance(H_pose: np.ndarray, H_landmark: np.ndarray, P_rr: np.ndarray,
@@ -903,26 +914,18 @@ def associate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray,
     # vᵀS⁻¹v ≥ v_a²/S_aa for SPD S: pairs failing either bound are outside the outer gate.
     maybe = ((v_sub[..., 0] ** 2 <= outer * (HPH[None, :, 0, 0] + R[:, None, 0, 0]))
              & (v_sub[..., 1] ** 2 <= outer * (HPH[None, :, 1, 1] + R[:, None, 1, 1])))
-    if reach.size < m:
-        v = np.zeros((k, m, 2))
-        v[:, reach] = v_sub
-        flipped = np.zeros((k, m), dtype=bool)
-        flipped[:, reach] = flipped_sub
-    else:
-        v, flipped = v_sub, flipped_sub
+    v = _on_all_landmarks(v_sub, reach, m)
+    flipped = _on_all_landmarks(flipped_sub, reach, m)
     ii, jj_sub = np.nonzero(maybe)
     if ii.size:
         jj = reach[jj_sub]
         S = HPH[jj_sub] + _pair_covariance(R, np.column_stack([ii, jj]), flipped)
         d2[ii, jj] = mahalanobis_2x2(S, v[ii, jj])
     gated = d2 <= gate
-    extent_sub = _extent_overlap(_segments_from_laser(endpoints, *laser),
-                                 np.vstack([-sin_a[sub], cos_a[sub]]), extents[sub], extent_gap)
-    if reach.size < m:
-        extent_ok = np.zeros((k, m), dtype=bool)
-        extent_ok[:, reach] = extent_sub
-    else:
-        extent_ok = extent_sub
+    extent_ok = _on_all_landmarks(
+        _extent_overlap(_segments_from_laser(endpoints, *laser),
+                        np.vstack([-sin_a[sub], cos_a[sub]]), extents[sub], extent_gap),
+        reach, m)
     compatible = gated & extent_ok
     rejected_extent = int(np.count_nonzero(gated & ~extent_ok))
 
