@@ -34,6 +34,8 @@ ekf_slam:
     max_wheel_speed: 5.0
     # A stamp at most this much older than the newest is processed at the newest time; older resets the filter (clock jumped back), unless the newest was an isolated far-future outlier. [s] (default: 1.0)
     max_stamp_regression: 1.0
+    # When a scan was taken relative to its header stamp (negative: before). Scans are processed and their poses stamped at stamp + offset; for drivers that stamp a scan when it is read out. [s] (default: 0.0)
+    scan_time_offset: 0.0
     # Laser position along the robot x axis. [m] (default: 0.0)
     laser_x: 0.0
     # Laser position along the robot y axis. [m] (default: 0.0)

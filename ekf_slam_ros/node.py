@@ -10,8 +10,9 @@ Subscribed: ``scan_topic`` (sensor_msgs/LaserScan, sensor-data QoS) and, per
 ``control_source``, ``joint_states_topic`` (sensor_msgs/JointState) or ``odom_topic``
 (nav_msgs/Odometry).
 
-Published (stamped with the scan time): ``~/pose`` (PoseWithCovarianceStamped, map frame),
-``~/odometry`` (nav_msgs/Odometry, map → base frame), ``~/path`` (nav_msgs/Path),
+Published (stamped with the time the scan was taken, its stamp + ``scan_time_offset``):
+``~/pose`` (PoseWithCovarianceStamped, map frame), ``~/odometry`` (nav_msgs/Odometry,
+map → base frame), ``~/path`` (nav_msgs/Path),
 ``~/scan_lines`` (MarkerArray, laser frame), ``~/landmarks`` (MarkerArray, every
 ``landmarks_publish_period``), ``~/state`` (Float64MultiArray, every ``state_publish_period``,
 layout in :func:`ekf_slam_ros.adapters.state_msg`), ``/diagnostics`` (every

@@ -19,7 +19,7 @@ from typing import Any
 
 from ekf_slam_ros.core.ekf import EkfConfig
 from ekf_slam_ros.core.lines import LineExtractionConfig
-from ekf_slam_ros.core.pipeline import CONTROL_SOURCES, SlamConfig
+from ekf_slam_ros.core.pipeline import CONTROL_SOURCES, MAX_SCAN_TIME_OFFSET, SlamConfig
 import yaml
 
 NODE_NAME = 'ekf_slam'
@@ -162,6 +162,10 @@ PARAMETERS: tuple[Param, ...] = (
        'this much older than the newest is processed at the newest time; older resets the '
        'filter (clock jumped back), unless the newest was an isolated far-future outlier.',
        'slam.max_stamp_regression', minimum=1e-6),
+    _p('scan_time_offset', float, SlamConfig.scan_time_offset, 's', 'When a scan was taken '
+       'relative to its header stamp (negative: before). Scans are processed and their poses '
+       'stamped at stamp + offset; for drivers that stamp a scan when it is read out.',
+       'slam.scan_time_offset', minimum=-MAX_SCAN_TIME_OFFSET, maximum=MAX_SCAN_TIME_OFFSET),
     _p('laser_x', float, 0.0, 'm', 'Laser position along the robot x axis.',
        'ekf.laser_mount[0]'),
     _p('laser_y', float, 0.0, 'm', 'Laser position along the robot y axis.',

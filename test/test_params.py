@@ -67,6 +67,8 @@ def test_dataset_configs_load_and_build(project_root):
     ('motion_noise_k', float('nan'), 'motion_noise_k'),
     ('publish_tf', 'yes', 'publish_tf'),
     ('path_max_length', 2.5, 'path_max_length'),
+    ('scan_time_offset', 1.5, 'scan_time_offset'),
+    ('scan_time_offset', float('nan'), 'scan_time_offset'),
     ('no_such_parameter', 1, 'no_such_parameter'),
 ])
 def test_invalid_values_name_the_parameter(name, value, words):

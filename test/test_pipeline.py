@@ -188,6 +188,41 @@ def test_malformed_scans_are_skipped_and_counted(change, kind):
     assert pipe.process_scan(_scan(2.5)) is not None
 
 
+def _turning_wheels(pipe: SlamPipeline, t0: float, t1: float, rate_rad: float) -> None:
+    """Feed wheel angles of a robot turning in place at ``rate_rad`` rad/s from t0 to t1."""
+    for t in np.arange(t0, t1 + 1e-9, 0.01):
+        travel = 0.5 * SEPARATION * rate_rad * (t - t0)          # each wheel, m
+        pipe.add_wheel_positions(float(t), -travel / WHEEL_RADIUS, travel / WHEEL_RADIUS)
+
+
+def test_scan_time_offset_processes_the_scan_when_it_was_taken():
+    """With scan_time_offset the control is integrated to stamp + offset, and so stamped."""
+    rate = 1.0                                                       # rad/s
+    results = {}
+    for offset in (0.0, -0.067, 0.05):
+        pipe = SlamPipeline(_config(scan_time_offset=offset))
+        _turning_wheels(pipe, 1.0, 3.0, rate)
+        first = pipe.process_scan(_scan(1.5, ranges=np.full(360, np.inf)))
+        second = pipe.process_scan(_scan(2.5, ranges=np.full(360, np.inf)))
+        assert first is not None and second is not None
+        assert first.stamp == pytest.approx(1.5 + offset)
+        assert second.stamp == pytest.approx(2.5 + offset)
+        # Turning in place from t = 1: the heading at the time the scan was taken.
+        assert second.odom_pose[2] == pytest.approx(rate * (1.5 + offset), abs=1e-9)
+        assert second.pose[2] == pytest.approx(rate * (1.5 + offset), abs=1e-9)
+        results[offset] = second
+    assert not pipe.skipped
+    # 67 ms at 1 rad/s is 3.8°: what a stamp that late costs when it is not corrected.
+    assert results[0.0].pose[2] - results[-0.067].pose[2] == pytest.approx(0.067, abs=1e-9)
+
+
+@pytest.mark.parametrize('offset', [math.nan, math.inf, 1.5, -1.01])
+def test_scan_time_offset_out_of_bounds_is_refused(offset):
+    """An offset that is not a latency (not finite, or beyond ±1 s) is a configuration error."""
+    with pytest.raises(ValueError, match='scan_time_offset'):
+        _config(scan_time_offset=offset)
+
+
 def test_all_no_return_scan_is_processed_with_no_lines():
     """A scan with only NaN/inf is a valid scan that sees nothing."""
     pipe = SlamPipeline(_config())

@@ -22,7 +22,7 @@ node logs through rclpy, the replay through :mod:`logging`).
 from __future__ import annotations
 
 from collections import Counter, deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import math
 import time
 
@@ -34,6 +34,10 @@ import numpy as np
 
 CONTROL_SOURCES = ('joint_states', 'odom')
 """Accepted values of :attr:`SlamConfig.control_source`."""
+
+
+MAX_SCAN_TIME_OFFSET = 1.0
+"""Largest |scan_time_offset| (s): beyond, the scan and control clocks disagree, not a latency."""
 
 
 @dataclass(frozen=True)
@@ -62,6 +66,12 @@ class SlamConfig:
         newest was an outlier, which is dropped with a ``stamp_outlier`` warning.
     laser_frame : str
         Expected frame_id of the scans; '' accepts any. Another frame gives a warning.
+    scan_time_offset : float
+        When a scan was taken (s) relative to its header stamp; negative: before it. The
+        scan is processed, and its pose stamped, at stamp + offset. A driver that stamps a
+        scan when it has been read out, not when it was taken, needs it: the odometry at the
+        stamp then has the robot further on, by its rotation rate times the lag. |offset| ≤
+        MAX_SCAN_TIME_OFFSET.
 
     """
 
@@ -72,12 +82,17 @@ class SlamConfig:
     max_wheel_speed: float = 5.0
     max_stamp_regression: float = 1.0
     laser_frame: str = ''
+    scan_time_offset: float = 0.0
 
     def __post_init__(self) -> None:
         """Validate the values, naming the bad one."""
         if self.control_source not in CONTROL_SOURCES:
             raise ValueError(f'control_source must be one of {CONTROL_SOURCES}, '
                              f'got {self.control_source!r}')
+        if not (math.isfinite(self.scan_time_offset)
+                and abs(self.scan_time_offset) <= MAX_SCAN_TIME_OFFSET):
+            raise ValueError(f'scan_time_offset must be a finite number within '
+                             f'±{MAX_SCAN_TIME_OFFSET} s, got {self.scan_time_offset!r}')
         for name in ('wheel_radius', 'max_wheel_speed', 'max_stamp_regression'):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
@@ -92,7 +107,7 @@ class ScanInput:
     Attributes
     ----------
     stamp : float
-        Acquisition time (s).
+        Header stamp (s); the scan was taken at stamp + ``SlamConfig.scan_time_offset``.
     ranges : (n,) ndarray
         Ranges (m) in beam order; NaN, ±inf and out-of-limit values are no returns.
     angle_min : float
@@ -136,7 +151,8 @@ class ScanResult:
     Attributes
     ----------
     stamp : float
-        The scan's own stamp (s), as received.
+        The time (s) the pose is at: the scan's stamp plus ``SlamConfig.scan_time_offset``
+        (the stamp as received when the offset is 0).
     pose : (3,) ndarray
         Robot [x m, y m, θ rad] in the map frame after the update.
     pose_cov : (3, 3) ndarray
@@ -625,6 +641,9 @@ class SlamPipeline:
             self._skip_scan('scan_bad_stamp', f'scan stamp {stamp!r} is not a positive time; '
                             'scan skipped')
             return None
+        if self.config.scan_time_offset:
+            # From here on the scan is at the time it was taken.
+            scan = replace(scan, stamp=stamp + self.config.scan_time_offset)
         problem = self._validate_scan(scan)
         if problem is not None:
             self._skip_scan('scan_malformed', f'scan skipped: {problem}')
