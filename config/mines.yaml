@@ -14,4 +14,9 @@ ekf_slam:
     # instead of 199.
     ekf.line_noise_alpha: 0.01  # rad, added to every observed line's angle
     ekf.line_noise_r: 0.03      # m, added to every observed line's distance
+    # The logs stamp a scan after it was taken: at offset 0 the matched lines' angle
+    # innovations follow the rotation rate (+1.6° on average above 0.6 rad/s on exp2, as if
+    # taken 38 ms before the stamp). -0.067 s, the 240° sweep of the 10 Hz URG, halves that
+    # and keeps both runs' final-map passes (exp1's was lost at 0).
+    scan_time_offset: -0.067    # s
     laser_frame: 'laser'

@@ -1,12 +1,13 @@
 # Copyright 2026 The ekf_slam_ros authors
 # SPDX-License-Identifier: Apache-2.0
-"""Accuracy on real data: the Intel Lab cut scored with the Kümmerle et al. relation metric."""
+"""Accuracy on real data: the Intel Lab cut (Kümmerle et al. relations) and Mines exp2."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from ekf_slam_ros import evaluation, params, replay
+from ekf_slam_ros.core.measurement import laser_pose, predict_observations
 from ekf_slam_ros.core.motion import wrap_angle
 from ekf_slam_ros.datasets import read_relations
 import numpy as np
@@ -134,17 +135,31 @@ def test_intel_cut_map_has_few_doubled_walls(intel_cut_run):
     assert pairs <= 25, pairs
 
 
-def test_mines_exp2_map_and_final_map_pass(project_root: Path, bags_dir: Path):
+def _mines_exp2(project_root: Path, bags_dir: Path, **overrides):
+    """Replay the bundled Mines exp2 bag with config/mines.yaml; (run, pipeline, results)."""
+    values = replay.load_values(project_root / 'config' / 'mines.yaml', overrides)
+    config = params.build_config(values)
+    results = []
+    run, pipeline = replay.replay_in_process(bags_dir / 'mines_exp2', config, progress=False,
+                                             on_result=results.append)
+    assert not run.errors
+    return config, run, pipeline, results
+
+
+@pytest.fixture(scope='module')
+def mines_exp2_run(project_root: Path, bags_dir: Path):
+    """Replay the bundled Mines exp2 bag with config/mines.yaml, unchanged."""
+    return _mines_exp2(project_root, bags_dir)
+
+
+def test_mines_exp2_map_and_final_map_pass(bags_dir: Path, mines_exp2_run):
     """
     The bundled Mines exp2 bag (real wheel ticks, 682-beam laser) with config/mines.yaml.
 
     There is no ground truth: the guards are that the final-map pass keeps track (it would be
     dropped below REFINE_MIN_MATCHED_RATIO), and the map size and doubled-wall count.
     """
-    values = replay.load_values(project_root / 'config' / 'mines.yaml', {})
-    config = params.build_config(values)
-    run, pipeline = replay.replay_in_process(bags_dir / 'mines_exp2', config, progress=False)
-    assert not run.errors
+    config, run, pipeline, _ = mines_exp2_run
     final = replay.refine_in_process(bags_dir / 'mines_exp2', config,
                                      pipeline.filter.to_map_dict())
     ratio = final.associations['matched'] / run.associations['matched']
@@ -152,7 +167,54 @@ def test_mines_exp2_map_and_final_map_pass(project_root: Path, bags_dir: Path):
     filt = pipeline.filter
     lines = np.asarray(filt.landmarks).reshape(-1, 2)
     pairs = doubled_wall_pairs(lines, np.asarray(filt.extents).reshape(-1, 2))
-    # Achieved: 116 landmarks, 5 pairs (2 of them two real surfaces seen at once), final-map
-    # ratio 1.19; bounds × 1.25.
-    assert len(lines) <= 145, len(lines)
+    # Achieved: 113 landmarks, 5 pairs, final-map ratio 1.17; bounds × 1.25.
+    assert len(lines) <= 141, len(lines)
     assert pairs <= 6, pairs
+
+
+def turn_angle_bias(config, pipeline, results, min_rate: float = 0.6) -> float:
+    """
+    Mean angle residual (rad) of matched lines, signed by the turn, while turning fast.
+
+    For every scan turning faster than min_rate (rad/s, from the dead reckoning), each matched
+    line's observed α minus the α its final-map landmark predicts from the scan's pose, times
+    the sign of the rotation rate. A scan processed at the wrong time is seen rotated by the
+    rate times the lag: this is then far from 0.
+    """
+    filt = pipeline.filter
+    row = {int(i): k for k, i in enumerate(filt.landmark_ids)}
+    landmarks = np.asarray(filt.landmarks).reshape(-1, 2)
+    stamps = np.array([r.stamp for r in results])
+    rate = np.gradient(np.unwrap([r.odom_pose[2] for r in results]), stamps)
+    mount = np.asarray(config.slam.ekf.laser_mount, dtype=float)
+    residuals = []
+    for result, w in zip(results, rate):
+        if abs(w) < min_rate:
+            continue
+        for obs, lm in result.report.matched:
+            if lm not in row:
+                continue                    # fused into another landmark since
+            line = landmarks[row[lm]][None]
+            z_hat, _ = predict_observations(laser_pose(result.pose, mount), line,
+                                            np.cos(line[:, 0]), np.sin(line[:, 0]))
+            residuals.append(wrap_angle(result.lines.alpha[obs] - z_hat[0, 0]) * np.sign(w))
+    assert len(residuals) > 100, len(residuals)
+    return float(np.mean(residuals))
+
+
+def test_mines_scan_time_offset_removes_most_of_the_turn_bias(project_root: Path,
+                                                              bags_dir: Path, mines_exp2_run):
+    """
+    The Mines logs stamp a scan after it was taken: config/mines.yaml's offset corrects that.
+
+    At offset 0 the matched lines of fast turns are seen rotated with the turn; the offset
+    removes most of it.
+    """
+    config, _, pipeline, results = mines_exp2_run
+    assert config.slam.scan_time_offset < 0.0
+    config0, _, pipeline0, results0 = _mines_exp2(project_root, bags_dir, scan_time_offset=0.0)
+    biased = turn_angle_bias(config0, pipeline0, results0)
+    corrected = turn_angle_bias(config, pipeline, results)
+    # Achieved: 1.39° at offset 0, 0.63° with mines.yaml's -0.067 s (ratio 0.45).
+    assert biased > np.radians(1.0), np.degrees(biased)
+    assert abs(corrected) < 0.6 * biased, (np.degrees(corrected), np.degrees(biased))
