@@ -216,6 +216,19 @@ def test_scan_time_offset_processes_the_scan_when_it_was_taken():
     assert results[0.0].pose[2] - results[-0.067].pose[2] == pytest.approx(0.067, abs=1e-9)
 
 
+def test_scan_time_offset_decides_whether_a_scan_waits_for_control():
+    """A scan waits for control up to the time it was taken, not up to its late stamp."""
+    for offset, waits in ((0.0, True), (-0.067, False)):
+        pipe = SlamPipeline(_config(scan_time_offset=offset))
+        _turning_wheels(pipe, 1.0, 2.0, 1.0)
+        assert pipe.process_scan(_scan(1.5, ranges=np.full(360, np.inf))) is not None
+        # Control has reached 2.0 s: a scan stamped 2.05 s was taken at 1.983 s.
+        result = pipe.process_scan(_scan(2.05, ranges=np.full(360, np.inf)))
+        assert (result is None) == waits
+        if not waits:
+            assert result.odom_pose[2] == pytest.approx(2.05 - 0.067 - 1.0, abs=1e-9)
+
+
 @pytest.mark.parametrize('offset', [math.nan, math.inf, 1.5, -1.01])
 def test_scan_time_offset_out_of_bounds_is_refused(offset):
     """An offset that is not a latency (not finite, or beyond ±1 s) is a configuration error."""

@@ -643,7 +643,8 @@ class SlamPipeline:
             return None
         if self.config.scan_time_offset:
             # From here on the scan is at the time it was taken.
-            scan = replace(scan, stamp=stamp + self.config.scan_time_offset)
+            stamp += self.config.scan_time_offset
+            scan = replace(scan, stamp=stamp)
         problem = self._validate_scan(scan)
         if problem is not None:
             self._skip_scan('scan_malformed', f'scan skipped: {problem}')
