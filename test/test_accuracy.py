@@ -122,6 +122,26 @@ def doubled_wall_pairs(lines: np.ndarray, extents: np.ndarray) -> int:
     return count
 
 
+def axis_aligned_share(lines: np.ndarray, extents: np.ndarray, *, min_length: float = 1.0,
+                       tolerance_deg: float = 3.0) -> float:
+    """
+    Share of the mapped wall length within tolerance_deg of a building's two right-angled axes.
+
+    From (m, 2) lines [α rad, r m] and (m, 2) extents; only lines longer than min_length (m)
+    count, and the axes are the pair (θ, θ + 90°) that collects the most length. A map turned
+    in one part (a corridor drawn at an angle) scores low even without doubled walls.
+    """
+    length = extents[:, 1] - extents[:, 0]
+    keep = length > min_length
+    alpha, length = np.mod(lines[keep, 0], np.pi / 2), length[keep]
+    tolerance = np.radians(tolerance_deg)
+    best = 0.0
+    for axis in np.radians(np.arange(0.0, 90.0, 0.5)):
+        off = np.abs(np.mod(alpha - axis + np.pi / 4, np.pi / 2) - np.pi / 4)
+        best = max(best, float(length[off < tolerance].sum()))
+    return best / float(length.sum())
+
+
 def test_intel_cut_map_has_few_doubled_walls(intel_cut_run):
     """Few landmark pairs are one wall mapped twice (near-parallel, near-coincident, overlap)."""
     _, pipeline, _, _ = intel_cut_run
@@ -157,7 +177,8 @@ def test_mines_exp2_map_and_final_map_pass(bags_dir: Path, mines_exp2_run):
     The bundled Mines exp2 bag (real wheel ticks, 682-beam laser) with config/mines.yaml.
 
     There is no ground truth: the guards are that the final-map pass keeps track (it would be
-    dropped below REFINE_MIN_MATCHED_RATIO), and the map size and doubled-wall count.
+    dropped below REFINE_MIN_MATCHED_RATIO), the map size, the doubled-wall count and how much
+    of the walls lie along the building's two right-angled axes.
     """
     config, run, pipeline, _ = mines_exp2_run
     final = replay.refine_in_process(bags_dir / 'mines_exp2', config,
@@ -167,9 +188,14 @@ def test_mines_exp2_map_and_final_map_pass(bags_dir: Path, mines_exp2_run):
     filt = pipeline.filter
     lines = np.asarray(filt.landmarks).reshape(-1, 2)
     pairs = doubled_wall_pairs(lines, np.asarray(filt.extents).reshape(-1, 2))
-    # Achieved: 113 landmarks, 5 pairs, final-map ratio 1.17; bounds × 1.25.
+    extents = np.asarray(filt.extents).reshape(-1, 2)
+    share = axis_aligned_share(lines, extents)
+    # Achieved: 113 landmarks, 5 pairs, final-map ratio 1.17, and 0.46 of the length of walls
+    # over 1 m within 3° of the building's axes (0.37 before the scan time offset, 0.21-0.27 in
+    # runs whose corridors came out turned); bounds × 1.25 and / 1.2.
     assert len(lines) <= 141, len(lines)
     assert pairs <= 6, pairs
+    assert share >= 0.38, share
 
 
 def turn_angle_bias(config, pipeline, results, min_rate: float = 0.6) -> float:
