@@ -187,8 +187,8 @@ def test_mines_exp2_map_and_final_map_pass(bags_dir: Path, mines_exp2_run):
     assert ratio >= replay.REFINE_MIN_MATCHED_RATIO, ratio
     filt = pipeline.filter
     lines = np.asarray(filt.landmarks).reshape(-1, 2)
-    pairs = doubled_wall_pairs(lines, np.asarray(filt.extents).reshape(-1, 2))
     extents = np.asarray(filt.extents).reshape(-1, 2)
+    pairs = doubled_wall_pairs(lines, extents)
     share = axis_aligned_share(lines, extents)
     # Achieved: 113 landmarks, 5 pairs, final-map ratio 1.17, and 0.46 of the length of walls
     # over 1 m within 3° of the building's axes (0.37 before the scan time offset, 0.21-0.27 in

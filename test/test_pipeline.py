@@ -34,12 +34,18 @@ def _scan(stamp: float, pose=(0.0, 0.0, 0.0), **kw) -> ScanInput:
     return ScanInput(**base)
 
 
-def _straight_wheels(pipe: SlamPipeline, t0: float, t1: float, speed: float,
-                     rate: float = 100.0) -> None:
-    """Feed wheel angles of a robot driving straight at ``speed`` m/s from t0 to t1."""
+def _straight_wheels(pipe: SlamPipeline, t0: float, t1: float, speed: float = 0.0,
+                     rate: float = 100.0, *, turn_rate: float = 0.0) -> None:
+    """
+    Feed wheel angles from t0 to t1 of a robot at ``speed`` m/s, turning at ``turn_rate`` rad/s.
+
+    Straight by default; speed 0 with a turn rate turns it in place.
+    """
     for t in np.arange(t0, t1 + 1e-9, 1.0 / rate):
-        angle = speed * (t - t0) / WHEEL_RADIUS
-        pipe.add_wheel_positions(float(t), angle, angle)
+        centre = speed * (t - t0)
+        half = 0.5 * SEPARATION * turn_rate * (t - t0)              # each wheel, m
+        pipe.add_wheel_positions(float(t), (centre - half) / WHEEL_RADIUS,
+                                 (centre + half) / WHEEL_RADIUS)
 
 
 def test_scan_sees_the_pose_interpolated_at_its_own_stamp():
@@ -188,20 +194,13 @@ def test_malformed_scans_are_skipped_and_counted(change, kind):
     assert pipe.process_scan(_scan(2.5)) is not None
 
 
-def _turning_wheels(pipe: SlamPipeline, t0: float, t1: float, rate_rad: float) -> None:
-    """Feed wheel angles of a robot turning in place at ``rate_rad`` rad/s from t0 to t1."""
-    for t in np.arange(t0, t1 + 1e-9, 0.01):
-        travel = 0.5 * SEPARATION * rate_rad * (t - t0)          # each wheel, m
-        pipe.add_wheel_positions(float(t), -travel / WHEEL_RADIUS, travel / WHEEL_RADIUS)
-
-
 def test_scan_time_offset_processes_the_scan_when_it_was_taken():
     """With scan_time_offset the control is integrated to stamp + offset, and so stamped."""
     rate = 1.0                                                       # rad/s
     results = {}
     for offset in (0.0, -0.067, 0.05):
         pipe = SlamPipeline(_config(scan_time_offset=offset))
-        _turning_wheels(pipe, 1.0, 3.0, rate)
+        _straight_wheels(pipe, 1.0, 3.0, turn_rate=rate)
         first = pipe.process_scan(_scan(1.5, ranges=np.full(360, np.inf)))
         second = pipe.process_scan(_scan(2.5, ranges=np.full(360, np.inf)))
         assert first is not None and second is not None
@@ -220,7 +219,7 @@ def test_scan_time_offset_decides_whether_a_scan_waits_for_control():
     """A scan waits for control up to the time it was taken, not up to its late stamp."""
     for offset, waits in ((0.0, True), (-0.067, False)):
         pipe = SlamPipeline(_config(scan_time_offset=offset))
-        _turning_wheels(pipe, 1.0, 2.0, 1.0)
+        _straight_wheels(pipe, 1.0, 2.0, turn_rate=1.0)
         assert pipe.process_scan(_scan(1.5, ranges=np.full(360, np.inf))) is not None
         # Control has reached 2.0 s: a scan stamped 2.05 s was taken at 1.983 s.
         result = pipe.process_scan(_scan(2.05, ranges=np.full(360, np.inf)))

@@ -494,16 +494,10 @@ def gain_parts(matches: np.ndarray, v: np.ndarray, R: np.ndarray, P: np.ndarray,
 
     Parameters
     ----------
-    matches : (q, 2) ndarray of int
-        [observation, landmark] pairs.
+    matches, R, P, H_pose, H_landmark
+        As for :func:`stacked_innovation`.
     v : (q, 2) ndarray
-        Their innovations [rad, m].
-    R : (q, 2, 2) ndarray
-        Their observation covariances, in the innovations' form.
-    P : (n, n) ndarray
-        State covariance.
-    H_pose, H_landmark : ndarray
-        Per-landmark Jacobians, as for :func:`stacked_jacobian`.
+        The matches' innovations [rad, m].
 
     Returns
     -------
