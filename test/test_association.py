@@ -7,7 +7,7 @@ from __future__ import annotations
 from ekf_slam_ros.core.association import (
     associate, chi2_threshold, extent_compatibility, innovations, innovations_nearest,
     landmark_blocks, mahalanobis_2x2, predicted_covariance, reachable_landmarks, segments_to_map,
-    solve_spd)
+    solve_spd, spd_gain)
 from ekf_slam_ros.core.measurement import predict_lines
 from ekf_slam_ros.core.motion import wrap_angle
 import numpy as np
@@ -116,6 +116,21 @@ def test_gain_solve_falls_back_to_lu_when_cholesky_fails():
                                rtol=1e-12)
     with pytest.raises(np.linalg.LinAlgError):
         solve_spd(np.zeros((3, 3)), B)
+
+
+def test_spd_gain_matches_a_solve_in_either_layout_and_falls_back_to_lu():
+    rng = np.random.default_rng(3)
+    PHt = rng.normal(size=(40, 3))
+    v = rng.normal(size=3)
+    spd = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 0.5], [0.0, 0.5, 2.0]])
+    indefinite = np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    for S in (spd, indefinite):
+        for layout in (PHt, np.asfortranarray(PHt)):
+            K, weighted = spd_gain(S, layout, v)
+            np.testing.assert_allclose(K, np.linalg.solve(S.T, PHt.T).T, rtol=1e-12)
+            np.testing.assert_allclose(weighted, np.linalg.solve(S, v), rtol=1e-12)
+    with pytest.raises(np.linalg.LinAlgError):
+        spd_gain(np.zeros((3, 3)), PHt, v)
 
 
 def test_sparse_blocks_match_dense_H_P_Ht():
@@ -258,7 +273,9 @@ def test_joint_test_from_the_update_products_agrees_with_jcbb():
     np.testing.assert_allclose(prepared.gain.S, S, rtol=1e-10)
     np.testing.assert_allclose(prepared.gain.PHt, P @ H.T, rtol=1e-10, atol=1e-15)
     K = np.linalg.solve(S, (P @ H.T).T).T
-    np.testing.assert_allclose(prepared.gain.solution[:, :-1].T, K, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(prepared.gain.K, K, rtol=1e-8, atol=1e-12)
+    v = np.concatenate([prepared.matched_v[i] for i in range(3)])
+    np.testing.assert_allclose(prepared.gain.weighted, np.linalg.solve(S, v), rtol=1e-8)
 
 
 def test_jointly_incompatible_full_hypothesis_falls_back_to_the_search():

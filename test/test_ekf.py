@@ -706,10 +706,10 @@ def test_in_place_product_and_tiled_symmetrisation():
     n = 301
     X = rng.normal(size=(n, n))
     P = X @ X.T
-    A, Bm = rng.normal(size=(n, 8)), rng.normal(size=(n, 8))
-    expected = P - A @ Bm.T
+    At, Bt = rng.normal(size=(8, n)), rng.normal(size=(8, n))
+    expected = P - At.T @ Bt
     work = P.copy()
-    _subtract_product(work, A, Bm)
+    _subtract_product(work, At, Bt)
     np.testing.assert_allclose(work, expected, rtol=1e-12, atol=1e-10)
     asym = rng.normal(size=(n, n))
     sym = asym.copy()

@@ -48,7 +48,8 @@ from functools import lru_cache
 from ekf_slam_ros.core.measurement import laser_pose, line_jacobians, predict_observations
 from ekf_slam_ros.core.motion import POSE_DIM, wrap_angle
 import numpy as np
-from scipy.linalg.lapack import dposv, dtrtrs
+from scipy.linalg.blas import dtrsm
+from scipy.linalg.lapack import dposv, dpotrf, dpotrs, dtrtrs
 from scipy.optimize import linear_sum_assignment
 from scipy.stats import chi2
 
@@ -423,6 +424,9 @@ class GainParts:
     """
     The stacked update's products for a set of matches, shared by the joint test and the update.
 
+    The n-long arrays are Fortran-ordered (n, 2q), i.e. their transposes are C-contiguous rows
+    of the state: that is the layout in which BLAS takes them without a copy.
+
     Attributes
     ----------
     idx : (3 + 2q,) ndarray of int
@@ -433,8 +437,10 @@ class GainParts:
         P Hᵀ over the whole state.
     S : (2q, 2q) ndarray
         H P Hᵀ + R, exactly symmetric.
-    solution : (2q, n + 1) ndarray
-        S⁻¹ [(P Hᵀ)ᵀ, v]: the transposed gain Kᵀ and S⁻¹ v.
+    K : (n, 2q) ndarray
+        The gain P Hᵀ S⁻¹.
+    weighted : (2q,) ndarray
+        S⁻¹ v.
     nis : float
         vᵀ S⁻¹ v, the joint squared Mahalanobis distance.
 
@@ -444,7 +450,8 @@ class GainParts:
     H: np.ndarray
     PHt: np.ndarray
     S: np.ndarray
-    solution: np.ndarray
+    K: np.ndarray
+    weighted: np.ndarray
     nis: float
 
 
@@ -472,7 +479,7 @@ def stacked_innovation(matches: np.ndarray, R: np.ndarray, P: np.ndarray,
     H : (2q, 3 + 2q) ndarray
         Stacked Jacobian on those entries.
     PHt : (n, 2q) ndarray
-        P Hᵀ over the whole state.
+        P Hᵀ over the whole state, Fortran-ordered (its transpose H P is C-contiguous).
     S : (2q, 2q) ndarray
         H P Hᵀ + R, exactly symmetric.
 
@@ -480,8 +487,9 @@ def stacked_innovation(matches: np.ndarray, R: np.ndarray, P: np.ndarray,
     q = matches.shape[0]
     rows = np.arange(q)
     idx, H = stacked_jacobian(matches[:, 1], H_pose, H_landmark)
-    # P is symmetric: its touched rows are contiguous where its touched columns are strided.
-    PHt = np.ascontiguousarray((H @ P[idx]).T)
+    # P is symmetric: its touched rows are contiguous where its touched columns are strided,
+    # and H P = (P Hᵀ)ᵀ is formed in the layout BLAS reads without a copy.
+    PHt = (H @ P[idx]).T
     S = H @ PHt[idx]
     S.reshape(q, 2, q, 2)[rows, :, rows, :] += R
     return idx, H, PHt, 0.5 * (S + S.T)
@@ -490,7 +498,10 @@ def stacked_innovation(matches: np.ndarray, R: np.ndarray, P: np.ndarray,
 def gain_parts(matches: np.ndarray, v: np.ndarray, R: np.ndarray, P: np.ndarray,
                H_pose: np.ndarray, H_landmark: np.ndarray) -> GainParts:
     """
-    Stacked P Hᵀ, S = H P Hᵀ + R and S⁻¹ [(P Hᵀ)ᵀ, v] of q matches (seed §4), O(n q²).
+    Stacked P Hᵀ, S = H P Hᵀ + R, the gain K = P Hᵀ S⁻¹ and S⁻¹ v of q matches (seed §4).
+
+    O(n q²). K comes from the Cholesky factor S = UᵀU by two triangular solves on P Hᵀ as it
+    lies in memory (BLAS trsm, no transposed copy of the n × 2q block).
 
     Parameters
     ----------
@@ -507,9 +518,44 @@ def gain_parts(matches: np.ndarray, v: np.ndarray, R: np.ndarray, P: np.ndarray,
     """
     idx, H, PHt, S = stacked_innovation(matches, R, P, H_pose, H_landmark)
     v = v.ravel()
-    solution = solve_spd(S, np.column_stack([PHt.T, v]))
-    return GainParts(idx=idx, H=H, PHt=PHt, S=S, solution=solution,
-                     nis=float(v @ solution[:, -1]))
+    K, weighted = spd_gain(S, PHt, v)
+    return GainParts(idx=idx, H=H, PHt=PHt, S=S, K=K, weighted=weighted,
+                     nis=float(v @ weighted))
+
+
+def spd_gain(S: np.ndarray, PHt: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """
+    K = P Hᵀ S⁻¹ and S⁻¹ v for a symmetric positive definite S (d, d).
+
+    Falls back to the LU solve when the Cholesky factorisation fails (S not numerically
+    positive definite), which raises numpy.linalg.LinAlgError for a singular S.
+
+    Parameters
+    ----------
+    S : (d, d) ndarray
+        Innovation covariance.
+    PHt : (n, d) ndarray
+        P Hᵀ; Fortran-ordered avoids a copy.
+    v : (d,) ndarray
+        Stacked innovation.
+
+    Returns
+    -------
+    K : (n, d) ndarray
+        The gain, Fortran-ordered.
+    weighted : (d,) ndarray
+        S⁻¹ v.
+
+    """
+    U, info = dpotrf(S, lower=0)
+    if info != 0:
+        sol = np.linalg.solve(S, np.column_stack([PHt.T, v]))
+        return np.asfortranarray(sol[:, :-1].T), sol[:, -1]
+    # K UᵀU = P Hᵀ: Y U = P Hᵀ, then K Uᵀ = Y (right-side triangular solves).
+    Y = dtrsm(1.0, U, PHt, side=1, lower=0, trans_a=0)
+    K = dtrsm(1.0, U, Y, side=1, lower=0, trans_a=1, overwrite_b=1)
+    weighted, _ = dpotrs(U, v, lower=0)
+    return K, weighted
 
 
 def mahalanobis_2x2(S: np.ndarray, d: np.ndarray) -> np.ndarray:

@@ -30,7 +30,7 @@ from typing import Any
 
 from ekf_slam_ros.core.association import (
     associate, Association, chi2_threshold, gain_parts, GainParts, mahalanobis_2x2,
-    segments_to_map, solve_spd, stacked_innovation)
+    segments_to_map, solve_spd, spd_gain, stacked_innovation)
 from ekf_slam_ros.core.config import param_field
 from ekf_slam_ros.core.measurement import line_to_map
 from ekf_slam_ros.core.motion import (
@@ -562,14 +562,16 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
     return z[keep], R[keep], endpoints[keep], n_points[keep], [groups[i] for i in keep]
 
 
-def _subtract_product(P: np.ndarray, A: np.ndarray, B: np.ndarray) -> None:
+def _subtract_product(P: np.ndarray, At: np.ndarray, Bt: np.ndarray) -> None:
     """
-    P ← P − A Bᵀ in place, P (n, n) C-contiguous, A and B (n, k), in one BLAS call.
+    P ← P − Atᵀ Bt in place, P (n, n) C-contiguous, At and Bt (k, n) C-contiguous, one BLAS call.
 
     Pᵀ is Fortran-ordered on the same memory, so dgemm with β = 1 updates it in place:
-    Pᵀ ← Pᵀ − B Aᵀ, i.e. P ← P − A Bᵀ.
+    Pᵀ ← Pᵀ − Btᵀ At, i.e. P ← P − Atᵀ Bt. Atᵀ and Btᵀ are Fortran-ordered (n, k) views, which
+    dgemm reads as they are (a C-ordered (n, k) operand would be copied, which at n = 400
+    costs as much as the product).
     """
-    out = blas.dgemm(-1.0, B, A, beta=1.0, c=P.T, trans_b=1, overwrite_c=1)
+    out = blas.dgemm(-1.0, Bt.T, At.T, beta=1.0, c=P.T, trans_b=1, overwrite_c=1)
     if not np.shares_memory(out, P):
         P[...] = out.T
 
@@ -1012,7 +1014,7 @@ class EkfSlam:
                 if gain is None:
                     gain = gain_parts(alt.matches, alt.matched_v, alt.matched_R, P,
                                       alt.H_pose, alt.H_landmark)
-                shift = gain.PHt[:p] @ gain.solution[:, -1]
+                shift = gain.PHt[:p] @ gain.weighted
                 # A tiny floor keeps the test defined when the pose is still exactly known.
                 d2 = float(shift @ np.linalg.solve(saved + 1e-12 * np.eye(p), shift))
             except np.linalg.LinAlgError:
@@ -1055,14 +1057,16 @@ class EkfSlam:
         else:
             if gain is None:
                 gain = gain_parts(matches, v, R, P, H_pose, H_landmark)
-            K = gain.solution[:, :-1].T                          # (n, 2q)
+            K = gain.K                                           # (n, 2q)
             nis = gain.nis
             x += K @ v.ravel()
-            C = gain.PHt - 0.5 * (K @ gain.S)
+            # Kᵀ and Cᵀ = H P − ½ S Kᵀ as C-contiguous (2q, n) rows.
+            Kt = K.T
+            Ct = gain.PHt.T - 0.5 * (gain.S @ Kt)
             # Joseph form, P ← P − (K Cᵀ + C Kᵀ), as one rank-4q product: [K C] [C K]ᵀ. The
             # shorter P − K S Kᵀ is equal only for the exact optimal gain; this form stays
             # right (and symmetric PSD to first order) for a gain with rounding error in it.
-            _subtract_product(P, np.hstack([K, C]), np.hstack([C, K]))
+            _subtract_product(P, np.concatenate([Kt, Ct]), np.concatenate([Ct, Kt]))
         if schmidt:
             # Only the robot rows and columns changed.
             P[:p, :p] = 0.5 * (P[:p, :p] + P[:p, :p].T)
@@ -1195,20 +1199,20 @@ class EkfSlam:
         rb = np.arange(p + 2 * drop, p + 2 * drop + 2)
         v = x[rb] - x[ra]
         v[0] = wrap_angle(v[0])
-        PHt = P[:, ra] - P[:, rb]                                  # H = [.. I(keep) .. −I(drop)]
-        S = PHt[ra] - PHt[rb]
+        HP = P[ra] - P[rb]                               # H = [.. I(keep) .. −I(drop)], (2, n)
+        S = HP[:, ra] - HP[:, rb]
         S = 0.5 * (S + S.T)
         try:
-            sol = np.linalg.solve(S, np.column_stack([PHt.T, v]))
+            K, _ = spd_gain(S, HP.T, v)
         except np.linalg.LinAlgError:
             return False
-        K = sol[:, :-1].T
         prior_xy = x[:2].copy()
         x += K @ v
         # The fusion moves the pose too; the next prediction's FEJ Jacobian needs it.
         self._fej_offset += x[:2] - prior_xy
-        C = PHt - 0.5 * (K @ S)
-        _subtract_product(P, np.hstack([K, C]), np.hstack([C, K]))
+        Kt = K.T
+        Ct = HP - 0.5 * (S @ Kt)
+        _subtract_product(P, np.concatenate([Kt, Ct]), np.concatenate([Ct, Kt]))
         self._symmetrise(force=True)
         x[2] = wrap_angle(x[2])
         x[p::2] = wrap_angle(x[p::2])
