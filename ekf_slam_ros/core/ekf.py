@@ -510,20 +510,23 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
         r_aa = R[idx, 0, 0]
         near = (d[..., 0] ** 2 <= gate * (r_aa[:, None] + r_aa[None, :]))
         np.fill_diagonal(near, False)
-        if not near.any():
-            break
-        direction = np.column_stack([-np.sin(z[idx, 0]), np.cos(z[idx, 0])])     # (u, 2)
-        # t[v, u, e]: end e of piece u along the direction of line v.
-        t = np.einsum('uek,vk->vue', endpoints[idx], direction)
-        lo, hi = t.min(axis=2), t.max(axis=2)
-        apart = np.maximum(lo - hi.diagonal()[:, None], lo.diagonal()[:, None] - hi)
-        near &= (np.abs(d[..., 0]) < 0.5 * np.pi) & (apart <= gap)
-        # The χ² test only where the cheap tests pass; each 2 × 2 solve is independent, so
-        # the d² values are those a solve over all pairs gives.
         uu, vv = np.nonzero(near)
         if uu.size == 0:
             break
+        # The geometry of those pairs alone: piece v's ends along line u's direction, against
+        # the span of u's own ends.
+        alpha_u = z[idx[uu], 0]
+        direction = np.column_stack([-np.sin(alpha_u), np.cos(alpha_u)])          # (p, 2)
+        t_v = np.einsum('pek,pk->pe', endpoints[idx[vv]], direction)
+        t_u = np.einsum('pek,pk->pe', endpoints[idx[uu]], direction)
+        apart = np.maximum(t_v.min(axis=1) - t_u.max(axis=1), t_u.min(axis=1) - t_v.max(axis=1))
         d_near = d[uu, vv]
+        keep = (np.abs(d_near[:, 0]) < 0.5 * np.pi) & (apart <= gap)
+        if not keep.any():
+            break
+        uu, vv, d_near = uu[keep], vv[keep], d_near[keep]
+        # The χ² test only where the cheap tests pass; each 2 × 2 solve is independent, so
+        # the d² values are those a solve over all pairs gives.
         S = R[idx[uu]] + R[idx[vv]]
         d2_near = mahalanobis_2x2(S, d_near)
         ok = d2_near <= gate
@@ -533,10 +536,9 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
             # The inputs are left as they were: the fusions write into copies.
             z, R, endpoints, n_points = z.copy(), R.copy(), endpoints.copy(), n_points.copy()
             copied = True
-        flat = np.full(near.shape, np.inf)
-        flat[uu[ok], vv[ok]] = d2_near[ok]
-        u, v = np.unravel_index(int(np.argmin(flat)), flat.shape)
-        i, j = int(idx[u]), int(idx[v])
+        # The closest pair (the first in row order on a tie, as np.nonzero lists them).
+        best = int(np.argmin(np.where(ok, d2_near, np.inf)))
+        i, j = int(idx[uu[best]]), int(idx[vv[best]])
         gain = np.linalg.solve(R[i] + R[j], R[i]).T                  # R_i (R_i + R_j)⁻¹
         dz = np.array([wrap_angle(z[j, 0] - z[i, 0]), z[j, 1] - z[i, 1]])
         z_new = z[i] + gain @ dz
