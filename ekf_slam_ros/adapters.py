@@ -186,7 +186,9 @@ def wheel_sample(msg: Any, left_joint: str, right_joint: str) -> WheelReading:
     Read the two drive wheels from a ``sensor_msgs/JointState``-like message.
 
     The joints are looked up by name in any order; other joints are ignored. Positions are
-    preferred; when the message has no positions, velocities are used.
+    preferred; when the message has no positions, or the two wheels' positions are not both
+    finite and their velocities are (ros2_control's joint_state_broadcaster fills the
+    interfaces a joint lacks with NaN), velocities are used.
 
     Parameters
     ----------
@@ -224,11 +226,13 @@ def wheel_sample(msg: Any, left_joint: str, right_joint: str) -> WheelReading:
             kind='joint_state_lengths',
             problem=(f'joint state has {len(names)} names but {values.size} {field_name} '
                      f'values; expected one per name'))
+    wheels = [names.index(left_joint), names.index(right_joint)]
+    if not is_velocity and not np.isfinite(values[wheels]).all() \
+            and velocity.size == len(names) and np.isfinite(velocity[wheels]).all():
+        values, is_velocity = velocity, True
     return WheelReading(sample=WheelSample(
-        stamp=stamp_to_sec(msg.header.stamp),
-        left=float(values[names.index(left_joint)]),
-        right=float(values[names.index(right_joint)]),
-        is_velocity=is_velocity))
+        stamp=stamp_to_sec(msg.header.stamp), left=float(values[wheels[0]]),
+        right=float(values[wheels[1]]), is_velocity=is_velocity))
 
 
 def feed_wheels(pipeline: Any, sample: WheelSample) -> None:

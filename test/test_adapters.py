@@ -105,6 +105,22 @@ def test_wheel_sample_velocities_when_no_positions():
                                                   is_velocity=True)
 
 
+def test_wheel_sample_velocities_when_the_wheel_positions_are_nan():
+    # ros2_control's joint_state_broadcaster fills the interfaces a joint lacks with NaN.
+    nan = float('nan')
+    msg = adapters.joint_state_msg(1.0, ['caster', 'l', 'r'], position=[0.3, nan, nan],
+                                   velocity=[nan, 0.5, -0.5])
+    reading = adapters.wheel_sample(msg, 'l', 'r')
+    assert reading.sample == adapters.WheelSample(stamp=1.0, left=0.5, right=-0.5,
+                                                  is_velocity=True)
+    # Finite positions are still preferred; NaN in both stays a sample the pipeline refuses.
+    msg = adapters.joint_state_msg(1.0, ['l', 'r'], position=[1.0, 2.0], velocity=[nan, nan])
+    assert not adapters.wheel_sample(msg, 'l', 'r').sample.is_velocity
+    msg = adapters.joint_state_msg(1.0, ['l', 'r'], position=[nan, 2.0], velocity=[nan, 0.1])
+    sample = adapters.wheel_sample(msg, 'l', 'r').sample
+    assert not sample.is_velocity and math.isnan(sample.left)
+
+
 @pytest.mark.parametrize('names, position, velocity, kind, words', [
     (['a', 'r'], [0.0, 0.0], [], 'wheel_joint_missing', ["'l'", "['a', 'r']"]),
     (['l', 'r'], [0.0], [], 'joint_state_lengths', ['2 names', '1 position']),

@@ -95,6 +95,27 @@ def test_velocity_only_joint_states_are_integrated():
     assert result.odom_pose[0] == pytest.approx(0.3, abs=1e-6)
 
 
+def test_positions_and_velocities_mixed_give_the_travelled_distance():
+    """Samples whose positions were NaN come as velocities; positions stay the reference."""
+    pipe = SlamPipeline(_config())
+    pipe.process_scan(_scan(1.0))
+    speed = 0.3 / WHEEL_RADIUS                                  # rad/s, 0.3 m/s
+    for t in np.arange(1.0, 2.0001, 0.1):
+        t = float(round(t, 6))
+        if t in (1.2, 1.9):
+            pipe.add_wheel_velocities(t, speed, speed)
+        else:
+            pipe.add_wheel_positions(t, speed * (t - 1.0), speed * (t - 1.0))
+        if t == 1.9:
+            # Its velocity sample integrates from the position at 1.8 (a fresh start: no
+            # travel for that step), not from the velocity sample of 1.2 (0.21 m too far).
+            at_19 = pipe.process_scan(_scan(1.9))
+            assert 0.24 - 1e-9 <= at_19.odom_pose[0] <= 0.27
+    result = pipe.process_scan(_scan(2.0))
+    assert result.odom_pose[0] == pytest.approx(0.3, abs=1e-9)
+    assert pipe.drain_warnings() == []
+
+
 def test_small_stamp_regression_is_processed_at_the_newest_time():
     """A scan slightly older than the last one is used, with a warning, not dropped."""
     pipe = SlamPipeline(_config())

@@ -506,6 +506,9 @@ class SlamPipeline:
                 offset_l, offset_r = last_l - travel_l, last_r - travel_r
                 self._wheel_offset = (offset_l, offset_r)
         self._track.append(used, np.array([travel_l + offset_l, travel_r + offset_r]))
+        # A later velocity sample (a message whose positions are NaN) integrates from here,
+        # not from a velocity sample before these positions.
+        self._velocity = None
         self._release_held()
 
     def add_wheel_velocities(self, stamp: float, left: float, right: float) -> None:
