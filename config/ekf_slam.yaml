@@ -40,7 +40,7 @@ ekf_slam:
     laser_x: 0.0
     # Laser position along the robot y axis. [m] (default: 0.0)
     laser_y: 0.0
-    # Laser yaw in the robot frame. [rad] (default: 0.0)
+    # Laser yaw in the robot frame (wrapped to (−π, π]: 3.1416 is a laser facing backwards). [rad] (default: 0.0)
     laser_yaw: 0.0
     # mapping: build the map; localization: the loaded map is fixed and no landmark is added. (default: 'mapping')
     mode: 'mapping'

@@ -41,7 +41,8 @@ import numpy as np
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 ParameterType, SetParametersResult)
 import rclpy
-from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
+                              InvalidTopicNameException)
 from rclpy.executors import ExternalShutdownException
 from rclpy.logging import get_logger
 from rclpy.node import Node
@@ -116,6 +117,9 @@ def parameter_descriptor(param: params.Param) -> ParameterDescriptor:
         read_only=param.read_only)
     if param.choices:
         descriptor.additional_constraints = 'one of: ' + ', '.join(map(str, param.choices))
+    elif param.minimum_open or param.maximum_open or param.required:
+        # ROS ranges are closed: an open bound or a non-empty string is said in words.
+        descriptor.additional_constraints = 'allowed: ' + param.range_text()
     if param.minimum is not None or param.maximum is not None:
         if param.value_type is int:
             lo = -(2 ** 63) if param.minimum is None else int(math.ceil(param.minimum))
@@ -203,22 +207,30 @@ class EkfSlamNode(Node):
         self._tf = None
         self._setup_tf()
 
-        self.create_subscription(LaserScan, cfg.scan_topic, self._guarded(self._on_scan),
-                                 qos_profile_sensor_data)
-        if cfg.control_source == 'odom':
-            self.create_subscription(Odometry, cfg.odom_topic, self._guarded(self._on_odom),
-                                     _CONTROL_QOS)
-            control_topic = cfg.odom_topic
-        else:
-            self.create_subscription(JointState, cfg.joint_states_topic,
-                                     self._guarded(self._on_joint_state), _CONTROL_QOS)
-            control_topic = cfg.joint_states_topic
+        try:
+            self.create_subscription(LaserScan, cfg.scan_topic, self._guarded(self._on_scan),
+                                     qos_profile_sensor_data)
+            if cfg.control_source == 'odom':
+                self.create_subscription(Odometry, cfg.odom_topic, self._guarded(self._on_odom),
+                                         _CONTROL_QOS)
+                control_topic = cfg.odom_topic
+            else:
+                self.create_subscription(JointState, cfg.joint_states_topic,
+                                         self._guarded(self._on_joint_state), _CONTROL_QOS)
+                control_topic = cfg.joint_states_topic
+        except (InvalidTopicNameException, ValueError) as err:
+            self.destroy_node()
+            raise StartupError(f'invalid topic name: {err}') from err
 
         self.create_service(Trigger, '~/reset', self._on_reset)
         self.create_service(Trigger, '~/save_map', self._on_save_map)
 
         self._periodic_timers: dict[str, Any] = {}
-        self._make_timers()
+        try:
+            self._make_timers()
+        except StartupError:
+            self.destroy_node()
+            raise
         self.add_on_set_parameters_callback(self._check_runtime_parameters)
         self.add_post_set_parameters_callback(self._apply_runtime_parameters)
 
@@ -306,19 +318,28 @@ class EkfSlamNode(Node):
             self._tf = TransformBroadcaster(self)
 
     def _make_timers(self) -> None:
+        """(Re)create the periodic timers; on failure the old ones are kept and it says so."""
+        cfg = self.config
+        wanted = {'state': (cfg.state_publish_period, self._publish_state),
+                  'landmarks': (cfg.landmarks_publish_period, self._publish_landmarks),
+                  'diagnostics': (cfg.diagnostics_period, self._publish_diagnostics),
+                  'held_scans': (HELD_SCAN_CHECK_PERIOD, self._release_held_scans)}
+        created: dict[str, Any] = {}
+        try:
+            for name, (period, callback) in wanted.items():
+                created[name] = self.create_timer(period, self._guarded(callback))
+        except (TypeError, ValueError, OverflowError, RuntimeError) as err:
+            for timer in created.values():
+                self.destroy_timer(timer)
+            if not self._periodic_timers:
+                raise StartupError(f'cannot create the {name} timer (period {period!r} s): '
+                                   f'{err}') from err
+            self.get_logger().error(f'cannot create the {name} timer (period {period!r} s): '
+                                    f'{err}; the previous periods stay in use')
+            return
         for timer in self._periodic_timers.values():
             self.destroy_timer(timer)
-        cfg = self.config
-        self._periodic_timers = {
-            'state': self.create_timer(cfg.state_publish_period,
-                                       self._guarded(self._publish_state)),
-            'landmarks': self.create_timer(cfg.landmarks_publish_period,
-                                           self._guarded(self._publish_landmarks)),
-            'diagnostics': self.create_timer(cfg.diagnostics_period,
-                                             self._guarded(self._publish_diagnostics)),
-            'held_scans': self.create_timer(HELD_SCAN_CHECK_PERIOD,
-                                            self._guarded(self._release_held_scans)),
-        }
+        self._periodic_timers = created
 
     def _release_held_scans(self) -> None:
         """Process the scans that waited for control longer than the hold, on the node clock."""

@@ -19,6 +19,7 @@ from typing import Any
 
 from ekf_slam_ros.core.ekf import EkfConfig
 from ekf_slam_ros.core.lines import LineExtractionConfig
+from ekf_slam_ros.core.motion import wrap_angle
 from ekf_slam_ros.core.pipeline import CONTROL_SOURCES, MAX_SCAN_TIME_OFFSET, SlamConfig
 import yaml
 
@@ -26,6 +27,9 @@ NODE_NAME = 'ekf_slam'
 """Default node name: the key of the params file section."""
 
 MODES = ('mapping', 'localization')
+
+MAX_PERIOD = 3600.0
+"""Longest period (s) of the node's periodic topics: beyond it a timer cannot be created."""
 
 
 class ParameterError(ValueError):
@@ -52,6 +56,9 @@ class Param:
     minimum: float | None = None
     maximum: float | None = None
     read_only: bool = True
+    minimum_open: bool = False
+    maximum_open: bool = False
+    required: bool = False
 
     def check(self, value: Any) -> Any:
         """Return ``value`` converted to this parameter's type, or raise ParameterError."""
@@ -74,16 +81,33 @@ class Param:
             if not isinstance(value, str):
                 raise ParameterError(f'parameter {self.name!r} must be a string, '
                                      f'got {value!r}')
+            if self.required and not value:
+                raise ParameterError(f'parameter {self.name!r} must not be empty')
         if self.choices and value not in self.choices:
             raise ParameterError(f'parameter {self.name!r} must be one of '
                                  f'{list(self.choices)}, got {value!r}')
-        if self.minimum is not None and value < self.minimum:
-            raise ParameterError(f'parameter {self.name!r} must be >= {self.minimum} '
+        if self.minimum is not None and (value <= self.minimum if self.minimum_open
+                                         else value < self.minimum):
+            sign = '>' if self.minimum_open else '>='
+            raise ParameterError(f'parameter {self.name!r} must be {sign} {self.minimum} '
                                  f'{self.unit}, got {value!r}'.replace('  ', ' '))
-        if self.maximum is not None and value > self.maximum:
-            raise ParameterError(f'parameter {self.name!r} must be <= {self.maximum} '
+        if self.maximum is not None and (value >= self.maximum if self.maximum_open
+                                         else value > self.maximum):
+            sign = '<' if self.maximum_open else '<='
+            raise ParameterError(f'parameter {self.name!r} must be {sign} {self.maximum} '
                                  f'{self.unit}, got {value!r}'.replace('  ', ' '))
         return value
+
+    def range_text(self) -> str:
+        """Return the allowed values as in the README table: `a`, `b` or [lo, hi), or ''."""
+        if self.choices:
+            return ', '.join(f'`{c}`' for c in self.choices)
+        if self.minimum is None and self.maximum is None:
+            return 'not empty' if self.required else ''
+        lo = '' if self.minimum is None else f'{self.minimum:.10g}'
+        hi = '' if self.maximum is None else f'{self.maximum:.10g}'
+        return (f'{"(" if self.minimum_open else "["}{lo}, '
+                f'{hi}{")" if self.maximum_open else "]"}')
 
 
 @dataclass(frozen=True)
@@ -126,22 +150,23 @@ _LINES = LineExtractionConfig()
 PARAMETERS: tuple[Param, ...] = (
     # Frames (REP-105).
     _p('map_frame', str, 'map', '', 'Fixed world frame of the estimate and the map.',
-       'node.map_frame'),
+       'node.map_frame', required=True),
     _p('odom_frame', str, 'odom', '', 'Odometry frame; TF map→odom is published. Empty: '
        'publish map→base_frame instead.', 'node.odom_frame'),
     _p('base_frame', str, 'base_link', '', 'Robot body frame (child of the odometry output).',
-       'node.base_frame'),
+       'node.base_frame', required=True),
     _p('laser_frame', str, '', '', 'Expected frame_id of the scans; a different one is '
        'warned about. Empty: accept any.', 'node.laser_frame'),
     # Topics.
     _p('scan_topic', str, '/scan', '', 'sensor_msgs/LaserScan input (sensor-data QoS).',
-       'node.scan_topic'),
+       'node.scan_topic', required=True),
     _p('control_source', str, 'joint_states', '', 'Control input: joint_states (wheel '
        'angles or velocities) or odom (pose increments).', 'node.control_source',
        choices=CONTROL_SOURCES),
     _p('joint_states_topic', str, '/joint_states', '', 'sensor_msgs/JointState input.',
-       'node.joint_states_topic'),
-    _p('odom_topic', str, '/odom', '', 'nav_msgs/Odometry input.', 'node.odom_topic'),
+       'node.joint_states_topic', required=True),
+    _p('odom_topic', str, '/odom', '', 'nav_msgs/Odometry input.', 'node.odom_topic',
+       required=True),
     _p('ground_truth_topic', str, '/ground_truth', '', 'nav_msgs/Odometry ground truth '
        '(replay only: scored as ATE when the bag has it).', 'node.ground_truth_topic'),
     _p('left_wheel_joint', str, 'wheel_left_joint', '', 'Name of the left wheel joint in '
@@ -170,8 +195,9 @@ PARAMETERS: tuple[Param, ...] = (
        'ekf.laser_mount[0]'),
     _p('laser_y', float, 0.0, 'm', 'Laser position along the robot y axis.',
        'ekf.laser_mount[1]'),
-    _p('laser_yaw', float, 0.0, 'rad', 'Laser yaw in the robot frame.', 'ekf.laser_mount[2]',
-       minimum=-math.pi, maximum=math.pi),
+    _p('laser_yaw', float, 0.0, 'rad', 'Laser yaw in the robot frame (wrapped to (−π, π]: '
+       '3.1416 is a laser facing backwards).', 'ekf.laser_mount[2]', minimum=-2.0 * math.pi,
+       maximum=2.0 * math.pi),
     # Mode and map.
     _p('mode', str, 'mapping', '', 'mapping: build the map; localization: the loaded map is '
        'fixed and no landmark is added.', 'node.mode', choices=MODES),
@@ -183,11 +209,12 @@ PARAMETERS: tuple[Param, ...] = (
     _p('path_max_length', int, 10000, 'poses', 'Longest ~/path kept (oldest poses dropped).',
        'node.path_max_length', minimum=1),
     _p('state_publish_period', float, 1.0, 's', 'Period of ~/state (full state and '
-       'covariance).', 'node.state_publish_period', minimum=1e-3, read_only=False),
+       'covariance).', 'node.state_publish_period', minimum=1e-3, maximum=MAX_PERIOD,
+       read_only=False),
     _p('landmarks_publish_period', float, 0.5, 's', 'Period of ~/landmarks markers.',
-       'node.landmarks_publish_period', minimum=1e-3, read_only=False),
+       'node.landmarks_publish_period', minimum=1e-3, maximum=MAX_PERIOD, read_only=False),
     _p('diagnostics_period', float, 1.0, 's', 'Period of /diagnostics.',
-       'node.diagnostics_period', minimum=1e-3, read_only=False),
+       'node.diagnostics_period', minimum=1e-3, maximum=MAX_PERIOD, read_only=False),
 )
 """Every parameter of the node and the replay. Filter and extraction entries are appended."""
 
@@ -204,7 +231,9 @@ def _dataclass_params(prefix: str, target: str, instance: Any, meta_defaults: di
         out.append(Param(name=f'{prefix}.{f.name}', value_type=type_, default=value,
                          unit=meta.get('unit', ''), description=meta.get('description', ''),
                          target=f'{target}.{f.name}', choices=tuple(meta.get('choices', ())),
-                         minimum=meta.get('min'), maximum=meta.get('max')))
+                         minimum=meta.get('min'), maximum=meta.get('max'),
+                         minimum_open=meta.get('min_open', False),
+                         maximum_open=meta.get('max_open', False)))
     return out
 
 
@@ -305,7 +334,8 @@ def build_config(values: Mapping[str, Any], *, strict: bool = True) -> NodeConfi
         value = param.check(values.get(param.name, param.default))
         group, _, attr = param.target.partition('.')
         if attr.startswith('laser_mount['):
-            mount[int(attr[len('laser_mount['):-1])] = value
+            i = int(attr[len('laser_mount['):-1])
+            mount[i] = wrap_angle(value) if i == 2 else value
         else:
             groups[group][attr] = value
     node = groups['node']
@@ -398,14 +428,7 @@ def render_markdown() -> str:
     rows = ['| name | type | default | unit | range | description |',
             '|---|---|---|---|---|---|']
     for p in PARAMETERS:
-        if p.choices:
-            allowed = ', '.join(f'`{c}`' for c in p.choices)
-        elif p.minimum is not None or p.maximum is not None:
-            lo = '' if p.minimum is None else f'{p.minimum:.10g}'
-            hi = '' if p.maximum is None else f'{p.maximum:.10g}'
-            allowed = f'[{lo}, {hi}]'
-        else:
-            allowed = ''
+        allowed = p.range_text()
         default = _yaml_value(p.default).replace('|', '\\|')
         rows.append(f'| `{p.name}` | {p.value_type.__name__} | `{default}` | {p.unit} | {allowed} '
                     f'| {p.description} |')

@@ -405,6 +405,11 @@ def test_parameter_descriptors_and_runtime_changes(harness):
     assert not node.set_parameters([Parameter('state_publish_period', value=-1.0)])[0].successful
     assert not node.set_parameters([Parameter('wheel_radius', value=0.05)])[0].successful
     assert node.config.slam.wheel_radius == pytest.approx(0.033)
+    # A period too long for a timer is refused with the reason; the node keeps its timers.
+    result = node.set_parameters([Parameter('diagnostics_period', value=1e10)])[0]
+    assert not result.successful and 'diagnostics_period' in result.reason
+    assert node.config.diagnostics_period == pytest.approx(1.0)
+    assert node.set_parameters([Parameter('diagnostics_period', value=3600.0)])[0].successful
 
 
 def test_invalid_parameter_in_process():
@@ -426,6 +431,8 @@ def test_invalid_parameter_in_process():
 @pytest.mark.parametrize('override, words', [
     ('wheel_radius:=-1', ["'wheel_radius'", '>= 0.0001 m', '-1']),
     ('mode:=explore', ["'mode'", 'mapping', 'localization']),
+    ('diagnostics_period:=1e10', ["'diagnostics_period'", '<= 3600']),
+    ('ekf.initial_capacity:=10000000', ["'ekf.initial_capacity'", '<= 5000']),
 ])
 def test_invalid_parameter_exits_non_zero(override, words):
     script = Path(sys.executable).with_name('ekf_slam_node')
@@ -436,6 +443,15 @@ def test_invalid_parameter_exits_non_zero(override, words):
     assert 'invalid parameter' in proc.stderr
     for word in words:
         assert word in proc.stderr
+    assert 'Traceback' not in proc.stderr
+
+
+def test_invalid_topic_name_exits_non_zero():
+    proc = subprocess.run([sys.executable, '-m', 'ekf_slam_ros.node', '--ros-args', '-p',
+                           'scan_topic:=scan with space'], env=dict(os.environ),
+                          capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 2, proc.stderr
+    assert 'invalid topic name' in proc.stderr and 'scan with space' in proc.stderr
     assert 'Traceback' not in proc.stderr
 
 

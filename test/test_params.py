@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 from dataclasses import fields
+import math
 
 from ekf_slam_ros import params
 from ekf_slam_ros.core.ekf import EkfConfig
@@ -70,6 +71,13 @@ def test_dataset_configs_load_and_build(project_root):
     ('scan_time_offset', 1.5, 'scan_time_offset'),
     ('scan_time_offset', float('nan'), 'scan_time_offset'),
     ('no_such_parameter', 1, 'no_such_parameter'),
+    ('diagnostics_period', 1e10, 'diagnostics_period'),
+    ('ekf.initial_capacity', 10_000_000, 'ekf.initial_capacity'),
+    ('map_frame', '', 'map_frame'),
+    ('scan_topic', '', 'scan_topic'),
+    ('lines.range_std', 0.0, 'lines.range_std'),
+    ('lines.merge_confidence', 1.0, 'lines.merge_confidence'),
+    ('laser_yaw', 7.0, 'laser_yaw'),
 ])
 def test_invalid_values_name_the_parameter(name, value, words):
     """Each invalid value raises ParameterError whose message names the parameter."""
@@ -97,3 +105,39 @@ def test_params_file_sections_and_overrides(tmp_path):
     bad.write_text('ekf_slam: [1, 2')
     with pytest.raises(params.ParameterError, match='bad.yaml'):
         params.load_params_file(bad)
+
+
+def test_open_bounds_are_refused_and_shown_as_open():
+    """A bound the code excludes is excluded by the check and written ( or ) in the table."""
+    by_name = {p.name: p for p in params.PARAMETERS}
+    with pytest.raises(params.ParameterError, match=r"'lines\.range_std' must be > 0"):
+        by_name['lines.range_std'].check(0.0)
+    assert by_name['lines.range_std'].check(1e-6) == 1e-6
+    assert by_name['lines.range_std'].range_text() == '(0, ]'
+    assert by_name['lines.merge_confidence'].range_text() == '(0, 1)'
+    assert by_name['map_frame'].range_text() == 'not empty'
+    # Every bound the table shows is one the configuration accepts or refuses as shown (the
+    # new-landmark confidence must also stay >= the gate's: not a bound of its own).
+    for param in params.PARAMETERS:
+        if param.value_type is not float or param.name == 'ekf.new_landmark_confidence':
+            continue
+        for bound, is_open in ((param.minimum, param.minimum_open),
+                               (param.maximum, param.maximum_open)):
+            if bound is None:
+                continue
+            values = {param.name: bound}
+            if param.name == 'ekf.gate_confidence':
+                values['ekf.new_landmark_confidence'] = 0.999999999
+            if is_open:
+                with pytest.raises(params.ParameterError):
+                    params.build_config(values)
+            else:
+                params.build_config(values)
+
+
+def test_laser_yaw_is_wrapped():
+    """3.1416 (a backwards laser, rounded up past π) is taken, as yaw 3.1416 − 2π."""
+    config = params.build_config({'laser_yaw': 3.1416})
+    assert config.slam.ekf.laser_mount[2] == pytest.approx(3.1416 - 2.0 * math.pi)
+    assert params.build_config({'laser_yaw': -math.pi}).slam.ekf.laser_mount[2] \
+        == pytest.approx(math.pi)

@@ -9,7 +9,8 @@ from typing import Any
 
 
 def param_field(default: Any, unit: str, description: str, *, low: float | None = None,
-                high: float | None = None, choices: tuple = ()) -> Any:
+                high: float | None = None, low_open: bool = False, high_open: bool = False,
+                choices: tuple = ()) -> Any:
     """
     Return a dataclass field whose metadata feeds the ROS parameter table.
 
@@ -22,7 +23,9 @@ def param_field(default: Any, unit: str, description: str, *, low: float | None 
     description : str
         What it means, for the parameter descriptor and the README.
     low, high : float, optional
-        Allowed range, inclusive.
+        Allowed range, inclusive unless ``low_open`` / ``high_open``.
+    low_open, high_open : bool
+        The bound itself is not allowed (a value must be > low, < high).
     choices : tuple
         Allowed values of a string field.
 
@@ -37,6 +40,10 @@ def param_field(default: Any, unit: str, description: str, *, low: float | None 
         meta['min'] = low
     if high is not None:
         meta['max'] = high
+    if low_open:
+        meta['min_open'] = True
+    if high_open:
+        meta['max_open'] = True
     if choices:
         meta['choices'] = tuple(choices)
     return field(default=default, metadata=meta)

@@ -44,6 +44,9 @@ MODES = ('mapping', 'localization')
 MAP_VERSION = 1
 """Version of the dictionary written by :meth:`EkfSlam.to_map_dict`."""
 
+MAX_INITIAL_CAPACITY = 5000
+"""Largest ``EkfConfig.initial_capacity`` (landmarks): its covariance buffer is 800 MB."""
+
 
 def _bad(name: str, value: Any, expected: str) -> ValueError:
     return ValueError(f'EkfConfig.{name} must be {expected}, got {value!r}')
@@ -95,7 +98,9 @@ class EkfConfig:
         Node budget of the JCBB search, ≥ 1 (bounds its worst-case time; past it the better of
         the partial search and assignment + joint test is used).
     initial_capacity : int
-        Landmarks the state buffers hold before their first growth, ≥ 1.
+        Landmarks the state buffers hold before their first growth, 1 to
+        :data:`MAX_INITIAL_CAPACITY` (the covariance buffer is (3 + 2c)² doubles: 800 MB at
+        the bound; the buffers grow by doubling past it anyway).
     first_estimate_jacobians : bool
         First-estimates Jacobian EKF (FEJ, Huang, Mourikis & Roumeliotis 2010): measurement
         Jacobians at each landmark's first estimate and the motion Jacobian from propagated
@@ -172,7 +177,8 @@ class EkfConfig:
                                       low=0)
     jcbb_max_nodes: int = param_field(500, 'nodes', 'node budget of the JCBB search', low=1)
     initial_capacity: int = param_field(64, 'landmarks', 'landmarks the state buffers hold '
-                                        'before their first growth', low=1)
+                                        'before their first growth', low=1,
+                                        high=MAX_INITIAL_CAPACITY)
     first_estimate_jacobians: bool = param_field(True, '', "evaluate each landmark's "
                                                  'measurement Jacobian at its first estimate '
                                                  '(FEJ: keeps the filter consistent)')
@@ -215,10 +221,12 @@ class EkfConfig:
                 raise _bad(name, value, f'in {lo}{low}, {hi}')
             object.__setattr__(self, name, v)
 
-        def integer(name: str, low: int) -> None:
+        def integer(name: str, low: int, high: int | None = None) -> None:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, Integral) or value < low:
                 raise _bad(name, value, f'an integer >= {low}')
+            if high is not None and value > high:
+                raise _bad(name, value, f'an integer <= {high}')
             object.__setattr__(self, name, int(value))
 
         real('wheel_separation', 0.0, True)
@@ -243,7 +251,7 @@ class EkfConfig:
         integer('min_init_points', 0)
         integer('jcbb_max_pairs', 0)
         integer('jcbb_max_nodes', 1)
-        integer('initial_capacity', 1)
+        integer('initial_capacity', 1, MAX_INITIAL_CAPACITY)
         if not isinstance(self.first_estimate_jacobians, (bool, np.bool_)):
             raise _bad('first_estimate_jacobians', self.first_estimate_jacobians, 'a bool')
         object.__setattr__(self, 'first_estimate_jacobians', bool(self.first_estimate_jacobians))

@@ -122,16 +122,18 @@ class LineExtractionConfig:
     """
 
     range_std: float = param_field(0.01, 'm', 'range noise standard deviation at zero range',
-                                   low=0.0)
+                                   low=0.0, low_open=True)
     range_std_per_m: float = param_field(0.0, 'm/m', 'growth of the range standard deviation '
                                          'with range', low=0.0)
-    bearing_std: float = param_field(0.001, 'rad', 'bearing noise standard deviation', low=0.0)
+    bearing_std: float = param_field(0.001, 'rad', 'bearing noise standard deviation', low=0.0,
+                                     low_open=True)
     max_line_gap: float = param_field(0.3, 'm', 'consecutive points farther apart than this '
-                                      'never share a line', low=0.0)
+                                      'never share a line', low=0.0, low_open=True)
     min_split_dist: float = param_field(0.05, 'm', 'split a piece while its farthest point from '
-                                        'the chord is farther than this', low=0.0)
+                                        'the chord is farther than this', low=0.0, low_open=True)
     merge_confidence: float = param_field(0.99, '', 'chi-square confidence (2 dof) under which '
-                                          'adjacent collinear pieces merge', low=0.0, high=1.0)
+                                          'adjacent collinear pieces merge', low=0.0, high=1.0,
+                                          low_open=True, high_open=True)
     min_line_points: int = param_field(6, '', 'lines with fewer points are dropped', low=2)
     min_line_length: float = param_field(0.3, 'm', 'lines shorter than this are dropped', low=0.0)
     scale_by_residual: bool = param_field(True, '', 'scale each line covariance by max(1, '
