@@ -17,7 +17,9 @@ map → base frame), ``~/path`` (nav_msgs/Path),
 ``landmarks_publish_period``), ``~/state`` (Float64MultiArray, every ``state_publish_period``,
 layout in :func:`ekf_slam_ros.adapters.state_msg`), ``/diagnostics`` (every
 ``diagnostics_period``) and TF ``map → odom`` (REP-105; ``map → base`` when ``odom_frame`` is
-empty) when ``publish_tf`` is set and tf2_ros is importable.
+empty) when ``publish_tf`` is set and tf2_ros is importable. With joint states, map → odom is
+taken against the robot driver's ``odom → base`` TF (looked up at the scan's time), so the
+chain map → odom → base gives the estimate.
 
 Services: ``~/reset`` and ``~/save_map`` (std_srvs/Trigger).
 """
@@ -33,7 +35,7 @@ from typing import Any, Callable
 
 from diagnostic_msgs.msg import DiagnosticArray
 from ekf_slam_ros import adapters, mapfile, params
-from ekf_slam_ros.core.motion import relative_pose
+from ekf_slam_ros.core.motion import compose_pose, relative_pose
 from ekf_slam_ros.core.pipeline import SlamPipeline
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry, Path as PathMsg
@@ -48,15 +50,16 @@ from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (HistoryPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy)
+from rclpy.time import Time
 from sensor_msgs.msg import JointState, LaserScan
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 try:  # tf2_ros is not on PyPI: a pip-only install runs without TF.
-    from tf2_ros import TransformBroadcaster
+    from tf2_ros import Buffer as TfBuffer, TransformBroadcaster, TransformListener
 except ImportError:  # pragma: no cover - depends on the installation
-    TransformBroadcaster = None
+    TransformBroadcaster = TfBuffer = TransformListener = None
 
 WARNING_THROTTLE_PERIOD = 5.0
 """Shortest wall time (s) between two log lines of the same warning kind."""
@@ -205,6 +208,8 @@ class EkfSlamNode(Node):
         self._state_pub = self.create_publisher(Float64MultiArray, '~/state', 10)
         self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self._tf = None
+        self._tf_buffer: Any = None
+        self._tf_listener: Any = None
         self._setup_tf()
 
         try:
@@ -316,6 +321,14 @@ class EkfSlamNode(Node):
             return
         if self._tf is None:
             self._tf = TransformBroadcaster(self)
+        cfg = self.config
+        if cfg.control_source == 'joint_states' and cfg.odom_frame and TfBuffer is not None \
+                and self._tf_buffer is None:
+            # The robot's driver publishes odom → base from the same wheels; map → odom must
+            # be computed against that frame, not against the node's own dead reckoning
+            # (which starts where the node started).
+            self._tf_buffer = TfBuffer()
+            self._tf_listener = TransformListener(self._tf_buffer, self)
 
     def _make_timers(self) -> None:
         """(Re)create the periodic timers; on failure the old ones are kept and it says so."""
@@ -483,13 +496,44 @@ class EkfSlamNode(Node):
                                                                result.stamp))
         if self._tf is not None:
             if cfg.odom_frame:
-                transform = adapters.map_to_odom_transform(self.pipeline.map_to_odom(),
-                                                           result.stamp, cfg.map_frame,
-                                                           cfg.odom_frame)
+                # map → odom = map → base ⊕ (odom → base)⁻¹, both at the scan's time.
+                odom_base = self._robot_odom_pose(result)
+                transform = adapters.map_to_odom_transform(
+                    compose_pose(result.pose, relative_pose(odom_base, np.zeros(3))),
+                    result.stamp, cfg.map_frame, cfg.odom_frame)
             else:
                 transform = adapters.map_to_odom_transform(result.pose, result.stamp,
                                                            cfg.map_frame, cfg.base_frame)
             self._tf.sendTransform(transform)
+
+    def _robot_odom_pose(self, result: Any) -> np.ndarray:
+        """
+        Return the robot's odom → base pose [x m, y m, θ rad] at the scan's time.
+
+        With odometry input it is the odometry itself (``result.odom_pose``). With joint
+        states it is looked up in TF (the driver's frame), at the scan's stamp or, when TF
+        has nothing that recent yet, the latest; without it, the node's own dead reckoning,
+        with a warning (it is the robot's odom frame only if nothing else publishes one).
+        """
+        if self._tf_buffer is None:
+            return result.odom_pose
+        cfg = self.config
+        stamp = Time(nanoseconds=int(round(result.stamp * 1e9)))
+        problem = ''
+        for when in (stamp, Time()):
+            try:
+                tf = self._tf_buffer.lookup_transform(cfg.odom_frame, cfg.base_frame, when)
+            except Exception as err:  # noqa: BLE001 - tf2's lookup, extrapolation errors
+                problem = f'{type(err).__name__}: {err}'
+                continue
+            t = tf.transform.translation
+            return np.array([t.x, t.y, adapters.yaw_from_quaternion(tf.transform.rotation)])
+        self._problem('odom_tf_missing',
+                      f'no TF {cfg.odom_frame} → {cfg.base_frame} from the robot ({problem}); '
+                      f"map → {cfg.odom_frame} is computed from the node's own wheel dead "
+                      'reckoning, which starts where the node started. If nothing publishes '
+                      f"that frame, set odom_frame:='' to publish map → {cfg.base_frame}")
+        return result.odom_pose
 
     def _publish_path(self, stamp: float) -> None:
         # Converting a pose for DDS costs ~15 µs: a long path is sent every k-th scan so that

@@ -20,6 +20,7 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from ekf_slam_ros import adapters, mapfile
+from ekf_slam_ros.core.motion import compose_pose
 from ekf_slam_ros.core.pipeline import ScanInput
 from ekf_slam_ros.core.sim import SimConfig, simulate
 from ekf_slam_ros.node import EkfSlamNode, StartupError
@@ -501,3 +502,50 @@ def test_tf_map_to_odom_when_tf2_is_available(harness, run, monkeypatch, capfd, 
         assert (t.x, t.y) == pytest.approx((last.pose.pose.position.x,
                                             last.pose.pose.position.y))
     assert 'TF is not published' not in capfd.readouterr().err
+
+
+class FakeTfBuffer:
+    """Stands in for tf2_ros.Buffer: the driver's odom → base, its odometry started 2 m back."""
+
+    node = None
+    fail = False
+    driver_start = np.array([2.0, 0.0, 0.0])
+
+    def lookup_transform(self, target, source, when):
+        if FakeTfBuffer.fail:
+            raise LookupError(f'"{target}" passed to lookupTransform does not exist')
+        # The driver integrates the same wheels as the node, from an earlier start.
+        pose = compose_pose(FakeTfBuffer.driver_start, FakeTfBuffer.node._last_result.odom_pose)
+        return adapters.map_to_odom_transform(pose, 0.0, target, source)
+
+
+@pytest.mark.parametrize('driver_tf', [True, False])
+def test_tf_map_to_odom_follows_the_drivers_odom_frame(harness, run, monkeypatch, capfd,
+                                                       driver_tf):
+    """With joint states, map → odom is computed against the robot's own odom → base TF."""
+    import ekf_slam_ros.node as node_module
+    monkeypatch.setattr(node_module, 'TransformBroadcaster', FakeBroadcaster)
+    monkeypatch.setattr(node_module, 'TfBuffer', FakeTfBuffer)
+    monkeypatch.setattr(node_module, 'TransformListener', lambda buffer, node: None)
+    FakeBroadcaster.sent = []
+    FakeTfBuffer.fail = not driver_tf
+    FakeTfBuffer.node = harness.start(parameter_overrides=[
+        Parameter(k, value=v) for k, v in robot_parameters(run).items()])
+    harness.drive(run)
+    tf = FakeBroadcaster.sent[-1]
+    assert (tf.header.frame_id, tf.child_frame_id) == ('map', 'odom')
+    map_odom = np.array([tf.transform.translation.x, tf.transform.translation.y,
+                         adapters.yaw_from_quaternion(tf.transform.rotation)])
+    result = FakeTfBuffer.node._last_result
+    odom_base = result.odom_pose
+    if driver_tf:
+        odom_base = compose_pose(FakeTfBuffer.driver_start, odom_base)
+    # map → odom ⊕ odom → base is the published pose (the chain TF users look up).
+    np.testing.assert_allclose(compose_pose(map_odom, odom_base), result.pose, atol=1e-9)
+    err = capfd.readouterr().err
+    if driver_tf:
+        assert np.linalg.norm(map_odom[:2] - [-2.0, 0.0]) < 0.05
+        assert 'odom_tf_missing' not in err and 'no TF odom' not in err
+    else:
+        assert np.linalg.norm(map_odom[:2]) < 0.05
+        assert 'no TF odom → base_link from the robot' in err and "odom_frame:=''" in err
