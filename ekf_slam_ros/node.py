@@ -198,6 +198,8 @@ class EkfSlamNode(Node):
         self._step_window: deque[float] = deque(maxlen=STEP_PERCENTILE_WINDOW)
         self._totals: Counter[str] = Counter()
         self._warned_tf = False
+        self._control_used_seen = 0
+        self._last_control_wall: float | None = None
 
         cfg = self.config
         self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, '~/pose', 10)
@@ -592,6 +594,7 @@ class EkfSlamNode(Node):
             'rejected by extent (total)': self._totals['rejected_extent'],
             'candidates expired (total)': self._totals['candidates_expired'],
             'input problems (total)': sum(problems.values()),
+            'control samples used': self.pipeline.control_samples_used,
         }
         for kind, count in sorted(problems.items()):
             values[f'problem: {kind}'] = count
@@ -601,12 +604,24 @@ class EkfSlamNode(Node):
 
     def _publish_diagnostics(self) -> None:
         values = self._diagnostic_values()
+        now = time.monotonic()
+        if self.pipeline.control_samples_used != self._control_used_seen:
+            self._control_used_seen = self.pipeline.control_samples_used
+            self._last_control_wall = now
         level, message = adapters.DIAG_OK, 'running'
         if self._last_scan_wall is None:
             level, message = adapters.DIAG_WARN, 'no scan processed yet'
-        elif time.monotonic() - self._last_scan_wall > SCAN_STALE_AFTER:
+        elif now - self._last_scan_wall > SCAN_STALE_AFTER:
             level, message = adapters.DIAG_WARN, (f'no scan processed for more than '
                                                   f'{SCAN_STALE_AFTER:g} s')
+        elif self._last_control_wall is None or now - self._last_control_wall > SCAN_STALE_AFTER:
+            # Scans come but no control sample is used (none arrives, or each is refused):
+            # the robot is taken as standing still.
+            source = self.config.control_source
+            level, message = adapters.DIAG_WARN, (
+                f'no {source} sample used ' + ('yet' if self._last_control_wall is None else
+                                               f'for more than {SCAN_STALE_AFTER:g} s')
+                + ': the robot is taken as standing (see the problem counts)')
         self._diag_pub.publish(adapters.diagnostics_msg(
             self.get_clock().now().nanoseconds * 1e-9, values,
             name=f'{self.get_name()}: EKF SLAM', hardware_id=self.get_fully_qualified_name(),

@@ -335,6 +335,28 @@ def test_bad_messages_are_skipped_and_the_node_keeps_running(harness, run, capfd
     assert 'TF is not published' in err
 
 
+def test_diagnostics_warn_while_no_control_sample_is_used(harness, run):
+    """Scans processed while every joint state is refused: WARN, not a silent 'running'."""
+    values = dict(robot_parameters(run), diagnostics_period=0.1)
+    harness.start(parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
+    t0 = run.scan_stamps[0]
+    for k in range(3):
+        harness.joint_pub.publish(adapters.joint_state_msg(t0 + 0.1 * k, [LEFT, RIGHT],
+                                                           position=[math.nan, math.nan]))
+        harness.scan_pub.publish(harness.scan_msg(t0 + 0.1 * k, run.ranges[k], run))
+
+    def last_status():
+        msgs = harness.got['diagnostics']
+        return msgs[-1].status[0] if msgs else None
+
+    assert harness.spin_until(lambda: len(harness.got['pose']) == 3
+                              and last_status() is not None
+                              and 'no joint_states sample used' in last_status().message)
+    status = last_status()
+    assert status.level == adapters.DIAG_WARN and 'standing' in status.message
+    assert diag_values(harness.got['diagnostics'][-1])['control samples used'] == '0'
+
+
 def test_reset_save_map_and_localization(harness, run, tmp_path):
     map_file = tmp_path / 'maps' / 'corridor.yaml'
     values = dict(robot_parameters(run), map_file=str(map_file))

@@ -295,6 +295,7 @@ class SlamPipeline:
         self.skipped: Counter[str] = Counter()
         self.warning_counts: Counter[str] = Counter()
         self.scans_processed = 0
+        self.control_samples_used = 0
         self._warnings: list[PipelineWarning] = []
         self._track = _ControlTrack()
         self._velocity: tuple[float, np.ndarray] | None = None
@@ -472,6 +473,7 @@ class SlamPipeline:
             # No scan for long (laser down): predict through the older half now, exactly as
             # the next scan would, so that memory stays bounded.
             self._integrate_to(samples[len(samples) // 2][0])
+        self.control_samples_used += 1
         return used
 
     # -- control inputs ----------------------------------------------------------------------
