@@ -52,6 +52,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from typing import Any
@@ -107,6 +108,7 @@ the map origin exactly, but its loop closures may have moved the final map again
 EXIT_OK = 0
 EXIT_NOTHING_PROCESSED = 1
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
 
 
 class ReplayError(RuntimeError):
@@ -187,6 +189,10 @@ class ReplayRun:
         Wall time (s) of that pass.
     refine_matched_ratio : float or None
         Lines that pass matched over those the SLAM pass matched (None without the pass).
+    control_used : int
+        Control samples (joint states or odometry) the pipeline used.
+    interrupted : bool
+        The reading was stopped by the user (Ctrl-C); the outputs hold what was processed.
 
     """
 
@@ -220,6 +226,8 @@ class ReplayRun:
     refined_poses: list[np.ndarray] | None = None
     refine_wall_s: float = 0.0
     refine_matched_ratio: float | None = None
+    control_used: int = 0
+    interrupted: bool = False
 
     def primary(self) -> tuple[np.ndarray, np.ndarray]:
         """Return (stamps (n,), poses (n, 3)) of ``trajectory.tum``: final-map, else online."""
@@ -969,6 +977,7 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
     run.candidates_expired = int(run.associations['candidates_expired'])
     run.segments = np.asarray(filt.segments(), dtype=float).reshape(-1, 2, 2)
     run.scans_skipped.update(pipeline.skipped)
+    run.control_used = int(pipeline.control_samples_used)
     return run, pipeline
 
 
@@ -1077,6 +1086,10 @@ def _run_loop(reader: Reader, plan: _Plan, config: Any, pipeline: Any, run: Repl
     except Exception as err:  # noqa: B902 - a truncated/corrupt storage ends the read early
         run.error(f'reading {run.bag} stopped after {sum(counts.values())} messages: '
                   f'{type(err).__name__}: {err}; the outputs hold what was processed')
+    except KeyboardInterrupt:
+        run.interrupted = True
+        run.error(f'interrupted (Ctrl-C) after {sum(counts.values())} messages; the outputs '
+                  'hold what was processed')
     finally:
         # The end of the input: the scans still waiting for control are processed now.
         pipeline.flush()
@@ -1660,6 +1673,8 @@ def build_report(run: ReplayRun, scores: Mapping[str, Any], *,
         # Over DDS only what the node's diagnostics tell is known; the rest is null.
         'associations': {key: (int(run.associations[key]) if key in run.associations else None)
                          for key in ASSOCIATION_KEYS},
+        'control_samples_used': run.control_used if run.mode == 'in_process' else None,
+        'interrupted': run.interrupted,
         'warnings': dict(sorted(run.warnings.items())),
         'errors': list(run.errors),
     }
@@ -1876,6 +1891,36 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
     config = params.build_config(values)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    # Every output is written into a staging folder beside out_dir and moved in at the end:
+    # a run that processes nothing (a mistyped bag path) leaves the outputs of an earlier run
+    # as they were (a fresh folder still gets the empty set, with the report saying why), and
+    # out_dir never mixes the files of two runs.
+    earlier = any((out_dir / name).exists() for name in OUTPUT_FILES)
+    stage = Path(tempfile.mkdtemp(prefix=f'.{out_dir.name}.partial-', dir=out_dir.parent))
+    try:
+        report = _replay_into(stage, bag, config, values=values, relations_path=relations_path,
+                              over_dds=over_dds, rate=rate, progress=progress, refine=refine,
+                              started=started)
+        report['outputs_written'] = bool(report['scans_processed']) or not earlier
+        if report['outputs_written']:
+            _write_json(stage / 'report.json', _json_safe(report))
+            for item in stage.iterdir():
+                target = out_dir / item.name
+                if target.is_dir() and not item.is_dir():
+                    shutil.rmtree(target)
+                os.replace(item, target)
+        else:
+            LOG.error('no scan was processed: the outputs of the earlier run in %s are kept',
+                      out_dir)
+        return report
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+def _replay_into(out_dir: Path, bag: Path, config: Any, *, values: Mapping[str, object],
+                 relations_path: Path | None, over_dds: bool, rate: float,
+                 progress: bool | None, refine: bool, started: float) -> dict[str, Any]:
+    """Run the body of :func:`replay`, writing into ``out_dir`` (the staging folder)."""
     if relations_path is None:
         relations_path = relations_file_for(Path(bag))
     output: OutputBag | None = None
@@ -1896,7 +1941,10 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
             run, pipeline = replay_in_process(Path(bag), config, output=output,
                                               progress=progress)
             filt = pipeline.filter
-            if refine and config.mode == 'mapping' and filt.num_landmarks and run.stamps:
+            if run.stamps and not run.control_used:
+                _no_control(run, config)
+            if refine and config.mode == 'mapping' and filt.num_landmarks and run.stamps \
+                    and not run.interrupted:
                 _refine(run, Path(bag), config, filt, progress)
     except ReplayError as err:
         run = ReplayRun(bag=Path(bag), mode='over_dds' if over_dds else 'in_process',
@@ -1904,6 +1952,19 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
         run.error(str(err))
     return write_outputs(run, out_dir, relations_path=relations_path, output=output,
                          filt=filt, started=started)
+
+
+def _no_control(run: ReplayRun, config: Any) -> None:
+    """Say, as an error of the run, that scans were processed without any control input."""
+    source = config.control_source
+    topic = config.odom_topic if source == 'odom' else config.joint_states_topic
+    found = run.topics.get('control')
+    why = (f'every message on {found} was refused (see the warnings)' if found else
+           f'the bag has no {topic}')
+    hint = ('check control_source, the topic names and left_wheel_joint / right_wheel_joint'
+            if source == 'joint_states' else 'check control_source and odom_topic')
+    run.error(f'no {source} sample was used ({why}): the robot was taken as standing still at '
+              f'every scan; {hint}')
 
 
 def _refine(run: ReplayRun, bag: Path, config: Any, filt: EkfSlam,
@@ -1921,9 +1982,11 @@ def _refine(run: ReplayRun, bag: Path, config: Any, filt: EkfSlam,
         run.error(f'final-map pass failed ({type(err).__name__}: {err}); trajectory.tum is '
                   'the online trajectory')
         return
-    if second.errors or second.stamps != run.stamps:
+    # A damaged bag stops both passes at the same place: only what is new is the pass's own.
+    new_errors = [e for e in second.errors if e not in run.errors]
+    if new_errors or second.stamps != run.stamps:
         run.error(f'final-map pass gave {len(second.stamps)} poses for {len(run.stamps)} scans'
-                  + (f' ({second.errors[0]})' if second.errors else '')
+                  + (f' ({new_errors[0]})' if new_errors else '')
                   + '; trajectory.tum is the online trajectory')
         return
     matched = int(second.associations['matched'])
@@ -1988,11 +2051,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (OSError, ValueError) as err:
         print(f'ekf_slam_replay: error: {err}', file=sys.stderr)
         return EXIT_USAGE
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        print(f'ekf_slam_replay: error: cannot create --out {args.out}: {err}', file=sys.stderr)
+        return EXIT_USAGE
     report = replay(args.bag, args.out, values=values, relations_path=args.relations,
                     over_dds=args.over_dds, rate=args.rate, progress=args.progress,
                     refine=args.refine)
     print(summary_text(report))
-    print(f'outputs in {args.out}/: ' + ', '.join(OUTPUT_FILES))
+    if report.get('outputs_written'):
+        print(f'outputs in {args.out}/: ' + ', '.join(OUTPUT_FILES))
+    else:
+        print(f'nothing written: {args.out}/ keeps the outputs of the earlier run')
+    if report.get('interrupted'):
+        return EXIT_INTERRUPTED
     if report['scans_processed'] == 0:
         if report['errors']:
             reason = f': {report["errors"][0]}'

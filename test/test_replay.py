@@ -470,6 +470,8 @@ def test_truncated_bag_gives_partial_result(tmp_path, sim_bag, sim_bag_mcap, sim
     full_lines = (sim_replay[0] / 'trajectory_online.tum').read_text().splitlines()
     assert len(lines) == report['scans_processed'] + 1  # header line
     assert lines == full_lines[:len(lines)]
+    # The damage stops the final-map pass at the same place: that is no failure of the pass.
+    assert report['trajectory'] == 'final_map'
 
 
 def test_bag_damaged_from_the_start(tmp_path, sim_bag, capsys):
@@ -481,6 +483,60 @@ def test_bag_damaged_from_the_start(tmp_path, sim_bag, capsys):
     assert main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 1
     assert 'cannot open bag' in capsys.readouterr().err
     assert _report(out)['scans_processed'] == 0
+
+
+def test_a_failed_run_keeps_the_earlier_outputs(tmp_path, sim_replay, capsys):
+    """A mistyped bag path into a folder of good results: they are left as they were."""
+    out = tmp_path / 'out'
+    shutil.copytree(sim_replay[0], out)
+    before = {f.name: f.read_bytes() for f in out.iterdir() if f.is_file()}
+    assert main([str(tmp_path / 'no_such_bag'), '--out', str(out), '--no-progress',
+                 *SIM_PARAMS]) == 1
+    assert 'keeps the outputs of the earlier run' in capsys.readouterr().out
+    assert {f.name: f.read_bytes() for f in out.iterdir() if f.is_file()} == before
+    assert not list(tmp_path.glob('.out.partial-*'))
+
+
+def test_ctrl_c_writes_what_was_processed(tmp_path, sim_bag, monkeypatch, capsys):
+    """Interrupted at the 20th scan: the 19 before it are written, and the exit code says so."""
+    from ekf_slam_ros import adapters
+    original, calls = adapters.scan_input, []
+
+    def interrupt_at_20(msg):
+        calls.append(1)
+        if len(calls) == 20:
+            raise KeyboardInterrupt
+        return original(msg)
+    monkeypatch.setattr(adapters, 'scan_input', interrupt_at_20)
+    out = tmp_path / 'out'
+    assert main([str(sim_bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 130
+    report = _report(out)
+    assert report['interrupted'] and report['scans_processed'] == 19
+    assert any('interrupted (Ctrl-C)' in e for e in report['errors'])
+    assert len(_tum_rows(out / 'trajectory_online.tum')) == 19
+    assert report['trajectory'] == 'online'       # no final-map pass after an interrupt
+    assert (out / 'output.mcap').is_file() and not list(tmp_path.glob('.out.partial-*'))
+
+
+def test_scans_without_any_control_are_an_error_of_the_run(tmp_path, capsys):
+    """A bag without joint states: processed (standing still), and the summary says why."""
+    bag = tmp_path / 'scans_only'
+    write_bag(bag, _sim_messages(_simulate(2.0), control='none', truth=False))
+    out = tmp_path / 'out'
+    assert main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 0
+    report = _report(out)
+    assert report['scans_processed'] > 0 and report['control_samples_used'] == 0
+    (error,) = [e for e in report['errors'] if 'no joint_states sample was used' in e]
+    assert 'the bag has no /joint_states' in error and 'standing still' in error
+    assert 'no joint_states sample was used' in capsys.readouterr().out
+
+
+def test_unwritable_out_is_a_usage_error(tmp_path, sim_bag, capsys):
+    blocker = tmp_path / 'a_file'
+    blocker.write_text('x')
+    assert main([str(sim_bag), '--out', str(blocker / 'out'), '--no-progress',
+                 *SIM_PARAMS]) == 2
+    assert 'cannot create --out' in capsys.readouterr().err
 
 
 def test_bag_folder_without_metadata(tmp_path, sim_bag):
