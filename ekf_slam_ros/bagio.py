@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
+import os
 from pathlib import Path
 import shutil
 from typing import Any, Iterator, Mapping, Sequence
@@ -253,15 +254,19 @@ class BagWriter:
         if self.path.exists():
             is_bag = (self.path / 'metadata.yaml').is_file()
             is_empty = self.path.is_dir() and not any(self.path.iterdir())
-            if overwrite and (is_bag or is_empty):
-                shutil.rmtree(self.path)
-            elif overwrite:
+            if overwrite and not (is_bag or is_empty):
                 raise FileExistsError(f'{self.path} exists and is not a rosbag2 folder; '
                                       'not overwriting it')
-            else:
+            if not overwrite:
                 raise FileExistsError(f'output {self.path} exists; remove it or overwrite it')
+        # The bag is written under a staging folder and moved to ``path`` when complete: an
+        # import that fails leaves no bag that looks whole, and an overwritten one is kept.
+        self._stage = self.path.parent / f'.{self.path.name}.partial'
+        if self._stage.exists():
+            shutil.rmtree(self._stage)
         plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
-        self._writer = Writer(self.path, version=BAG_VERSION, storage_plugin=plugin)
+        self._writer = Writer(self._stage / self.path.name, version=BAG_VERSION,
+                              storage_plugin=plugin)
         if compress and storage == 'mcap':
             self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         for key, value in (custom_data or {}).items():
@@ -272,12 +277,20 @@ class BagWriter:
 
     def __enter__(self) -> BagWriter:
         """Open the bag."""
+        self._stage.mkdir(parents=True)
         self._writer.open()
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        """Close the bag (writes metadata.yaml)."""
-        self._writer.close()
+    def __exit__(self, exc_type: Any, *exc: object) -> None:
+        """Close the bag (writes metadata.yaml) and move it in place, or drop it on an error."""
+        try:
+            self._writer.close()
+            if exc_type is None:
+                if self.path.exists():
+                    shutil.rmtree(self.path)
+                os.replace(self._stage / self.path.name, self.path)
+        finally:
+            shutil.rmtree(self._stage, ignore_errors=True)
 
     def write(self, topic: str, msg: Any, stamp_ns: int | None = None) -> int:
         """

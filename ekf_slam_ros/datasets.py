@@ -71,6 +71,13 @@ The Hokuyo URG-04LX divides a turn into 1024 steps, so 682 beams cover 682 * 360
 too wide and bend long corridors.
 """
 
+MINES_TOKENS_MAX = 707
+"""Tokens of a Mines line (the ranges end at token 705, two more follow); more is two lines
+run together."""
+
+MAX_STAMP = float(2 ** 31 - 1)
+"""Largest stamp (s) a ROS 2 Time holds (its ``sec`` is an int32); larger ones are garbled."""
+
 MINES_RANGE_MIN = 0.02
 """Minimum valid range (m) of the URG-04LX; readings below 20 mm are its error codes."""
 
@@ -231,6 +238,11 @@ def _read_lines(path: str | Path) -> list[str]:
         return stream.readlines()
 
 
+def _valid_stamp(stamp: float) -> bool:
+    """Whether a log stamp (s) is one a ROS 2 Time can hold: finite, 0 to :data:`MAX_STAMP`."""
+    return 0.0 <= stamp <= MAX_STAMP
+
+
 def _floats(tokens: list[str]) -> list[float] | None:
     try:
         values = [float(token) for token in tokens]
@@ -319,6 +331,9 @@ def read_carmen_log(path: str | Path) -> CarmenLog:
         if values is None:
             n_skipped += 1
             continue
+        if not _valid_stamp(values[n + 6]):
+            n_skipped += 1
+            continue
         n_beams = n
         ranges.append(values[:n])
         odom.append(values[n + 3:n + 6])
@@ -382,7 +397,7 @@ def _read_robotlaser(lines: list[str]) -> CarmenLog | None:
             n_skipped += 1
             continue
         start, _, resolution, max_range = head
-        if resolution <= 0.0 or max_range <= 0.0:
+        if resolution <= 0.0 or max_range <= 0.0 or not _valid_stamp(tail[11]):
             n_skipped += 1
             continue
         if geometry is None:
@@ -436,12 +451,12 @@ def read_mines_log(path: str | Path) -> MinesLog:
         tokens = line.split()
         if not tokens or tokens[0].startswith('#'):
             continue
-        if len(tokens) < end:
+        if not end <= len(tokens) <= MINES_TOKENS_MAX:
             n_skipped += 1
             continue
         head = _floats([tokens[0], tokens[2], tokens[3]])
         scan = _floats(tokens[MINES_FIRST_RANGE_TOKEN:end])
-        if head is None or scan is None:
+        if head is None or scan is None or not _valid_stamp(head[0] * 1e-6):
             n_skipped += 1
             continue
         stamps.append(head[0] * 1e-6)

@@ -41,6 +41,8 @@ def carmen_file(tmp_path: Path) -> Path:
         _flaser([1.0, 1.0, 1.0], (0.0, 0.0, 0.0), 1000.35),   # other beam count
         _flaser([3.0, 3.1, 3.2, 3.3], (0.7, 0.3, -0.4), 1000.1),   # backwards stamp
         'FLASER 4 1.0 1.0\n',   # cut off mid-line
+        _flaser([1.5, 1.6, 1.7, 1.8], (0.5, 0.2, 0.2), -1.0),    # negative stamp
+        _flaser([1.5, 1.6, 1.7, 1.8], (0.5, 0.2, 0.2), 1e30),    # beyond a ROS Time
     ]
     path.write_text(''.join(lines))
     return path
@@ -49,7 +51,7 @@ def carmen_file(tmp_path: Path) -> Path:
 def test_carmen_synthetic(carmen_file: Path) -> None:
     log = datasets.read_carmen_log(carmen_file)
     assert len(log) == 3
-    assert log.n_skipped == 5
+    assert log.n_skipped == 7
     np.testing.assert_allclose(log.stamps, [1000.0, 1000.2, 1000.1])   # kept as recorded
     assert np.isinf(log.ranges[0, 1]) and np.isinf(log.ranges[0, 3])
     assert log.ranges[0, 0] == pytest.approx(1.0) and log.ranges[0, 2] == pytest.approx(2.5)
@@ -132,10 +134,13 @@ def test_mines_synthetic(tmp_path: Path) -> None:
         '361631443 14554 1 2 0 0\n',                                   # too short
         _mines_line(361500000, 236835, 233727, ranges).replace('1500', 'x', 1),   # bad token
         _mines_line(361481443, 236835, 233727, ranges),                # backwards stamp
+        _mines_line(-5, 236835, 233727, ranges),                       # negative stamp
+        (_mines_line(361581443, 236835, 233727, ranges).rstrip('\n') + ' '
+         + _mines_line(361681443, 236835, 233727, ranges)),           # two lines run together
     ]
     path.write_text(''.join(lines))
     log = datasets.read_mines_log(path)
-    assert len(log) == 3 and log.n_skipped == 2
+    assert len(log) == 3 and log.n_skipped == 4
     np.testing.assert_allclose(log.stamps, [361.431443, 361.531443, 361.481443])
     assert log.ticks.dtype == np.int64
     np.testing.assert_array_equal(log.ticks[1], [236835, 231727])

@@ -188,3 +188,28 @@ def test_bundled_cut_matches_source(bags_dir: Path, shared_datasets: Path) -> No
     full = read_relations(shared_datasets / 'intel_lab' / 'intel.relations')
     inside = full.within(log.stamps[:n].min(), log.stamps[:n].max())
     assert len(relations) == len(inside)
+
+
+def test_a_failed_write_leaves_no_bag_and_keeps_the_one_it_would_replace(tmp_path: Path) -> None:
+    from ekf_slam_ros import bagio
+    bag = tmp_path / 'bag'
+    geometry = bagio.ScanGeometry(angle_min=-1.0, angle_increment=0.5, n_beams=5, range_min=0.1,
+                                  range_max=5.0, scan_time=0.1, time_increment=0.0)
+    scan = bagio.laser_scan(1_000_000_000, 'laser', geometry, np.ones(5))
+    with pytest.raises(RuntimeError):
+        with bagio.BagWriter(bag) as writer:
+            writer.write('/scan', scan)
+            raise RuntimeError('the log ended in garbage')
+    assert not bag.exists() and list(tmp_path.iterdir()) == []
+    with bagio.BagWriter(bag) as writer:
+        writer.write('/scan', scan)
+    before = sorted(p.name for p in bag.iterdir())
+    with pytest.raises(RuntimeError):
+        with bagio.BagWriter(bag, overwrite=True) as writer:
+            raise RuntimeError('failed again')
+    assert sorted(p.name for p in bag.iterdir()) == before and len(list(tmp_path.iterdir())) == 1
+    with bagio.BagWriter(bag, overwrite=True) as writer:
+        writer.write('/scan', scan)
+        writer.write('/scan', scan)
+    assert len(list(bagio.read_messages(bag, ['/scan']))) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['bag']
