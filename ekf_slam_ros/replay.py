@@ -193,6 +193,8 @@ class ReplayRun:
         Control samples (joint states or odometry) the pipeline used.
     interrupted : bool
         The reading was stopped by the user (Ctrl-C); the outputs hold what was processed.
+    scan_time_offset : float
+        ``scan_time_offset`` (s) of the run: its pose stamps are the scans' stamps plus it.
 
     """
 
@@ -228,6 +230,7 @@ class ReplayRun:
     refine_matched_ratio: float | None = None
     control_used: int = 0
     interrupted: bool = False
+    scan_time_offset: float = 0.0
 
     def primary(self) -> tuple[np.ndarray, np.ndarray]:
         """Return (stamps (n,), poses (n, 3)) of ``trajectory.tum``: final-map, else online."""
@@ -947,7 +950,8 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
         When the bag cannot be opened or has no scan topic of the right type.
 
     """
-    run = ReplayRun(bag=Path(bag), storage=_storage_name(Path(bag)))
+    run = ReplayRun(bag=Path(bag), storage=_storage_name(Path(bag)),
+                    scan_time_offset=config.slam.scan_time_offset)
     run.associations.update(dict.fromkeys(ASSOCIATION_KEYS, 0))
     pipeline = SlamPipeline(config.slam)
     if map_dict is not None:
@@ -1263,7 +1267,8 @@ def replay_over_dds(bag: Path, out_dir: Path, *, values: Mapping[str, object], c
     from std_srvs.srv import Trigger
     from visualization_msgs.msg import MarkerArray
 
-    run = ReplayRun(bag=Path(bag), mode='over_dds', storage=_storage_name(Path(bag)))
+    run = ReplayRun(bag=Path(bag), mode='over_dds', storage=_storage_name(Path(bag)),
+                    scan_time_offset=config.slam.scan_time_offset)
     reader, damage = open_bag(Path(bag))
     if damage:
         run.error(damage)
@@ -1613,8 +1618,10 @@ def score_run(run: ReplayRun, relations_path: Path | None) -> dict[str, Any]:
         except (OSError, ValueError) as err:
             run.error(f'relations file {relations_path} unreadable: {err}')
         else:
-            est = evaluation.relation_errors(stamps, poses, relations)
-            odo = evaluation.relation_errors(np.asarray(run.odom_stamps),
+            # Relations are keyed by the scans' own stamps; the poses are at stamp + offset.
+            back = -run.scan_time_offset
+            est = evaluation.relation_errors(stamps + back, poses, relations)
+            odo = evaluation.relation_errors(np.asarray(run.odom_stamps) + back,
                                              np.asarray(run.odom_poses).reshape(-1, 3),
                                              relations)
             out['relations'] = {'file': str(relations_path),
@@ -1622,7 +1629,10 @@ def score_run(run: ReplayRun, relations_path: Path | None) -> dict[str, Any]:
                                 'odometry': _relation_summary(odo)}
             if refined:
                 out['relations']['estimate_online'] = _relation_summary(
-                    evaluation.relation_errors(*online, relations))
+                    evaluation.relation_errors(online[0] + back, online[1], relations))
+            if len(stamps) and not est.n_scored:
+                run.error(f'none of the {len(relations.t1)} relations of {relations_path} '
+                          "has poses at its stamps: they are not on this bag's scan clock")
     return out
 
 

@@ -666,3 +666,24 @@ def test_scans_recorded_before_earlier_control_are_held(tmp_path, sim_run, sim_r
     np.testing.assert_allclose(read_tum(out / 'odometry.tum').poses[:-1],
                                read_tum(sim_replay[0] / 'odometry.tum').poses[:-1], atol=1e-9)
     assert np.all(np.isfinite(got.poses[-1]))
+
+
+def test_relations_are_scored_on_the_scans_own_stamps_with_a_time_offset(tmp_path):
+    """Poses at stamp + scan_time_offset still meet relations keyed by the scan stamps."""
+    from ekf_slam_ros.replay import ReplayRun, score_run
+    offset = -0.05
+    scan_stamps = np.array([10.0, 11.0, 12.0, 13.0])
+    poses = [np.array([float(k), 0.0, 0.0]) for k in range(4)]
+    run = ReplayRun(bag=Path('bag'), scan_time_offset=offset,
+                    stamps=list(scan_stamps + offset), poses=poses,
+                    odom_stamps=list(scan_stamps + offset), odom_poses=poses)
+    relations = tmp_path / 'r.relations'
+    relations.write_text('10.0 11.0 1 0 0 0 0 0\n11.0 13.0 2 0 0 0 0 0\n')
+    scores = score_run(run, relations)
+    assert scores['relations']['estimate']['count'] == 2
+    assert scores['relations']['estimate']['translation_mean_m'] == pytest.approx(0.0)
+    assert not run.errors
+    # Relations on another clock: said, not silently scored as nothing.
+    relations.write_text('500.0 501.0 1 0 0 0 0 0\n')
+    score_run(run, relations)
+    assert any('none of the 1 relations' in e for e in run.errors)
