@@ -255,8 +255,9 @@ def load_params_file(path: str | Path, *, node_name: str = NODE_NAME) -> dict[st
     """
     Read a ROS 2 params file and return the flat {name: value} of one node.
 
-    Both ``<node_name>: ros__parameters:`` and ``/**: ros__parameters:`` sections are read
-    (the node's own section wins); nested keys are joined with dots as ROS does.
+    Both ``<node_name>: ros__parameters:`` (also under a namespace, ``/ns/<node_name>:``) and
+    ``/**: ros__parameters:`` sections are read (the node's own section wins); nested keys are
+    joined with dots as ROS does. A file with neither is refused: its values would be lost.
 
     Parameters
     ----------
@@ -279,10 +280,18 @@ def load_params_file(path: str | Path, *, node_name: str = NODE_NAME) -> dict[st
     if not isinstance(data, dict):
         raise ParameterError(f'params file {str(path)!r} holds no node sections')
     out: dict[str, Any] = {}
-    for key in ('/**', node_name.lstrip('/'), '/' + node_name.lstrip('/')):
+    name = node_name.strip('/')
+    # '/**' first, then the node's own section, with or without a namespace ('/robot1/ekf_slam'
+    # is how a namespaced launch addresses it).
+    keys = [k for k in data if k == '/**'] + [
+        k for k in data if isinstance(k, str) and k != '/**'
+        and (k.strip('/') == name or k.strip('/').endswith('/' + name))]
+    if not keys:
+        raise ParameterError(f'params file {str(path)!r} has no section for node {name!r} '
+                             f'(sections: {sorted(map(str, data))}); expected {name}: or /**: '
+                             'with ros__parameters under it')
+    for key in keys:
         section = data.get(key)
-        if section is None:
-            continue
         if not isinstance(section, dict) or not isinstance(
                 section.get('ros__parameters'), dict):
             raise ParameterError(f'params file {str(path)!r}: section {key!r} has no '

@@ -105,6 +105,13 @@ def test_params_file_sections_and_overrides(tmp_path):
     bad.write_text('ekf_slam: [1, 2')
     with pytest.raises(params.ParameterError, match='bad.yaml'):
         params.load_params_file(bad)
+    # A namespaced section is the node's too; a file with no section for it is refused.
+    path.write_text(yaml.safe_dump({'/robot1/ekf_slam': {'ros__parameters': {'mode':
+                                                                             'localization'}}}))
+    assert params.load_params_file(path) == {'mode': 'localization'}
+    path.write_text(yaml.safe_dump({'other_node': {'ros__parameters': {'wheel_radius': 0.05}}}))
+    with pytest.raises(params.ParameterError, match=r"no section for node 'ekf_slam'.*other_node"):
+        params.load_params_file(path)
 
 
 def test_open_bounds_are_refused_and_shown_as_open():
