@@ -914,7 +914,7 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
                       on_result: Callable[[Any], None] | None = None,
                       map_dict: Mapping[str, Any] | None = None,
                       start_pose_cov: np.ndarray | None = None,
-                      loud: bool = True) -> tuple[ReplayRun, Any]:
+                      loud: bool = True, record_time: bool = False) -> tuple[ReplayRun, Any]:
     """
     Replay ``bag`` through the pipeline in this process.
 
@@ -936,6 +936,9 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
         Covariance (m², rad²) of the start pose (the map origin); default exactly known.
     loud : bool
         Log the pipeline's warnings (False: at DEBUG level only, for a second pass).
+    record_time : bool
+        Use each message's record time as its header stamp (recordings of drivers that leave
+        the stamps at zero).
 
     Returns
     -------
@@ -970,7 +973,8 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
             run.error(f'bag {bag} holds no message on the scan/control topics')
         if output is not None:
             output.set_duration(_bag_duration_s(reader))
-        _run_loop(reader, plan, config, pipeline, run, output, progress, on_result, loud)
+        _run_loop(reader, plan, config, pipeline, run, output, progress, on_result, loud,
+                  record_time)
     finally:
         try:
             reader.close()
@@ -986,7 +990,7 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
 
 
 def refine_in_process(bag: Path, config: Any, map_dict: Mapping[str, Any], *,
-                      progress: bool | None = None) -> ReplayRun:
+                      progress: bool | None = None, record_time: bool = False) -> ReplayRun:
     """
     Replay ``bag`` in localization mode against a final map; return that run.
 
@@ -1006,6 +1010,8 @@ def refine_in_process(bag: Path, config: Any, map_dict: Mapping[str, Any], *,
         The SLAM pass's final map (``EkfSlam.to_map_dict``).
     progress : bool, optional
         Force the progress bar on or off.
+    record_time : bool
+        As for :func:`replay_in_process`.
 
     Returns
     -------
@@ -1016,16 +1022,19 @@ def refine_in_process(bag: Path, config: Any, map_dict: Mapping[str, Any], *,
     slam = replace(config.slam, ekf=replace(config.slam.ekf, mode='localization'))
     loc = replace(config, mode='localization', slam=slam)
     run, _ = replay_in_process(Path(bag), loc, progress=progress, map_dict=map_dict,
-                               start_pose_cov=np.diag(REFINE_START_STD) ** 2, loud=False)
+                               start_pose_cov=np.diag(REFINE_START_STD) ** 2, loud=False,
+                               record_time=record_time)
     return run
 
 
 def _run_loop(reader: Reader, plan: _Plan, config: Any, pipeline: Any, run: ReplayRun,
               output: OutputBag | None, progress: bool | None,
-              on_result: Callable[[Any], None] | None, loud: bool = True) -> None:
+              on_result: Callable[[Any], None] | None, loud: bool = True,
+              record_time: bool = False) -> None:
     """Read the planned connections in record order and feed the pipeline."""
     store = get_typestore(Stores.ROS2_JAZZY)
     deserialize = store.deserialize_cdr
+    time_type = store.types['builtin_interfaces/msg/Time']
     kind_of = plan.kind
     left, right = config.left_wheel_joint, config.right_wheel_joint
     # Bound once: the loop runs per message.
@@ -1055,6 +1064,9 @@ def _run_loop(reader: Reader, plan: _Plan, config: Any, pipeline: Any, run: Repl
             except Exception as err:  # noqa: B902 - a corrupt message is skipped, not fatal
                 _bad_message(run, warnings, kind, conn, record_ns, err)
                 continue
+            if record_time:
+                msg.header.stamp = time_type(sec=record_ns // 1_000_000_000,
+                                             nanosec=record_ns % 1_000_000_000)
             try:
                 if kind == 'scan':
                     result = pipeline.process_scan(scan_input(msg))
@@ -1862,7 +1874,8 @@ def summary_text(report: Mapping[str, Any]) -> str:
 
 def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
            relations_path: Path | None = None, over_dds: bool = False, rate: float = 1.0,
-           progress: bool | None = None, refine: bool = True) -> dict[str, Any]:
+           progress: bool | None = None, refine: bool = True,
+           record_time: bool = False) -> dict[str, Any]:
     """
     Replay ``bag`` and write every output into ``out_dir``.
 
@@ -1885,6 +1898,8 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
     refine : bool
         In-process and in mapping mode, replay once more against the final map and write
         that trajectory as ``trajectory.tum`` (see :func:`refine_in_process`).
+    record_time : bool
+        In-process: take each message's record time as its header stamp.
 
     Returns
     -------
@@ -1910,7 +1925,7 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
     try:
         report = _replay_into(stage, bag, config, values=values, relations_path=relations_path,
                               over_dds=over_dds, rate=rate, progress=progress, refine=refine,
-                              started=started)
+                              started=started, record_time=record_time)
         report['outputs_written'] = bool(report['scans_processed']) or not earlier
         if report['outputs_written']:
             _write_json(stage / 'report.json', _json_safe(report))
@@ -1929,7 +1944,8 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
 
 def _replay_into(out_dir: Path, bag: Path, config: Any, *, values: Mapping[str, object],
                  relations_path: Path | None, over_dds: bool, rate: float,
-                 progress: bool | None, refine: bool, started: float) -> dict[str, Any]:
+                 progress: bool | None, refine: bool, started: float,
+                 record_time: bool = False) -> dict[str, Any]:
     """Run the body of :func:`replay`, writing into ``out_dir`` (the staging folder)."""
     if relations_path is None:
         relations_path = relations_file_for(Path(bag))
@@ -1949,13 +1965,13 @@ def _replay_into(out_dir: Path, bag: Path, config: Any, *, values: Mapping[str, 
                                   output=output, progress=progress)
         else:
             run, pipeline = replay_in_process(Path(bag), config, output=output,
-                                              progress=progress)
+                                              progress=progress, record_time=record_time)
             filt = pipeline.filter
             if run.stamps and not run.control_used:
                 _no_control(run, config)
             if refine and config.mode == 'mapping' and filt.num_landmarks and run.stamps \
                     and not run.interrupted:
-                _refine(run, Path(bag), config, filt, progress)
+                _refine(run, Path(bag), config, filt, progress, record_time)
     except ReplayError as err:
         run = ReplayRun(bag=Path(bag), mode='over_dds' if over_dds else 'in_process',
                         storage=_storage_name(Path(bag)))
@@ -1978,7 +1994,7 @@ def _no_control(run: ReplayRun, config: Any) -> None:
 
 
 def _refine(run: ReplayRun, bag: Path, config: Any, filt: EkfSlam,
-            progress: bool | None) -> None:
+            progress: bool | None, record_time: bool = False) -> None:
     """Run the final-map pass and attach its trajectory to ``run`` (kept online on failure)."""
     if run.warnings.get('clock_jump_back'):
         # The filter was reset mid-bag: the final map covers only the last part of it.
@@ -1987,7 +2003,7 @@ def _refine(run: ReplayRun, bag: Path, config: Any, filt: EkfSlam,
         return
     try:
         second = refine_in_process(bag, config, filt.to_map_dict(full_covariance=True),
-                                   progress=progress)
+                                   progress=progress, record_time=record_time)
     except Exception as err:  # noqa: B902 - the SLAM pass's outputs must not be lost
         run.error(f'final-map pass failed ({type(err).__name__}: {err}); trajectory.tum is '
                   'the online trajectory')
@@ -2032,6 +2048,9 @@ def _build_parser() -> argparse.ArgumentParser:
                         help='run the real node and play the bag to it over DDS')
     parser.add_argument('--rate', type=float, default=1.0,
                         help='real-time factor of the --over-dds playback (default 1)')
+    parser.add_argument('--record-time', action='store_true',
+                        help="use each message's record time as its header stamp (for "
+                             'drivers that leave the stamps at zero; in-process only)')
     parser.add_argument('--no-refine', dest='refine', action='store_false',
                         help='skip the second, final-map pass: trajectory.tum is then the '
                              'online trajectory (in-process mapping runs only)')
@@ -2055,6 +2074,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f'--rate must be a positive number, got {args.rate!r}')
     if args.relations is not None and not args.relations.is_file():
         parser.error(f'relations file {args.relations} does not exist')
+    if args.record_time and args.over_dds:
+        parser.error('--record-time works in-process only (the DDS playback sends the '
+                     'messages as recorded)')
     try:
         values = load_values(args.params, parse_overrides(args.overrides))
         params.build_config(values)
@@ -2068,7 +2090,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     report = replay(args.bag, args.out, values=values, relations_path=args.relations,
                     over_dds=args.over_dds, rate=args.rate, progress=args.progress,
-                    refine=args.refine)
+                    refine=args.refine, record_time=args.record_time)
     print(summary_text(report))
     if report.get('outputs_written'):
         print(f'outputs in {args.out}/: ' + ', '.join(OUTPUT_FILES))
@@ -2083,6 +2105,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             reason = (f': all {report["scans_read"]} scans were skipped ('
                       + ', '.join(f'{k} {v}' for k, v in report['scans_skipped'].items())
                       + '; the log above says why)')
+            if set(report['scans_skipped']) == {'scan_bad_stamp'} and not args.record_time:
+                reason += ('; the scans carry no stamps: --record-time takes the record '
+                           'times instead')
         else:
             reason = ''
         print(f'ekf_slam_replay: error: no scan could be processed from {args.bag}{reason}',

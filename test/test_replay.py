@@ -687,3 +687,24 @@ def test_relations_are_scored_on_the_scans_own_stamps_with_a_time_offset(tmp_pat
     relations.write_text('500.0 501.0 1 0 0 0 0 0\n')
     score_run(run, relations)
     assert any('none of the 1 relations' in e for e in run.errors)
+
+
+def test_record_time_replaces_stamps_a_driver_left_at_zero(tmp_path, sim_run, capsys):
+    """Header stamps all zero: refused with a hint; --record-time replays it on record times."""
+    zero = STORE.types['builtin_interfaces/msg/Time'](sec=0, nanosec=0)
+    messages = []
+    for topic, msgtype, ns, msg in _sim_messages(sim_run, truth=False):
+        msg.header.stamp = zero
+        messages.append((topic, msgtype, ns, msg))
+    bag = tmp_path / 'unstamped'
+    write_bag(bag, messages)
+    out = tmp_path / 'out'
+    assert main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 1
+    assert '--record-time' in capsys.readouterr().err
+    assert main([str(bag), '--out', str(out), '--no-progress', '--record-time',
+                 *SIM_PARAMS]) == 0
+    report = _report(out)
+    assert report['scans_processed'] == len(sim_run.scan_index) and not report['errors']
+    final = _tum_rows(out / 'trajectory_online.tum')[-1]
+    truth = sim_run.true_poses[sim_run.scan_index[-1]]
+    assert np.hypot(float(final[1]) - truth[0], float(final[2]) - truth[1]) < 0.1
