@@ -19,6 +19,7 @@ mid-line. Stamps are kept exactly as recorded, including the ones that go backwa
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, replace
 import math
 from pathlib import Path
@@ -313,6 +314,12 @@ def read_carmen_log(path: str | Path) -> CarmenLog:
     n_beams: int | None = None
     n_skipped = 0
     lines = _read_lines(path)
+    # The laser's beam count is the one most lines give (a garbled count on the first line
+    # must not decide it).
+    beam_counts = Counter(int(t[1]) for t in (line.split() for line in lines)
+                          if len(t) > 2 and t[0] == 'FLASER' and t[1].isdigit()
+                          and len(t) >= 2 + int(t[1]) + 7)
+    expected = beam_counts.most_common(1)[0][0] if beam_counts else None
     for line in lines:
         tokens = line.split()
         if not tokens or tokens[0] != 'FLASER':
@@ -324,7 +331,7 @@ def read_carmen_log(path: str | Path) -> CarmenLog:
             continue
         # ranges, the laser pose (3), the odometry pose (3) and the ipc stamp are required;
         # hostname and logger stamp are not used.
-        if n < 2 or len(tokens) < 2 + n + 7 or (n_beams is not None and n != n_beams):
+        if n < 2 or len(tokens) < 2 + n + 7 or n != expected:
             n_skipped += 1
             continue
         values = _floats(tokens[2:2 + n + 7])

@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import asdict, dataclass
 import json
+import logging
 import math
 from pathlib import Path
 import sys
@@ -37,6 +38,8 @@ from typing import NamedTuple
 from ekf_slam_ros.core.motion import wrap_angle, yaw_from_quaternion
 from ekf_slam_ros.datasets import read_relations, Relations
 import numpy as np
+
+LOG = logging.getLogger('ekf_slam_ros.evaluation')
 
 DEFAULT_MAX_DT = 1e-3
 """Default tolerance (s) between a relation stamp and the trajectory stamp it is matched to."""
@@ -187,15 +190,23 @@ def read_tum(path: str | Path) -> Trajectory:
     FileNotFoundError
         When ``path`` is not a file.
     ValueError
-        When a line is not 8 numbers, or the file holds no pose.
+        When a line is not 8 finite numbers, the file is not text, or it holds no pose (a
+        repeated stamp is logged as a warning).
 
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f'no such trajectory file: {path}')
     rows: list[list[float]] = []
-    with path.open('r', encoding='utf-8') as stream:
-        for number, line in enumerate(stream, start=1):
+    seen: dict[float, int] = {}
+    repeats: list[tuple[int, int]] = []
+    with path.open('r', encoding='utf-8', errors='strict') as stream:
+        try:
+            lines = stream.readlines()
+        except UnicodeDecodeError as err:
+            raise ValueError(f'{path} is not a text TUM file (a bag? give its folder): '
+                             f'{err}') from err
+        for number, line in enumerate(lines, start=1):
             text = line.strip()
             if not text or text.startswith('#'):
                 continue
@@ -208,7 +219,17 @@ def read_tum(path: str | Path) -> Trajectory:
             if len(values) != 8:
                 raise ValueError(f'{path}:{number}: expected 8 numbers '
                                  f'"stamp x y z qx qy qz qw", got {len(values)}')
+            if not all(math.isfinite(v) for v in values):
+                raise ValueError(f'{path}:{number}: a value is not finite: {text!r}')
+            if values[0] in seen:
+                repeats.append((number, seen[values[0]]))
+            seen[values[0]] = number
             rows.append(values)
+    if repeats:
+        number, first = repeats[0]
+        LOG.warning('%s: %d stamp(s) repeat an earlier line (first: line %d repeats line %d); '
+                    'a lookup at such a stamp takes either pose', path, len(repeats), number,
+                    first)
     if not rows:
         raise ValueError(f'no pose in trajectory file {path}')
     table = np.asarray(rows, dtype=float)
@@ -496,6 +517,16 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _nan_to_none(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _nan_to_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_nan_to_none(v) for v in value]
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the ``ekf_slam_eval`` command line; return the exit code."""
     args = _build_parser().parse_args(argv)
@@ -526,7 +557,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f'ekf_slam_eval: error: {err}', file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps(result, indent=2, allow_nan=True))
+        # JSON has no NaN: an undefined figure (nothing scored) is null.
+        print(json.dumps(_nan_to_none(result), indent=2, allow_nan=False))
     else:
         print(text)
     if failed:

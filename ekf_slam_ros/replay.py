@@ -537,9 +537,17 @@ def _storage_files(path: Path) -> list[Path]:
     return sorted([*path.glob('*.mcap'), *path.glob('*.db3')])
 
 
+def resolve_topic(topic: str) -> str:
+    """Return a topic name as the node (in the root namespace) resolves it: 'scan' → '/scan'."""
+    if topic.startswith('~'):
+        return f'/{NODE_NAME}{topic[1:]}'
+    return topic if topic.startswith('/') else '/' + topic
+
+
 def _connections(reader: Reader, topic: str, msgtype: str, what: str, *,
                  required: bool) -> list[Connection]:
     """Return the connections of ``topic``, checking their message type."""
+    topic = resolve_topic(topic)
     found = [c for c in reader.connections if c.topic == topic]
     if not found:
         available = ', '.join(sorted({f'{c.topic} ({c.msgtype})' for c in reader.connections}))
@@ -844,12 +852,12 @@ def _plan(reader: Reader, config: Any) -> _Plan:
     if config.control_source == 'odom':
         control = _connections(reader, config.odom_topic, ODOMETRY_TYPE, 'odometry',
                                required=False)
-        control_topic, control_kind = config.odom_topic, 'odom'
+        control_topic, control_kind = resolve_topic(config.odom_topic), 'odom'
     else:
         control = _connections(reader, config.joint_states_topic, JOINT_STATE_TYPE,
                                'joint states', required=False)
-        control_topic, control_kind = config.joint_states_topic, 'joints'
-    truth_topic = config.ground_truth_topic
+        control_topic, control_kind = resolve_topic(config.joint_states_topic), 'joints'
+    truth_topic = resolve_topic(config.ground_truth_topic) if config.ground_truth_topic else ''
     truth = [c for c in reader.connections
              if truth_topic and c.topic == truth_topic and c.msgtype == ODOMETRY_TYPE]
     if truth and truth_topic == control_topic:
@@ -859,7 +867,7 @@ def _plan(reader: Reader, config: Any) -> _Plan:
     kind.update({c.id: 'truth' for c in truth})
     connections = [*scans, *control, *truth]
     return _Plan(connections=connections, kind=kind,
-                 topics={'scan': config.scan_topic,
+                 topics={'scan': resolve_topic(config.scan_topic),
                          'control': control_topic if control else None,
                          'ground_truth': truth_topic if truth else None},
                  total=sum(c.msgcount for c in connections))
@@ -1929,6 +1937,11 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
         report['outputs_written'] = bool(report['scans_processed']) or not earlier
         if report['outputs_written']:
             _write_json(stage / 'report.json', _json_safe(report))
+            for name in (*OUTPUT_FILES, 'node.log'):
+                # An output this run did not make (node.log of an earlier --over-dds run).
+                stale = out_dir / name
+                if stale.is_file() and not (stage / name).exists():
+                    stale.unlink()
             for item in stage.iterdir():
                 target = out_dir / item.name
                 if target.is_dir() and not item.is_dir():

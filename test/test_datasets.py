@@ -63,6 +63,15 @@ def test_carmen_synthetic(carmen_file: Path) -> None:
         log.stamps[0] = 0.0   # read-only arrays
 
 
+def test_carmen_beam_count_is_the_one_most_lines_give(tmp_path: Path) -> None:
+    path = tmp_path / 'garbled_first.clf'
+    lines = [_flaser([1.0, 1.1, 1.2], (0.0, 0.0, 0.0), 999.0)]        # count garbled to 3
+    lines += [_flaser([1.5, 1.6, 1.7, 1.8], (0.1 * k, 0.0, 0.0), 1000.0 + k) for k in range(5)]
+    path.write_text(''.join(lines))
+    log = datasets.read_carmen_log(path)
+    assert len(log) == 5 and log.n_skipped == 1 and log.ranges.shape[1] == 4
+
+
 def test_carmen_angle_convention() -> None:
     assert datasets.carmen_angle_increment(180) == pytest.approx(math.radians(1.0))
     assert datasets.carmen_angle_increment(181) == pytest.approx(math.radians(1.0))

@@ -136,6 +136,19 @@ def test_tum_roundtrip(tmp_path: Path) -> None:
     bad.write_text('1.0 2.0 3.0\n')
     with pytest.raises(ValueError, match='8 numbers'):
         evaluation.read_tum(bad)
+    bad.write_text('1.0 nan 0 0 0 0 0 1\n')
+    with pytest.raises(ValueError, match='not finite'):
+        evaluation.read_tum(bad)
+    bad.write_bytes(b'\x89MCAP0\r\n\x00\xff\xfe')
+    with pytest.raises(ValueError, match='not a text TUM file'):
+        evaluation.read_tum(bad)
+
+
+def test_repeated_stamps_are_warned_about(tmp_path: Path, caplog) -> None:
+    path = tmp_path / 'twice.tum'
+    path.write_text('1.0 0 0 0 0 0 0 1\n2.0 1 0 0 0 0 0 1\n2.0 5 0 0 0 0 0 1\n')
+    assert len(evaluation.read_tum(path).stamps) == 3
+    assert 'line 3 repeats line 2' in caplog.text
 
 
 def test_ate_recovers_alignment() -> None:
@@ -199,6 +212,11 @@ def test_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     far = tmp_path / 'far.tum'
     evaluation.write_tum(far, stamps + 1000.0, poses)
     assert evaluation.main(['relations', str(far), str(rel_path)]) == 1
+    # Nothing scored: valid JSON, the undefined means are null (not NaN).
+    capsys.readouterr()
+    assert evaluation.main(['relations', str(far), str(rel_path), '--json']) == 1
+    out = json.loads(capsys.readouterr().out)
+    assert out['n_scored'] == 0 and out['translation_mean'] is None
 
 
 def test_ate_against_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -330,6 +330,14 @@ def test_params_file_and_topic_names(tmp_path, sim_run):
     out = tmp_path / 'out'
     assert main([str(bag), '--out', str(out), '--no-progress', '--params', str(params)]) == 0
     assert _report(out)['topics']['scan'] == '/front/scan'
+    # A relative name resolves as the node resolves it (root namespace): front/scan.
+    assert main([str(bag), '--out', str(out), '--no-progress', '--params', str(params),
+                 '-p', 'scan_topic:=front/scan']) == 0
+    assert _report(out)['topics']['scan'] == '/front/scan'
+    # A file of an earlier --over-dds run that this run did not write is not left behind.
+    (out / 'node.log').write_text('old')
+    assert main([str(bag), '--out', str(out), '--no-progress', '--params', str(params)]) == 0
+    assert not (out / 'node.log').exists()
 
 
 def test_localization_on_a_saved_map(tmp_path, sim_bag, sim_replay):
