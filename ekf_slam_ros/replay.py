@@ -1944,7 +1944,7 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
                     stale.unlink()
             for item in stage.iterdir():
                 target = out_dir / item.name
-                if target.is_dir() and not item.is_dir():
+                if target.is_dir():
                     shutil.rmtree(target)
                 os.replace(item, target)
         else:
