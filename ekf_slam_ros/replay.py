@@ -33,8 +33,12 @@ Outputs in ``DIR``:
 - ``output.mcap``: a rosbag2 (MCAP storage, single file) of the pose, odometry, landmarks,
   state and final path topics, as the node publishes them.
 
-Exit status: 0 when at least one scan was processed, 1 when nothing could be processed (the
-outputs are written all the same), 2 for a usage or parameter error.
+The outputs are written into a staging folder beside ``DIR`` and moved into it at the end,
+so ``DIR`` never mixes two runs. A run that processes no scan leaves the outputs of an earlier
+run in place (into a new ``DIR`` it still writes the empty set, with the report saying why).
+
+Exit status: 0 when at least one scan was processed, 1 when nothing could be processed, 2 for
+a usage or parameter error, 130 when interrupted (Ctrl-C; what was processed is written).
 """
 
 from __future__ import annotations
