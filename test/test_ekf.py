@@ -4,7 +4,9 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import math
 
 from ekf_slam_ros.core.association import associate
 from ekf_slam_ros.core.ekf import EkfConfig, EkfSlam, UpdateReport
@@ -283,7 +285,7 @@ def test_localization_mode_keeps_the_map_fixed_and_adds_nothing():
     assert float(err @ np.linalg.solve(loc.pose_cov, err)) < chi2.ppf(0.999, 3)
 
 
-def test_update_normalises_a_landmark_pushed_to_negative_r():
+def test_update_normalises_a_landmark_pushed_to_negative_r(monkeypatch):
     # A line 1 cm from the map origin with a loose r; the robot sees it 5 cm on the other side.
     ekf = EkfSlam(config(), pose=[-3.0, 0.0, 0.0], pose_cov=np.diag([1e-6, 1e-6, 1e-8]))
     ekf.load_map_dict({'version': 1, 'landmarks': [
@@ -293,7 +295,17 @@ def test_update_normalises_a_landmark_pushed_to_negative_r():
     truth = np.array([-3.0, 0.0, 0.0])
     lines = scan(truth, segments=[seg], R=np.diag([1e-6, 1e-6]))
     z_before = predict_lines(ekf.pose, ekf.landmarks, np.array(MOUNT))[0]
+    # The same update without the normalisation, for the covariance it must transform.
+    raw = copy.deepcopy(ekf)
+    with monkeypatch.context() as patch:
+        patch.setattr(EkfSlam, '_normalise_landmarks', lambda self: None)
+        raw.update(lines)
+    assert raw.landmarks[0, 1] < 0.0
     report = ekf.update(lines)
+    # (α, r) → (α + π, −r): P becomes J P Jᵀ with J = diag(1, 1, 1, 1, −1).
+    J = np.diag([1.0, 1.0, 1.0, 1.0, -1.0])
+    np.testing.assert_allclose(ekf.P, J @ raw.P @ J, rtol=1e-12, atol=1e-18)
+    assert raw.P[0, 4] != 0.0
     assert report.matched == [(0, 7)]
     alpha, r = ekf.landmarks[0]
     assert r >= 0.0 and abs(wrap_angle(alpha - np.pi)) < 1e-3 and r == pytest.approx(0.05, 1e-2)
@@ -826,7 +838,8 @@ def test_first_estimate_jacobians_keep_a_noisy_run_consistent():
                                    seed=300)
     assert all(ekf.config.first_estimate_jacobians for ekf in filters)
     anees = nees.mean(axis=0)
-    assert anees.mean() < 5.0 and anees.max() < 8.0, np.round(anees[::10], 2)
+    # Both ways: a filter with ten times the motion noise averages about 1.1 here.
+    assert 2.0 < anees.mean() < 5.0 and anees.max() < 8.0, np.round(anees[::10], 2)
 
 
 def test_pieces_of_one_line_are_fused_by_information_weighting():
@@ -995,13 +1008,35 @@ def test_one_wall_mapped_twice_is_fused_whatever_the_covariance_says():
     assert report.merged == [(0, 1)] and list(ekf.landmark_ids) == [0]
     # The fused wall lies between the two copies and spans both extents.
     assert line_of(ROOM[4])[1] < ekf.landmarks[0, 1] < line_of(ROOM[4])[1] + 0.12
-    np.testing.assert_allclose(ekf.extents[0], [-2.0, 2.0])
+    np.testing.assert_allclose(ekf.extents[0], [-2.0, 2.0], atol=1e-4)
     assert_psd(ekf.P)
     # Switched off, or farther apart than duplicate_r, or barely overlapping: two walls.
     for ekf in (two_copies_filter(0.12, duplicate_alpha=0.0), two_copies_filter(0.3),
                 two_copies_filter(0.12, duplicate_overlap=3.0)):
         report = ekf.update(lines)
         assert report.merged == [] and ekf.num_landmarks == 2
+
+
+def test_fusing_two_far_copies_at_an_angle_keeps_the_wall_where_it_is():
+    """Extents are coordinates along each line: fused, they are re-projected, not unioned."""
+    wall = np.array([[20.0, -1.0], [20.0, 1.0]])                 # 2 m, 20 m from the origin
+    tilted = 0.05                                                 # the copy turned by 0.05 rad
+    normal = np.array([math.cos(tilted), math.sin(tilted)])
+    t_copy = wall @ np.array([-normal[1], normal[0]])             # ≈ [−2.0, 0.0] along its line
+    ekf = EkfSlam(config(), pose=[18.0, 0.0, 0.0], pose_cov=np.diag([1e-6, 1e-6, 1e-8]))
+    ekf.load_map_dict({'version': 1, 'landmarks': [
+        {'id': 0, 'alpha': 0.0, 'r': 20.0, 'extent': [-1.0, 1.0],
+         'cov': [[1e-6, 0.0], [0.0, 1e-4]]},
+        {'id': 1, 'alpha': tilted, 'r': float(wall[0] @ normal),
+         'extent': [float(t_copy.min()), float(t_copy.max())],
+         'cov': [[1e-6, 0.0], [0.0, 1e-4]]}]})
+    report = ekf.update(scan(np.array([18.0, 0.0, 0.0]), segments=[wall]))
+    assert report.merged == [(0, 1)] and ekf.num_landmarks == 1
+    lo, hi = ekf.extents[0]
+    assert hi - lo == pytest.approx(2.0, abs=0.02)      # the union as numbers gave 3 m
+    seg = ekf.endpoints(0)
+    np.testing.assert_allclose(np.sort(seg[:, 1]), [-1.0, 1.0], atol=0.05)
+    np.testing.assert_allclose(seg[:, 0], 20.0, atol=0.05)
 
 
 def test_a_line_with_a_huge_variance_is_refused_and_changes_nothing():
