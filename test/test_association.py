@@ -502,3 +502,34 @@ def test_incremental_joint_d2_equals_direct_solve():
     # Backtrack one level and branch: the prefix factor is reused.
     d2 = model.extend(3, hyp, 19)
     assert d2 == pytest.approx(model.d2(hyp[:3] + [19]), rel=1e-10)
+
+
+def test_first_estimate_jacobians_are_taken_at_the_linearisation_point():
+    """FEJ: ẑ from the estimate, H from finite differences of the model at the first estimate."""
+    pose = np.array([0.3, -0.2, 0.1])
+    walls = np.array([line_through([4.0, -2.0], [4.5, 2.0]), line_through([-2.0, 3.0],
+                                                                          [2.0, 3.5])])
+    first = walls + np.array([[0.06, 0.25], [-0.05, -0.2]])      # where each was first seen
+    x, P = state(pose, walls, seed=5)
+    obs = [observe(pose, walls[0], [[4.0, -2.0], [4.5, 2.0]]),
+           observe(pose, walls[1], [[-2.0, 3.0], [2.0, 3.5]])]
+    a = run(x, P, obs, [[-3.0, 3.0], [-3.0, 3.0]], linearisation=first)
+    np.testing.assert_allclose(a.z_hat, predict_lines(pose, walls, MOUNT)[0], atol=1e-12)
+
+    def h(p, lines):
+        return predict_lines(p, lines, MOUNT)[0]
+    eps = 1e-6
+    for j in range(2):
+        for i in range(3):
+            d = np.zeros(3)
+            d[i] = eps
+            col = (h(pose + d, first) - h(pose - d, first))[j] / (2 * eps)
+            np.testing.assert_allclose(a.H_pose[j, :, i], col, atol=1e-6)
+        for i in range(2):
+            d = np.zeros_like(first)
+            d[j, i] = eps
+            col = (h(pose, first + d) - h(pose, first - d))[j] / (2 * eps)
+            np.testing.assert_allclose(a.H_landmark[j, :, i], col, atol=1e-6)
+    # Not the Jacobians at the estimate: the test tells the two apart.
+    _, H_pose_x, _ = predict_lines(pose, walls, MOUNT)
+    assert np.abs(a.H_pose - H_pose_x).max() > 1e-2

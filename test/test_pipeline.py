@@ -93,6 +93,15 @@ def test_velocity_only_joint_states_are_integrated():
         pipe.add_wheel_velocities(float(t), 0.3 / WHEEL_RADIUS, 0.3 / WHEEL_RADIUS)
     result = pipe.process_scan(_scan(2.0))
     assert result.odom_pose[0] == pytest.approx(0.3, abs=1e-6)
+    # Accelerating from rest to 0.6 m/s over 1 s at 10 Hz: the trapezoid rule is exact for
+    # the ramp (0.3 m); a rectangle rule would give 0.27 or 0.33 m.
+    pipe = SlamPipeline(_config())
+    pipe.process_scan(_scan(1.0))
+    for t in np.arange(1.0, 2.0001, 0.1):
+        speed = 0.6 * (float(t) - 1.0)
+        pipe.add_wheel_velocities(float(t), speed / WHEEL_RADIUS, speed / WHEEL_RADIUS)
+    result = pipe.process_scan(_scan(2.0))
+    assert result.odom_pose[0] == pytest.approx(0.3, abs=1e-9)
 
 
 def test_positions_and_velocities_mixed_give_the_travelled_distance():

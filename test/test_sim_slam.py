@@ -259,12 +259,20 @@ def check_psd(trace: Trace) -> None:
         f'{trace.asymmetry[worst_asym]:.3e}')
 
 
+NEES_MEAN_BAND = (1.5, 7.0)
+"""Time-averaged pose NEES of a consistent run (χ²(3) mean 3; one run's average wanders)."""
+
+
 def check_nees(trace: Trace) -> None:
     """Assert the pose NEES inside the two-sided 95 % χ²(3) band on ≥ 90 % of the scans."""
     low, high = NEES_BAND
     nees = trace.nees[BURN_IN:]
     assert np.all(np.isfinite(nees))
     inside = float(np.mean((nees >= low) & (nees <= high)))
+    # The band alone passes a filter far too cautious (motion noise ×10 gives a mean of 1.0
+    # with every scan inside): the mean must also be near χ²(3)'s 3.
+    assert NEES_MEAN_BAND[0] <= nees.mean() <= NEES_MEAN_BAND[1], (
+        f'pose NEES mean {nees.mean():.2f} outside {NEES_MEAN_BAND}\n{nees_summary(trace)}')
     assert inside >= 0.9, (
         f'pose NEES in band on {inside:.1%} of {nees.size} scans (need ≥ 90 %); mean '
         f'{nees.mean():.2f}, {np.mean(nees > high):.1%} above, {np.mean(nees < low):.1%} '
