@@ -213,7 +213,7 @@ def test_perfect_observation_shrinks_pose_variance_and_keeps_P_symmetric_psd():
     assert len(report.matched) == len(ROOM)
     assert np.all(np.diag(ekf.pose_cov) < before)
     assert_psd(ekf.P)
-    assert report.dof == 2 * len(ROOM) and report.nis >= 0.0
+    assert report.dof == 2 * len(ROOM) and 0.0 <= report.nis < chi2.ppf(0.999, report.dof)
 
 
 @pytest.mark.parametrize('mode', ['mapping', 'localization'])
