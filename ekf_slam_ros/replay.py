@@ -864,6 +864,11 @@ def _plan(reader: Reader, config: Any) -> _Plan:
     truth_topic = resolve_topic(config.ground_truth_topic) if config.ground_truth_topic else ''
     truth = [c for c in reader.connections
              if truth_topic and c.topic == truth_topic and c.msgtype == ODOMETRY_TYPE]
+    other = sorted({c.msgtype for c in reader.connections
+                    if truth_topic and c.topic == truth_topic and c.msgtype != ODOMETRY_TYPE})
+    if other:
+        LOG.warning('ground truth topic %s has message type %s, expected %s: not scored',
+                    truth_topic, ', '.join(other), ODOMETRY_TYPE)
     if truth and truth_topic == control_topic:
         truth = []
     kind = {c.id: 'scan' for c in scans}
@@ -987,6 +992,9 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
             output.set_duration(_bag_duration_s(reader))
         _run_loop(reader, plan, config, pipeline, run, output, progress, on_result, loud,
                   record_time)
+        if plan.total and not run.scans_read and not run.errors:
+            run.error(f'bag {bag} has the scan topic {plan.topics["scan"]} but no message '
+                      'on it')
     finally:
         try:
             reader.close()

@@ -716,3 +716,26 @@ def test_record_time_replaces_stamps_a_driver_left_at_zero(tmp_path, sim_run, ca
     final = _tum_rows(out / 'trajectory_online.tum')[-1]
     truth = sim_run.true_poses[sim_run.scan_index[-1]]
     assert np.hypot(float(final[1]) - truth[0], float(final[2]) - truth[1]) < 0.1
+
+
+def test_a_scan_topic_without_messages_and_ground_truth_of_another_type_are_reported(
+        tmp_path, caplog, capsys):
+    run = _simulate(1.0)
+    bag = tmp_path / 'empty_scan_topic'
+    pose_stamped = STORE.types['geometry_msgs/msg/PoseStamped']
+    with Writer(bag, version=8) as writer:
+        writer.add_connection('/scan', 'sensor_msgs/msg/LaserScan', typestore=STORE)
+        joints = writer.add_connection('/joint_states', 'sensor_msgs/msg/JointState',
+                                       typestore=STORE)
+        truth = writer.add_connection('/ground_truth', 'geometry_msgs/msg/PoseStamped',
+                                      typestore=STORE)
+        for topic, kind, ns, msg in _sim_messages(run, truth=False, scans=False):
+            writer.write(joints, ns, STORE.serialize_cdr(msg, kind))
+            gt = pose_stamped(header=msg.header, pose=bagio.odometry(
+                ns, 'map', 'base_link', np.zeros(3)).pose.pose)
+            writer.write(truth, ns + 1, STORE.serialize_cdr(gt, 'geometry_msgs/msg/PoseStamped'))
+    out = tmp_path / 'out'
+    assert main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 1
+    assert 'has the scan topic /scan but no message on it' in capsys.readouterr().err
+    assert 'ground truth topic /ground_truth has message type geometry_msgs/msg/PoseStamped' \
+        in caplog.text
