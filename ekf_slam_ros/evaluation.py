@@ -33,7 +33,7 @@ import logging
 import math
 from pathlib import Path
 import sys
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from ekf_slam_ros.core.motion import wrap_angle, yaw_from_quaternion
 from ekf_slam_ros.datasets import read_relations, Relations
@@ -517,13 +517,16 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _nan_to_none(value):
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
+def json_safe(value: Any) -> Any:
+    """Replace NaN/inf (which JSON cannot hold) with None, recursively (numpy scalars too)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
     if isinstance(value, dict):
-        return {k: _nan_to_none(v) for k, v in value.items()}
+        return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_nan_to_none(v) for v in value]
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        return json_safe(value.item())
     return value
 
 
@@ -558,7 +561,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.json:
         # JSON has no NaN: an undefined figure (nothing scored) is null.
-        print(json.dumps(_nan_to_none(result), indent=2, allow_nan=False))
+        print(json.dumps(json_safe(result), indent=2, allow_nan=False))
     else:
         print(text)
     if failed:

@@ -1736,19 +1736,6 @@ def _write_json(path: Path, data: Mapping[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def _json_safe(value: Any) -> Any:
-    """Replace NaN/inf (which JSON cannot hold) with None, recursively."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, np.generic):
-        return _json_safe(value.item())
-    return value
-
-
 def ground_truth_in_map(run: ReplayRun) -> np.ndarray | None:
     """
     Return the ground truth expressed in the map frame, anchored at the first scan.
@@ -1847,7 +1834,7 @@ def write_outputs(run: ReplayRun, out_dir: Path, *, relations_path: Path | None,
         report['errors'] = list(run.errors)
     if started is not None:
         report['total_wall_s'] = round(time.perf_counter() - started, 3)
-    _write_json(out_dir / 'report.json', _json_safe(report))
+    _write_json(out_dir / 'report.json', evaluation.json_safe(report))
     return report
 
 
@@ -1948,7 +1935,7 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
                               started=started, record_time=record_time)
         report['outputs_written'] = bool(report['scans_processed']) or not earlier
         if report['outputs_written']:
-            _write_json(stage / 'report.json', _json_safe(report))
+            _write_json(stage / 'report.json', evaluation.json_safe(report))
             for name in (*OUTPUT_FILES, 'node.log'):
                 # An output this run did not make (node.log of an earlier --over-dds run).
                 stale = out_dir / name

@@ -1219,7 +1219,7 @@ class EkfSlam:
         # Both segments in the map frame, each from its own line: an extent is a coordinate
         # along its own line (from the foot of the normal through the origin), so the two
         # cannot be compared as numbers when the lines differ in angle (by r·Δα).
-        both = np.concatenate([self._segment_of(keep), self._segment_of(drop)])     # (4, 2)
+        both = self.segments()[[keep, drop]].reshape(4, 2)
         prior_xy = x[:2].copy()
         x += K @ v
         # The fusion moves the pose too; the next prediction's FEJ Jacobian needs it.
@@ -1235,13 +1235,6 @@ class EkfSlam:
         self._remove_landmark(drop)
         self._normalise_landmarks()
         return True
-
-    def _segment_of(self, j: int) -> np.ndarray:
-        """Landmark j's (state index) known segment (2, 2) in the map frame."""
-        alpha, r = self._xbuf[POSE_DIM + 2 * j:POSE_DIM + 2 * j + 2]
-        normal = np.array([math.cos(alpha), math.sin(alpha)])
-        direction = np.array([-normal[1], normal[0]])
-        return r * normal + self._ext[j][:, None] * direction
 
     def _remove_landmark(self, j: int) -> None:
         """Marginalise landmark j (state index) out of x and P, O(n²)."""
