@@ -101,13 +101,19 @@ class ImportSummary:
     size_bytes: int = 0
 
 
+OUTLIER_JUMP = 1.0
+"""A stamp this far (s) ahead of the line before and the line after is an outlier to the cut."""
+
+
 def cut_range(stamps: np.ndarray, *, start: float = 0.0,
               duration: float | None = None) -> tuple[int, int]:
     """
     Return the line range [i0, i1) of a log cut to [start, start + duration) s after its start.
 
     Times are measured on the running maximum of the stamps minus the first stamp: monotonic,
-    so the cut is contiguous in line order even where stamps go backwards.
+    so the cut is contiguous in line order even where stamps go backwards. A single stamp more
+    than :data:`OUTLIER_JUMP` ahead of both its neighbours (a garbled stamp; the next line
+    continues the clock from before it) does not move that clock.
 
     Parameters
     ----------
@@ -131,7 +137,13 @@ def cut_range(stamps: np.ndarray, *, start: float = 0.0,
     stamps = np.asarray(stamps, dtype=float)
     if stamps.size == 0:
         return 0, 0
-    clock = np.maximum.accumulate(stamps) - stamps[0]
+    steady = stamps.copy()
+    if stamps.size >= 3:
+        ahead = np.diff(stamps)
+        outlier = np.zeros(stamps.size, dtype=bool)
+        outlier[1:-1] = (ahead[:-1] > OUTLIER_JUMP) & (ahead[1:] < -OUTLIER_JUMP)
+        steady[outlier] = stamps[np.flatnonzero(outlier) - 1]
+    clock = np.maximum.accumulate(steady) - stamps[0]
     i0 = int(np.searchsorted(clock, start, side='left'))
     i1 = stamps.size if duration is None else int(
         np.searchsorted(clock, start + duration, side='left'))

@@ -120,6 +120,11 @@ def test_cut_and_relations(tmp_path: Path) -> None:
     kept = read_relations(cut_rel)
     np.testing.assert_allclose(kept.t1, [1000.2, 1000.3])
     assert importers.cut_range(np.array([5.0, 6.0, 4.0, 7.0]), start=0.5) == (1, 4)
+    # One garbled stamp 10 000 s ahead does not end a 3 s cut early nor move its start.
+    stamps = np.arange(100.0, 110.0, 0.5)
+    stamps[4] += 10_000.0
+    assert importers.cut_range(stamps, duration=3.0) == (0, 6)
+    assert importers.cut_range(stamps, start=4.0) == (8, 20)
     with pytest.raises(ValueError, match='holds no scan'):
         importers.cut_range(np.array([5.0, 6.0]), start=10.0)
 
