@@ -396,7 +396,8 @@ def pose_msg(result: Any, frame: str) -> PoseWithCovarianceStamped:
 
 
 def odometry_msg(result: Any, frame: str, child: str, *,
-                 twist: np.ndarray | None = None) -> Odometry:
+                 twist: np.ndarray | None = None,
+                 twist_cov: np.ndarray | None = None) -> Odometry:
     """
     Build the ``~/odometry`` message from a scan result.
 
@@ -410,6 +411,8 @@ def odometry_msg(result: Any, frame: str, child: str, *,
         Child frame (the base frame).
     twist : (3,) ndarray, optional
         [v_x m/s, v_y m/s, ω rad/s] in the child frame; zeros (covariance zero) when omitted.
+    twist_cov : (3, 3) ndarray, optional
+        Its covariance, placed at the x, y, yaw entries of the 6 × 6 twist covariance.
 
     Returns
     -------
@@ -428,7 +431,24 @@ def odometry_msg(result: Any, frame: str, child: str, *,
         msg.twist.twist.linear.x = float(twist[0])
         msg.twist.twist.linear.y = float(twist[1])
         msg.twist.twist.angular.z = float(twist[2])
+        if twist_cov is not None:
+            msg.twist.covariance = _cov6(twist_cov)
     return msg
+
+
+def scan_twist(previous: Any, result: Any, wheel_separation: float, k: float
+               ) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """
+    Return the ``~/odometry`` twist between two scan results (dead reckoning) and its noise.
+
+    From the dead reckoning rather than the corrected poses, so that filter corrections do
+    not show up as speed (:func:`~ekf_slam_ros.core.motion.twist_between`). (None, None) for
+    the first result or when the stamp did not increase.
+    """
+    if previous is None or not result.stamp > previous.stamp:
+        return None, None
+    return motion.twist_between(previous.odom_pose, result.odom_pose,
+                                result.stamp - previous.stamp, wheel_separation, k)
 
 
 def pose_stamped(stamp: float, pose: np.ndarray, frame: str) -> PoseStamped:

@@ -479,19 +479,15 @@ class EkfSlamNode(Node):
 
     def _publish_scan_result(self, result: Any, scan_frame: str) -> None:
         cfg = self.config
-        twist = None
-        previous = self._last_result
-        if previous is not None and result.stamp > previous.stamp:
-            # Body-frame velocity from the dead reckoning, not from the corrected pose, so
-            # filter corrections do not show up as speed.
-            delta = relative_pose(previous.odom_pose, result.odom_pose)
-            twist = delta / (result.stamp - previous.stamp)
+        twist, twist_cov = adapters.scan_twist(self._last_result, result,
+                                               cfg.slam.ekf.wheel_separation,
+                                               cfg.slam.ekf.motion_noise_k)
         self._last_result = result
         self._path.append((result.stamp,
                            adapters.pose_stamped(result.stamp, result.pose, cfg.map_frame)))
         self._pose_pub.publish(adapters.pose_msg(result, cfg.map_frame))
         self._odom_pub.publish(adapters.odometry_msg(result, cfg.map_frame, cfg.base_frame,
-                                                     twist=twist))
+                                                     twist=twist, twist_cov=twist_cov))
         self._publish_path(result.stamp)
         laser_frame = cfg.laser_frame or scan_frame or 'laser'
         self._scan_line_pub.publish(adapters.scan_line_markers(result.lines, laser_frame,

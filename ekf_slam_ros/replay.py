@@ -606,7 +606,8 @@ class OutputBag:
 
     def __init__(self, path: Path, *, map_frame: str, base_frame: str,
                  state_period: float, landmarks_period: float,
-                 path_max_length: int = 10000) -> None:
+                 path_max_length: int = 10000, wheel_separation: float = 0.16,
+                 motion_noise_k: float = 0.001) -> None:
         """
         Open the writer on a temporary folder next to ``path``.
 
@@ -621,6 +622,8 @@ class OutputBag:
             node's ``state_publish_period`` and ``landmarks_publish_period``).
         path_max_length : int
             Longest path written (the newest poses), as the node's ``path_max_length``.
+        wheel_separation, motion_noise_k : float
+            b (m) and k (m) of the motion model, for the ~/odometry twist covariance.
 
         """
         from rclpy.serialization import serialize_message
@@ -647,7 +650,8 @@ class OutputBag:
         self._period = dict(self._node_period)
         self._due: dict[str, float] = {}
         self._markers = adapters.LandmarkMarkers()
-        self._previous: tuple[float, np.ndarray] | None = None
+        self._previous: Any = None
+        self._motion = (float(wheel_separation), float(motion_noise_k))
         self._path_max_length = int(path_max_length)
         self._last_ns = 0
         self._closed = False
@@ -676,13 +680,10 @@ class OutputBag:
         a = adapters
         self._write('pose', a.pose_msg(result, self._map_frame), record_ns)
         # ~/odometry carries the twist between consecutive scans, as the node computes it.
-        twist = None
-        previous = self._previous
-        if previous is not None and result.stamp > previous[0]:
-            twist = relative_pose(previous[1], result.pose) / (result.stamp - previous[0])
-        self._previous = (float(result.stamp), np.asarray(result.pose, dtype=float))
+        twist, twist_cov = a.scan_twist(self._previous, result, *self._motion)
+        self._previous = result
         self._write('odometry', a.odometry_msg(result, self._map_frame, self._base_frame,
-                                               twist=twist), record_ns)
+                                               twist=twist, twist_cov=twist_cov), record_ns)
         # Periodic topics on the data clock, as the node's timers run on the bag's sim time.
         for name in ('landmarks', 'state'):
             due = self._due.get(name)
@@ -1965,6 +1966,8 @@ def _replay_into(out_dir: Path, bag: Path, config: Any, *, values: Mapping[str, 
     filt = None
     try:
         output = OutputBag(out_dir / 'output.mcap', map_frame=config.map_frame,
+                           wheel_separation=config.slam.ekf.wheel_separation,
+                           motion_noise_k=config.slam.ekf.motion_noise_k,
                            base_frame=config.base_frame,
                            state_period=config.state_publish_period,
                            landmarks_period=config.landmarks_publish_period,

@@ -7,8 +7,8 @@ from __future__ import annotations
 from ekf_slam_ros.core.measurement import line_to_map, predict_lines
 from ekf_slam_ros.core.motion import (
     compose_motion, compose_pose, motion_jacobians, motion_noise, predict_pose,
-    propagate_composed, propagate_covariance, relative_pose, wheel_travel_from_pose_delta,
-    wrap_angle)
+    propagate_composed, propagate_covariance, relative_pose, twist_between,
+    wheel_travel_from_pose_delta, wrap_angle)
 import numpy as np
 import pytest
 
@@ -212,3 +212,21 @@ def test_wrap_angle_range():
     np.testing.assert_allclose(np.cos(w), np.cos(a), atol=1e-12)
     np.testing.assert_allclose(np.sin(w), np.sin(a), atol=1e-12)
     assert wrap_angle(-np.pi) == pytest.approx(np.pi)
+
+
+def test_twist_between_two_poses_and_its_covariance_from_wheel_noise():
+    """The twist is Δpose/Δt in the start frame; its covariance matches sampled wheel noise."""
+    b, k, dt = 0.3, 0.002, 0.1
+    start = np.array([1.0, 2.0, 0.4])
+    ds_l, ds_r = 0.030, 0.045                                    # a turning step
+    end = predict_pose(start, ds_l, ds_r, b)
+    twist, cov = twist_between(start, end, dt, b, k)
+    np.testing.assert_allclose(twist, relative_pose(start, end) / dt, atol=1e-12)
+    rng = np.random.default_rng(3)
+    noise = rng.normal(size=(40000, 2)) * np.sqrt([k * ds_l, k * ds_r])
+    samples = np.array([relative_pose(start, predict_pose(start, ds_l + a, ds_r + c, b)) / dt
+                        for a, c in noise])
+    np.testing.assert_allclose(cov, np.cov(samples.T), rtol=0.05, atol=1e-9)
+    # Standing still: no motion, no noise.
+    twist, cov = twist_between(start, start, dt, b, k)
+    assert not twist.any() and not cov.any()

@@ -238,6 +238,9 @@ def test_drives_forward_with_joint_states_and_params_file(harness, run, tmp_path
     assert odom.child_frame_id == 'base_link'
     assert odom.pose.pose.position.x == pytest.approx(last.pose.pose.position.x)
     assert odom.twist.twist.linear.x == pytest.approx(run.config.robot.speed, rel=0.5)
+    # The twist's covariance from the motion noise: k|Δs| per wheel over the step, per dt².
+    twist_cov = np.asarray(odom.twist.covariance).reshape(6, 6)
+    assert twist_cov[0, 0] > 0.0 and twist_cov[5, 5] > 0.0 and twist_cov[2, 2] == 0.0
     path = harness.got['path'][-1]
     assert len(path.poses) == n_scans and path.header.frame_id == 'map'
     assert path.poses[-1].pose.position.x == pytest.approx(last.pose.pose.position.x)

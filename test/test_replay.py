@@ -14,6 +14,7 @@ import sys
 
 from ekf_slam_ros import bagio
 from ekf_slam_ros.core import sim
+from ekf_slam_ros.core.motion import relative_pose
 from ekf_slam_ros.evaluation import read_tum
 from ekf_slam_ros.plot import plot_replay, segments_from_extents
 from ekf_slam_ros.replay import main
@@ -200,6 +201,21 @@ def test_output_mcap_holds_the_published_topics(sim_replay):
                 assert len(msg.poses) == report['scans_processed']
     traj = read_tum(out / 'trajectory.tum')
     np.testing.assert_allclose(stamps, traj.stamps, atol=1e-6)
+    # ~/odometry's twist, as the node's: from the dead reckoning (not the corrected poses),
+    # with the motion model's covariance.
+    odo = read_tum(out / 'odometry.tum')
+    with Reader(path) as reader:
+        conn = {c.topic: c for c in reader.connections}['/ekf_slam/odometry']
+        msgs = [STORE.deserialize_cdr(raw, conn.msgtype)
+                for _, _, raw in reader.messages(connections=[conn])]
+    for i in (10, len(msgs) // 2, len(msgs) - 1):
+        twist = msgs[i].twist
+        dt = odo.stamps[i] - odo.stamps[i - 1]
+        expected = relative_pose(odo.poses[i - 1], odo.poses[i]) / dt
+        np.testing.assert_allclose([twist.twist.linear.x, twist.twist.linear.y,
+                                    twist.twist.angular.z], expected, atol=5e-5)
+        cov = np.asarray(twist.covariance).reshape(6, 6)
+        assert cov[0, 0] > 0.0 and cov[5, 5] > 0.0 and cov[2, 2] == 0.0
 
 
 def test_final_map_pass_writes_both_trajectories(sim_bag, sim_replay, tmp_path):

@@ -197,6 +197,38 @@ def wheel_travel_from_pose_delta(delta: np.ndarray,
     return chord - half, chord + half
 
 
+def twist_between(pose_a: np.ndarray, pose_b: np.ndarray, dt: float, wheel_separation: float,
+                  k: float) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Body-frame velocity between two dead-reckoning poses and its covariance (seed §1 noise).
+
+    Parameters
+    ----------
+    pose_a, pose_b : (3,) ndarray
+        [x m, y m, θ rad] at the start and the end (odom frame).
+    dt : float
+        Time between them (s), > 0.
+    wheel_separation : float
+        b (m).
+    k : float
+        Noise growth (m), as in :func:`motion_noise`.
+
+    Returns
+    -------
+    twist : (3,) ndarray
+        [v_x m/s, v_y m/s, ω rad/s] in the body frame at ``pose_a``.
+    cov : (3, 3) ndarray
+        F_u Q F_uᵀ / dt² of the net wheel travel that gives the motion (Q = diag(k|Δs_l|,
+        k|Δs_r|)), in (m/s)², m·rad/s², (rad/s)².
+
+    """
+    delta = relative_pose(pose_a, pose_b)
+    ds_l, ds_r = wheel_travel_from_pose_delta(delta, wheel_separation)
+    _, F_u = motion_jacobians(np.zeros(3), ds_l, ds_r, wheel_separation)
+    cov = F_u @ motion_noise(ds_l, ds_r, k) @ F_u.T / (dt * dt)
+    return delta / dt, 0.5 * (cov + cov.T)
+
+
 def relative_pose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """
     Pose b expressed in the frame of pose a (a⁻¹ ⊕ b).
