@@ -1125,7 +1125,8 @@ class EkfSlam:
         within ``extent_gap``. That happens when two parts of a wall were first seen apart
         and grew together. The fusion is the exact constraint m_a − m_b = 0 applied as a
         noise-free measurement (Joseph form as in :meth:`_kalman_update`), after which b is a
-        copy of a and is marginalised out; the extent is the union. Pairs within the
+        copy of a and is marginalised out; the extent spans both segments, projected onto the fused
+        line (each extent is a coordinate along its own line). Pairs within the
         physical duplicate bounds (``duplicate_alpha``, ``duplicate_r``, ``duplicate_overlap``)
         are fused whatever their χ².
         """
