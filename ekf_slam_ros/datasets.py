@@ -316,10 +316,9 @@ def read_carmen_log(path: str | Path) -> CarmenLog:
     lines = _read_lines(path)
     # The laser's beam count is the one most lines give (a garbled count on the first line
     # must not decide it).
-    beam_counts = Counter(int(t[1]) for t in (line.split() for line in lines)
-                          if len(t) > 2 and t[0] == 'FLASER' and t[1].isdigit()
-                          and len(t) >= 2 + int(t[1]) + 7)
-    expected = beam_counts.most_common(1)[0][0] if beam_counts else None
+    beam_counts = Counter(head[1] for head in (line.split(None, 2) for line in lines)
+                          if len(head) > 2 and head[0] == 'FLASER' and head[1].isdigit())
+    expected = int(beam_counts.most_common(1)[0][0]) if beam_counts else None
     for line in lines:
         tokens = line.split()
         if not tokens or tokens[0] != 'FLASER':

@@ -1771,7 +1771,7 @@ def ground_truth_in_map(run: ReplayRun) -> np.ndarray | None:
 
 def write_outputs(run: ReplayRun, out_dir: Path, *, relations_path: Path | None,
                   output: OutputBag | None, filt: Any | None, title: str | None = None,
-                  started: float | None = None) -> dict[str, Any]:
+                  started: float | None = None, earlier: bool = False) -> dict[str, Any]:
     """
     Write the trajectories, map, report and plot of a run into ``out_dir``.
 
@@ -1792,6 +1792,9 @@ def write_outputs(run: ReplayRun, out_dir: Path, *, relations_path: Path | None,
     started : float, optional
         ``time.perf_counter()`` when the replay started, for ``total_wall_s`` (reading,
         processing and writing every output).
+    earlier : bool
+        The destination holds an earlier run's outputs: a run that processed no scan is then
+        not published (``outputs_written`` in the report, see :func:`replay`).
 
     Returns
     -------
@@ -1835,6 +1838,7 @@ def write_outputs(run: ReplayRun, out_dir: Path, *, relations_path: Path | None,
         report['errors'] = list(run.errors)
     if started is not None:
         report['total_wall_s'] = round(time.perf_counter() - started, 3)
+    report['outputs_written'] = bool(run.scans_processed) or not earlier
     _write_json(out_dir / 'report.json', evaluation.json_safe(report))
     return report
 
@@ -1933,10 +1937,8 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
     try:
         report = _replay_into(stage, bag, config, values=values, relations_path=relations_path,
                               over_dds=over_dds, rate=rate, progress=progress, refine=refine,
-                              started=started, record_time=record_time)
-        report['outputs_written'] = bool(report['scans_processed']) or not earlier
+                              started=started, record_time=record_time, earlier=earlier)
         if report['outputs_written']:
-            _write_json(stage / 'report.json', evaluation.json_safe(report))
             for name in (*OUTPUT_FILES, 'node.log'):
                 # An output this run did not make (node.log of an earlier --over-dds run).
                 stale = out_dir / name
@@ -1958,7 +1960,7 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
 def _replay_into(out_dir: Path, bag: Path, config: Any, *, values: Mapping[str, object],
                  relations_path: Path | None, over_dds: bool, rate: float,
                  progress: bool | None, refine: bool, started: float,
-                 record_time: bool = False) -> dict[str, Any]:
+                 record_time: bool = False, earlier: bool = False) -> dict[str, Any]:
     """Run the body of :func:`replay`, writing into ``out_dir`` (the staging folder)."""
     if relations_path is None:
         relations_path = relations_file_for(Path(bag))
@@ -1992,7 +1994,7 @@ def _replay_into(out_dir: Path, bag: Path, config: Any, *, values: Mapping[str, 
                         storage=_storage_name(Path(bag)))
         run.error(str(err))
     return write_outputs(run, out_dir, relations_path=relations_path, output=output,
-                         filt=filt, started=started)
+                         filt=filt, started=started, earlier=earlier)
 
 
 def _no_control(run: ReplayRun, config: Any) -> None:

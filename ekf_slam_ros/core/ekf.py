@@ -30,7 +30,7 @@ from typing import Any
 
 from ekf_slam_ros.core.association import (
     associate, Association, chi2_threshold, gain_parts, GainParts, mahalanobis_2x2,
-    segments_to_map, solve_spd, spd_gain, stacked_innovation)
+    segments_to_map, spd_gain, stacked_innovation)
 from ekf_slam_ros.core.config import param_field
 from ekf_slam_ros.core.measurement import line_to_map
 from ekf_slam_ros.core.motion import (
@@ -1055,9 +1055,8 @@ class EkfSlam:
             # Schmidt–Kalman: only the robot rows of K are non-zero; the map stays fixed.
             v = v.ravel()                                       # (2q,) stacked innovation
             _, _, PHt, S = stacked_innovation(matches, R, P, H_pose, H_landmark)
-            sol = solve_spd(S, np.column_stack([PHt[:p].T, v]))
-            K_r = sol[:, :p].T                                   # (3, 2q)
-            nis = float(v @ sol[:, p])
+            K_r, weighted = spd_gain(S, PHt[:p], v)              # (3, 2q), S⁻¹ v
+            nis = float(v @ weighted)
             x[:p] += K_r @ v
             C = PHt.copy()
             C[:p] -= 0.5 * (K_r @ S)

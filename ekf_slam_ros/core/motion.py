@@ -224,17 +224,9 @@ def twist_between(pose_a: np.ndarray, pose_b: np.ndarray, dt: float, wheel_separ
     """
     delta = relative_pose(pose_a, pose_b)
     ds_l, ds_r = wheel_travel_from_pose_delta(delta, wheel_separation)
-    # F_u of motion_jacobians at heading 0, in plain floats (this runs once per published scan).
-    b = float(wheel_separation)
-    ds = 0.5 * (ds_l + ds_r)
-    half = 0.5 * (ds_r - ds_l) / b
-    c, s = math.cos(half), math.sin(half)
-    u = ((0.5 * c + ds * s / (2.0 * b), 0.5 * c - ds * s / (2.0 * b)),
-         (0.5 * s - ds * c / (2.0 * b), 0.5 * s + ds * c / (2.0 * b)),
-         (-1.0 / b, 1.0 / b))
-    q = (k * abs(ds_l) / (dt * dt), k * abs(ds_r) / (dt * dt))
-    cov = np.array([[u[i][0] * u[j][0] * q[0] + u[i][1] * u[j][1] * q[1] for j in range(3)]
-                    for i in range(3)])
+    _, F_u = motion_jacobians(np.zeros(3), ds_l, ds_r, wheel_separation)
+    cov = F_u @ motion_noise(ds_l, ds_r, k) @ F_u.T / (dt * dt)
+    cov = 0.5 * (cov + cov.T)
     return delta / dt, cov
 
 
