@@ -26,9 +26,11 @@ used by the ``~/landmarks`` markers).
 
 from __future__ import annotations
 
+import array
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 import math
+import struct
 from typing import Any
 
 from builtin_interfaces.msg import Time
@@ -47,13 +49,15 @@ __all__ = [
     'DIAG_ERROR', 'DIAG_OK', 'DIAG_WARN', 'LandmarkMarkers', 'ScanInput', 'WheelReading',
     'WheelSample', 'delete_all_markers', 'diagnostics_msg', 'feed_wheels', 'joint_state_msg',
     'landmark_markers', 'laser_scan_msg', 'map_to_odom_transform', 'odom_pose', 'odometry_msg',
-    'parse_state_msg', 'path_msg', 'pose_msg', 'pose_stamped', 'quaternion_from_yaw', 'scan_input',
+    'odometry_cdr', 'parse_state_msg', 'path_msg', 'pose_cdr', 'pose_msg', 'pose_stamped', 'quaternion_from_yaw', 'scan_input',
     'scan_line_markers', 'sec_to_stamp', 'stamp_to_sec', 'state_msg', 'wheel_sample',
     'yaw_from_quaternion',
 ]
 
 # Indices of x, y and yaw in the 6×6 (x, y, z, roll, pitch, yaw) covariance of geometry_msgs.
 _COV6_INDEX = (0, 1, 5)
+# Their row-major positions in the flattened 6×6, in the order of a flattened 3×3.
+_COV6_FLAT = np.array([6 * i + j for i in _COV6_INDEX for j in _COV6_INDEX])
 
 LANDMARK_NAMESPACE = 'landmarks'
 LANDMARK_ID_NAMESPACE = 'landmark_ids'
@@ -355,11 +359,9 @@ def joint_state_msg(stamp: float, names: Sequence[str], *,
 
 def _cov6(cov3: np.ndarray) -> np.ndarray:
     """Embed a (3, 3) [x, y, θ] covariance in the (36,) row-major 6×6 of geometry_msgs."""
-    cov3 = np.asarray(cov3, dtype=float).reshape(3, 3)
-    cov6 = np.zeros((6, 6))
-    idx = np.array(_COV6_INDEX)
-    cov6[np.ix_(idx, idx)] = cov3
-    return cov6.reshape(36)
+    cov6 = np.zeros(36)
+    cov6[_COV6_FLAT] = np.asarray(cov3, dtype=float).reshape(9)
+    return cov6
 
 
 def _fill_pose(target: Any, pose: np.ndarray) -> None:
@@ -434,6 +436,100 @@ def odometry_msg(result: Any, frame: str, child: str, *,
         if twist_cov is not None:
             msg.twist.covariance = _cov6(twist_cov)
     return msg
+
+
+# CDR (little-endian XCDR1) of the two messages the replay writes at every scan. Building the
+# rclpy message and serialising it costs about 0.15 ms per scan pair, a tenth of a scan's
+# processing; packing the bytes directly costs a few µs. The bytes are the same as
+# ``serialize_message(pose_msg(...))`` and ``serialize_message(odometry_msg(...))``.
+_CDR_HEADER = b'\x00\x01\x00\x00'
+_STAMP = struct.Struct('<iI')
+
+
+def _cdr_string(data: bytearray, text: str) -> None:
+    """Append a CDR string (4-aligned uint32 length with the NUL, the bytes, the NUL)."""
+    data.extend(b'\x00' * (-(len(data) - 4) % 4))
+    raw = text.encode('utf-8')
+    data.extend(struct.pack('<I', len(raw) + 1))
+    data.extend(raw)
+    data.append(0)
+
+
+def _cdr_doubles(data: bytearray, values: np.ndarray) -> None:
+    """Append float64 values, 8-aligned (offsets count from after the encapsulation header)."""
+    data.extend(b'\x00' * (-(len(data) - 4) % 8))
+    data.extend(np.ascontiguousarray(values, dtype='<f8').tobytes())
+
+
+def _pose_doubles(pose: Any, cov3: Any) -> np.ndarray:
+    """(43,) geometry_msgs PoseWithCovariance: position, quaternion, 6 × 6 covariance."""
+    pose = np.asarray(pose, dtype=float)
+    half = 0.5 * float(pose[2])
+    head = np.array([pose[0], pose[1], 0.0, 0.0, 0.0, math.sin(half), math.cos(half)])
+    return np.concatenate([head, _cov6(cov3)])
+
+
+def pose_cdr(result: Any, frame: str) -> bytes:
+    """
+    Return the serialised ``~/pose`` message of a scan result, as :func:`pose_msg` gives it.
+
+    Parameters
+    ----------
+    result : ScanResult
+        Uses ``stamp`` (s), ``pose`` (3,) [x m, y m, θ rad] and ``pose_cov`` (3, 3).
+    frame : str
+        Frame of the pose (the map frame).
+
+    Returns
+    -------
+    bytes
+        CDR of ``geometry_msgs/PoseWithCovarianceStamped``, equal to
+        ``rclpy.serialization.serialize_message(pose_msg(result, frame))``.
+
+    """
+    data = bytearray(_CDR_HEADER)
+    data.extend(_STAMP.pack(*sec_to_stamp(result.stamp)))
+    _cdr_string(data, frame)
+    _cdr_doubles(data, _pose_doubles(result.pose, result.pose_cov))
+    return bytes(data)
+
+
+def odometry_cdr(result: Any, frame: str, child: str, *,
+                 twist: np.ndarray | None = None,
+                 twist_cov: np.ndarray | None = None) -> bytes:
+    """
+    Return the serialised ``~/odometry`` message, as :func:`odometry_msg` gives it.
+
+    Parameters
+    ----------
+    result : ScanResult
+        Uses ``stamp``, ``pose`` and ``pose_cov``, as in :func:`pose_msg`.
+    frame, child : str
+        Parent (map) and child (base) frames.
+    twist : (3,) ndarray, optional
+        [v_x m/s, v_y m/s, ω rad/s] in the child frame; zeros when omitted.
+    twist_cov : (3, 3) ndarray, optional
+        Its covariance (zeros when omitted).
+
+    Returns
+    -------
+    bytes
+        CDR of ``nav_msgs/Odometry``, equal to ``rclpy.serialization.serialize_message`` of
+        :func:`odometry_msg` with the same arguments.
+
+    """
+    data = bytearray(_CDR_HEADER)
+    data.extend(_STAMP.pack(*sec_to_stamp(result.stamp)))
+    _cdr_string(data, frame)
+    _cdr_string(data, child)
+    moving = np.zeros(42)
+    if twist is not None:
+        twist = np.asarray(twist, dtype=float).reshape(3)
+        moving[[0, 1, 5]] = twist
+        if twist_cov is not None:
+            moving[6:] = _cov6(twist_cov)
+    _cdr_doubles(data, np.concatenate([_pose_doubles(result.pose, result.pose_cov), moving]))
+    return bytes(data)
 
 
 def scan_twist(previous: Any, result: Any, wheel_separation: float, k: float
@@ -589,7 +685,11 @@ def state_msg(filt: Any) -> Float64MultiArray:
         MultiArrayDimension(label='landmark_ids', size=m, stride=1),
     ]
     msg.layout.data_offset = 0
-    msg.data = np.concatenate([x, P.reshape(-1), ids.astype(float)]).tolist()
+    # An array.array is taken as it is; a list would be checked and converted value by value
+    # (n² of them: 30 ms at 200 landmarks against 2 ms).
+    data = array.array('d')
+    data.frombytes(np.concatenate([x, P.reshape(-1), ids.astype(float)]).tobytes())
+    msg.data = data
     return msg
 
 

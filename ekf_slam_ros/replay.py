@@ -592,7 +592,9 @@ class OutputBag:
     Writes the node's published topics into a single-file MCAP rosbag2 (``output.mcap``).
 
     Messages are built with the adapters' builders (real rclpy messages, as the node publishes
-    them) and serialised with ``rclpy.serialization.serialize_message``; record times are the
+    them) and serialised with ``rclpy.serialization.serialize_message``; the per-scan pose and
+    odometry are packed by :func:`~ekf_slam_ros.adapters.pose_cdr` and
+    :func:`~ekf_slam_ros.adapters.odometry_cdr` into the same CDR. Record times are the
     input bag's record times of the scans, so the output plays back in step with the input.
     """
 
@@ -658,7 +660,10 @@ class OutputBag:
         self.broken = False
 
     def _write(self, name: str, msg: Any, record_ns: int) -> None:
-        self._writer.write(self._conn[name], record_ns, self._serialize(msg))
+        self._write_raw(name, self._serialize(msg), record_ns)
+
+    def _write_raw(self, name: str, raw: bytes, record_ns: int) -> None:
+        self._writer.write(self._conn[name], record_ns, raw)
         self.counts[name] += 1
 
     def add_scan(self, result: Any, filt: Any, record_ns: int) -> None:
@@ -678,12 +683,14 @@ class OutputBag:
         self._last_ns = max(self._last_ns, int(record_ns))
         record_ns = self._last_ns
         a = adapters
-        self._write('pose', a.pose_msg(result, self._map_frame), record_ns)
+        # The two per-scan messages are packed directly (the same bytes as the node's messages
+        # serialised): building rclpy messages would cost a tenth of the scan's processing.
+        self._write_raw('pose', a.pose_cdr(result, self._map_frame), record_ns)
         # ~/odometry carries the twist between consecutive scans, as the node computes it.
         twist, twist_cov = a.scan_twist(self._previous, result, *self._motion)
         self._previous = result
-        self._write('odometry', a.odometry_msg(result, self._map_frame, self._base_frame,
-                                               twist=twist, twist_cov=twist_cov), record_ns)
+        self._write_raw('odometry', a.odometry_cdr(result, self._map_frame, self._base_frame,
+                                                   twist=twist, twist_cov=twist_cov), record_ns)
         # Periodic topics on the data clock, as the node's timers run on the bag's sim time.
         for name in ('landmarks', 'state'):
             due = self._due.get(name)
@@ -721,8 +728,7 @@ class OutputBag:
     def add_raw(self, name: str, raw: bytes, record_ns: int) -> None:
         """Write an already serialised message (received over DDS) on topic ``name``."""
         self._last_ns = max(self._last_ns, int(record_ns))
-        self._writer.write(self._conn[name], self._last_ns, raw)
-        self.counts[name] += 1
+        self._write_raw(name, raw, self._last_ns)
 
     def finish(self, run: ReplayRun, filt: Any | None) -> None:
         """

@@ -193,6 +193,30 @@ def test_pose_and_odometry_covariance_indices():
     assert again.pose.pose.position.y == pytest.approx(2.0)
 
 
+@pytest.mark.parametrize('frame, child', [('map', 'base_link'), ('', ''), ('m', 'bb'),
+                                           ('abc', 'base_footprint'), ('karté', 'x' * 7)])
+@pytest.mark.parametrize('stamp', [0.0, 1.5, 1e9 + 0.123456789, 12.9999999999])
+def test_packed_pose_and_odometry_are_the_messages(frame, child, stamp):
+    # Frame names of every length modulo 8 move the doubles' alignment padding.
+    rng = np.random.default_rng(len(frame) + 10 * len(child))
+    a = rng.normal(size=(3, 3))
+    result = SimpleNamespace(stamp=stamp, pose=rng.normal(size=3) * 5.0, pose_cov=a @ a.T)
+    raw = adapters.pose_cdr(result, frame)
+    built = adapters.pose_msg(result, frame)
+    # Fast CDR leaves its padding bytes unset, so the bytes are compared through a read back.
+    assert len(raw) == len(serialize_message(built))
+    assert deserialize_message(raw, PoseWithCovarianceStamped) == built
+    assert as_rosbags(built, 'geometry_msgs/msg/PoseWithCovarianceStamped').pose.pose.position.x \
+        == TYPESTORE.deserialize_cdr(raw, 'geometry_msgs/msg/PoseWithCovarianceStamped'
+                                     ).pose.pose.position.x
+    for twist, twist_cov in [(None, None), (rng.normal(size=3), None),
+                             (rng.normal(size=3), a.T @ a)]:
+        raw = adapters.odometry_cdr(result, frame, child, twist=twist, twist_cov=twist_cov)
+        built = adapters.odometry_msg(result, frame, child, twist=twist, twist_cov=twist_cov)
+        assert len(raw) == len(serialize_message(built))
+        assert deserialize_message(raw, Odometry) == built
+
+
 def test_path_msg():
     poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.5, 0.2], [2.0, 1.0, 0.4]])
     msg = adapters.path_msg([1.0, 2.0, 3.0], poses, 'map')
