@@ -44,6 +44,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+import math
 
 from ekf_slam_ros.core.measurement import laser_pose, line_jacobians, predict_observations
 from ekf_slam_ros.core.motion import POSE_DIM, wrap_angle
@@ -333,9 +334,8 @@ def segments_to_map(pose: np.ndarray, endpoints: np.ndarray, mount: np.ndarray) 
 def _segments_from_laser(endpoints: np.ndarray, xs: float, ys: float,
                          heading: float) -> np.ndarray:
     """Segment ends (k, 2, 2) from the laser frame to the map, laser at (xs, ys, heading)."""
-    c, s = np.cos(heading), np.sin(heading)
-    rot = np.array([[c, -s], [s, c]])
-    return endpoints @ rot.T + np.array([xs, ys])
+    c, s = math.cos(heading), math.sin(heading)
+    return endpoints @ np.array([[c, s], [-s, c]]) + np.array([xs, ys])
 
 
 def extent_compatibility(segments_map: np.ndarray, landmarks: np.ndarray, extents: np.ndarray,

@@ -11,6 +11,8 @@ in the robot (base) frame; with a zero mount the model is exactly the seed's
 
 from __future__ import annotations
 
+import math
+
 from ekf_slam_ros.core.motion import wrap_angle
 import numpy as np
 
@@ -36,12 +38,12 @@ def laser_pose(pose: np.ndarray, mount: np.ndarray) -> tuple[float, float, float
         and the laser heading (rad).
 
     """
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    xs = pose[0] + mount[0] * c - mount[1] * s
-    ys = pose[1] + mount[0] * s + mount[1] * c
-    dxs = -mount[0] * s - mount[1] * c
-    dys = mount[0] * c - mount[1] * s
-    return float(xs), float(ys), float(dxs), float(dys), float(pose[2] + mount[2])
+    # Python floats: called several times a scan, where numpy's scalar operations cost more.
+    x, y, theta = float(pose[0]), float(pose[1]), float(pose[2])
+    xl, yl, phi = float(mount[0]), float(mount[1]), float(mount[2])
+    c, s = math.cos(theta), math.sin(theta)
+    return (x + xl * c - yl * s, y + xl * s + yl * c, -xl * s - yl * c, xl * c - yl * s,
+            theta + phi)
 
 
 def predict_lines(pose: np.ndarray, landmarks: np.ndarray,
