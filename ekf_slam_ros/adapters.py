@@ -48,8 +48,9 @@ from visualization_msgs.msg import Marker, MarkerArray
 __all__ = [
     'DIAG_ERROR', 'DIAG_OK', 'DIAG_WARN', 'LandmarkMarkers', 'ScanInput', 'WheelReading',
     'WheelSample', 'delete_all_markers', 'diagnostics_msg', 'feed_wheels', 'joint_state_msg',
-    'landmark_markers', 'laser_scan_msg', 'map_to_odom_transform', 'odom_pose', 'odometry_msg',
-    'odometry_cdr', 'parse_state_msg', 'path_msg', 'pose_cdr', 'pose_msg', 'pose_stamped', 'quaternion_from_yaw', 'scan_input',
+    'landmark_markers', 'laser_scan_msg', 'map_to_odom_transform', 'odom_pose', 'odometry_cdr',
+    'odometry_msg', 'parse_state_msg', 'path_msg', 'pose_cdr', 'pose_msg', 'pose_stamped',
+    'quaternion_from_yaw', 'scan_input',
     'scan_line_markers', 'sec_to_stamp', 'stamp_to_sec', 'state_msg', 'wheel_sample',
     'yaw_from_quaternion',
 ]

@@ -194,7 +194,7 @@ def test_pose_and_odometry_covariance_indices():
 
 
 @pytest.mark.parametrize('frame, child', [('map', 'base_link'), ('', ''), ('m', 'bb'),
-                                           ('abc', 'base_footprint'), ('karté', 'x' * 7)])
+                                          ('abc', 'base_footprint'), ('karté', 'x' * 7)])
 @pytest.mark.parametrize('stamp', [0.0, 1.5, 1e9 + 0.123456789, 12.9999999999])
 def test_packed_pose_and_odometry_are_the_messages(frame, child, stamp):
     # Frame names of every length modulo 8 move the doubles' alignment padding.
