@@ -36,6 +36,8 @@ ekf_slam:
     max_stamp_regression: 1.0
     # When a scan was taken relative to its header stamp (negative: before). Scans are processed and their poses stamped at stamp + offset; for drivers that stamp a scan when it is read out. [s] (default: 0.0)
     scan_time_offset: 0.0
+    # Correct every beam for the robot motion during the sweep (beam i at stamp + scan_time_offset + i·time_increment, poses from the control input); scans with time_increment 0 are taken from one pose. (default: true)
+    deskew: true
     # Laser position along the robot x axis. [m] (default: 0.0)
     laser_x: 0.0
     # Laser position along the robot y axis. [m] (default: 0.0)

@@ -20,3 +20,7 @@ ekf_slam:
     # and keeps both runs' final-map passes (exp1's was lost at 0).
     scan_time_offset: -0.067    # s
     laser_frame: 'laser'
+    # One encoder reading a scan: the motion during a sweep is not observed. Measured with it on
+    # (six neighbouring settings): exp1 7.7 doubled-wall pairs either way, exp2 3.3 against 5.0
+    # but with less straight corridors (axis share 0.27 against 0.44).
+    deskew: false

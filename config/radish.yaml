@@ -17,3 +17,6 @@ ekf_slam:
     ekf.line_noise_alpha: 0.01  # rad (0.57°), added to every observed line's angle
     ekf.line_noise_r: 0.03      # m, added to every observed line's distance
     laser_frame: 'laser'
+    # One odometry pose a scan, and stamps that go back: the motion during a sweep is not
+    # observed (and a 180° SICK sweep takes 6.7 ms).
+    deskew: false

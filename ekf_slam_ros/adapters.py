@@ -141,6 +141,7 @@ def scan_input(msg: Any) -> ScanInput:
         range_max=float(msg.range_max),
         frame_id=str(msg.header.frame_id),
         angle_max=float(msg.angle_max),
+        time_increment=float(msg.time_increment),
     )
 
 
@@ -320,6 +321,7 @@ def laser_scan_msg(scan: ScanInput, *, frame_id: str | None = None) -> LaserScan
     msg.angle_max = float(scan.angle_min + max(ranges.size - 1, 0) * scan.angle_increment)
     msg.range_min = float(scan.range_min)
     msg.range_max = float(scan.range_max)
+    msg.time_increment = float(scan.time_increment)
     msg.ranges = ranges.tolist()
     return msg
 

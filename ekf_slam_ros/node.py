@@ -591,6 +591,8 @@ class EkfSlamNode(Node):
             'candidates expired (total)': self._totals['candidates_expired'],
             'input problems (total)': sum(problems.values()),
             'control samples used': self.pipeline.control_samples_used,
+            'scans deskewed': self.pipeline.scans_deskewed,
+            'scans not deskewed (implausible control)': self.pipeline.scans_not_deskewed,
         }
         for kind, count in sorted(problems.items()):
             values[f'problem: {kind}'] = count

@@ -191,6 +191,10 @@ PARAMETERS: tuple[Param, ...] = (
        'relative to its header stamp (negative: before). Scans are processed and their poses '
        'stamped at stamp + offset; for drivers that stamp a scan when it is read out.',
        'slam.scan_time_offset', minimum=-MAX_SCAN_TIME_OFFSET, maximum=MAX_SCAN_TIME_OFFSET),
+    _p('deskew', bool, SlamConfig.deskew, '', 'Correct every beam for the robot motion '
+       'during the sweep (beam i at stamp + scan_time_offset + i·time_increment, poses from '
+       'the control input); scans with time_increment 0 are taken from one pose.',
+       'slam.deskew'),
     _p('laser_x', float, 0.0, 'm', 'Laser position along the robot x axis.',
        'ekf.laser_mount[0]'),
     _p('laser_y', float, 0.0, 'm', 'Laser position along the robot y axis.',

@@ -195,6 +195,9 @@ class ReplayRun:
         Lines that pass matched over those the SLAM pass matched (None without the pass).
     control_used : int
         Control samples (joint states or odometry) the pipeline used.
+    deskewed : tuple of int
+        Scans corrected for the motion during their sweep, and scans whose control was too
+        fast to be the sweep's (taken from one pose).
     interrupted : bool
         The reading was stopped by the user (Ctrl-C); the outputs hold what was processed.
     scan_time_offset : float
@@ -233,6 +236,7 @@ class ReplayRun:
     refine_wall_s: float = 0.0
     refine_matched_ratio: float | None = None
     control_used: int = 0
+    deskewed: tuple[int, int] = (0, 0)
     interrupted: bool = False
     scan_time_offset: float = 0.0
 
@@ -1013,6 +1017,7 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
     run.segments = np.asarray(filt.segments(), dtype=float).reshape(-1, 2, 2)
     run.scans_skipped.update(pipeline.skipped)
     run.control_used = int(pipeline.control_samples_used)
+    run.deskewed = (int(pipeline.scans_deskewed), int(pipeline.scans_not_deskewed))
     return run, pipeline
 
 
@@ -1723,6 +1728,8 @@ def build_report(run: ReplayRun, scores: Mapping[str, Any], *,
         'associations': {key: (int(run.associations[key]) if key in run.associations else None)
                          for key in ASSOCIATION_KEYS},
         'control_samples_used': run.control_used if run.mode == 'in_process' else None,
+        'scans_deskewed': run.deskewed[0] if run.mode == 'in_process' else None,
+        'scans_not_deskewed': run.deskewed[1] if run.mode == 'in_process' else None,
         'interrupted': run.interrupted,
         'warnings': dict(sorted(run.warnings.items())),
         'errors': list(run.errors),

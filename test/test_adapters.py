@@ -67,7 +67,7 @@ def test_sec_to_stamp_carries_nanoseconds():
 def test_scan_input_both_flavours(flavour):
     scan = ScanInput(stamp=12.25, ranges=np.array([1.0, np.nan, np.inf, 2.5]),
                      angle_min=-0.5, angle_increment=0.25, range_min=0.1, range_max=10.0,
-                     frame_id='laser')
+                     frame_id='laser', time_increment=1e-4)
     msg = adapters.laser_scan_msg(scan)
     if flavour == 'rosbags':
         msg = as_rosbags(msg, 'sensor_msgs/msg/LaserScan')
@@ -77,6 +77,7 @@ def test_scan_input_both_flavours(flavour):
     assert back.frame_id == 'laser'
     assert back.angle_min == pytest.approx(-0.5)
     assert back.angle_increment == pytest.approx(0.25)
+    assert back.time_increment == pytest.approx(1e-4)
     assert back.range_min == pytest.approx(0.1) and back.range_max == pytest.approx(10.0)
     assert back.ranges.dtype == float and back.ranges.shape == (4,)
     np.testing.assert_array_equal(np.isnan(back.ranges), [False, True, False, False])

@@ -8,6 +8,7 @@ from dataclasses import fields
 import math
 
 from ekf_slam_ros.core.lines import extract_lines, LineExtractionConfig, Lines
+from ekf_slam_ros.core.motion import relative_pose, sweep_motion
 from hypothesis import given, settings
 from hypothesis import strategies as st
 import numpy as np
@@ -255,6 +256,62 @@ def test_negative_increment_gives_the_same_lines():
         np.testing.assert_allclose(getattr(backward, name), getattr(forward, name),
                                    rtol=1e-9, atol=1e-9)
     assert_exact_walls(L_ROOM, pose, n, a0 + (n - 1) * inc, -inc)
+
+
+def _arc_pose(t: float, start: tuple[float, float, float], speed: float, rate: float
+              ) -> np.ndarray:
+    """Pose (x m, y m, θ rad) at time t of a laser driving an arc from ``start``."""
+    x0, y0, th0 = start
+    th = th0 + rate * t
+    return np.array([x0 + speed / rate * (math.sin(th) - math.sin(th0)),
+                     y0 - speed / rate * (math.cos(th) - math.cos(th0)), th])
+
+
+def test_motion_correction_gives_back_the_walls_of_a_sweep_taken_while_turning():
+    """A 5 Hz full-turn laser turning at 1.5 rad/s: each beam from its own pose."""
+    start, speed, rate, sweep, n = (1.0, 1.0, 0.3), 0.5, 1.5, 0.2, 360
+    inc = TWO_PI / n
+    beam_times = sweep / n * np.arange(n)
+    ranges = np.array([ray_cast(L_ROOM, tuple(_arc_pose(t, start, speed, rate)), 1,
+                                -math.pi + i * inc, inc)[0][0]
+                       for i, t in enumerate(beam_times)])
+    knot_times = np.linspace(0.0, sweep, 41)
+    knots = np.array([relative_pose(np.array(start), _arc_pose(t, start, speed, rate))
+                      for t in knot_times])
+    knots[:, 2] = rate * knot_times
+    motion = sweep_motion(knot_times, knots, beam_times, np.zeros(3))
+
+    walls = np.array([wall_line_in_laser(w, start) for w in L_ROOM])
+
+    def nearest(lines):
+        """Each line's nearest wall and its angle (rad) and distance (m) errors."""
+        out = []
+        for alpha, r in zip(lines.alpha, lines.r):
+            d_alpha = np.abs((walls[:, 0] - alpha + math.pi) % TWO_PI - math.pi)
+            j = int(np.argmin(d_alpha + np.abs(walls[:, 1] - r)))
+            out.append((j, d_alpha[j], abs(walls[j, 1] - r)))
+        return np.array(out)
+
+    def worst(lines):
+        return nearest(lines)[:, 1:].max(axis=0)
+
+    raw = extract_lines(ranges, -math.pi, inc, 0.05, 20.0)
+    corrected = extract_lines(ranges, -math.pi, inc, 0.05, 20.0, motion=motion)
+    check_invariants(corrected)
+    assert worst(raw)[0] > math.radians(5.0), np.degrees(worst(raw))
+    # Left: the linear interpolation of the arc between knots 5 ms apart.
+    err_alpha, err_r = worst(corrected)
+    assert err_alpha < 1e-4 and err_r < 1e-4, (err_alpha, err_r)
+    # Every wall; the sweep turns 0.3 rad past a full turn, so the wall across its seam is
+    # seen at both ends, as two collinear pieces.
+    seen = nearest(corrected)[:, 0].astype(int).tolist()
+    assert sorted(set(seen)) == list(range(len(L_ROOM))) and len(seen) == len(L_ROOM) + 1
+    # With no motion the same lines as without (vertices found by coordinates, not bearings).
+    still = extract_lines(ranges, -math.pi, inc, 0.05, 20.0, motion=np.zeros((n, 3)))
+    for name in ('alpha', 'r', 'cov', 'endpoints', 'n_points'):
+        np.testing.assert_array_equal(getattr(still, name), getattr(raw, name))
+    with pytest.raises(ValueError, match='motion'):
+        extract_lines(ranges, -math.pi, inc, 0.05, 20.0, motion=np.zeros((n - 1, 3)))
 
 
 def test_mirrored_scene_gives_mirrored_lines():

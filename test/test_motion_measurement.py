@@ -6,8 +6,8 @@ from __future__ import annotations
 
 from ekf_slam_ros.core.measurement import line_to_map, predict_lines
 from ekf_slam_ros.core.motion import (
-    compose_motion, compose_pose, motion_jacobians, motion_noise, predict_pose,
-    propagate_composed, propagate_covariance, relative_pose, twist_between,
+    compose_motion, compose_pose, dead_reckon, motion_jacobians, motion_noise, predict_pose,
+    propagate_composed, propagate_covariance, relative_pose, sweep_motion, twist_between,
     wheel_travel_from_pose_delta, wrap_angle)
 import numpy as np
 import pytest
@@ -230,3 +230,43 @@ def test_twist_between_two_poses_and_its_covariance_from_wheel_noise():
     # Standing still: no motion, no noise.
     twist, cov = twist_between(start, start, dt, b, k)
     assert not twist.any() and not cov.any()
+
+
+def test_dead_reckon_is_predict_pose_step_by_step():
+    rng = np.random.default_rng(3)
+    travels = rng.normal(0.0, 0.05, (40, 2))
+    poses = dead_reckon(travels, 0.3)
+    pose = np.zeros(3)
+    assert poses[0] == pytest.approx([0.0, 0.0, 0.0])
+    for step, expected in zip(travels, poses[1:]):
+        pose = predict_pose(pose, step[0], step[1], 0.3)
+        assert expected[:2] == pytest.approx(pose[:2], abs=1e-12)
+        assert wrap_angle(expected[2] - pose[2]) == pytest.approx(0.0, abs=1e-12)
+    # The heading is left continuous: a full turn on the spot reads 2π, not 0.
+    spin = dead_reckon(np.tile([-0.3 * np.pi / 40, 0.3 * np.pi / 40], (40, 1)), 0.3)
+    assert spin[-1, 2] == pytest.approx(2.0 * np.pi)
+
+
+@pytest.mark.parametrize('mount', [(0.0, 0.0, 0.0), (0.12, -0.05, 0.4), (-0.2, 0.1, np.pi)])
+def test_sweep_motion_puts_each_beam_point_in_the_reference_laser_frame(mount):
+    """A point seen from the laser at a beam's time lands where the reference laser sees it."""
+    mount = np.array(mount)
+    rng = np.random.default_rng(5)
+    times = np.array([0.0, 0.04, 0.1, 0.2])
+    knots = np.vstack([np.zeros(3), rng.normal(0.0, [0.05, 0.05, 0.2], (3, 3))])
+    beams = np.array([0.0, 0.04, 0.07, 0.1, 0.15, 0.2, 0.3])
+    motion = sweep_motion(times, knots, beams, mount)
+    assert motion.shape == (beams.size, 3)
+    world = np.array([2.0, -1.0])
+    reference = compose_pose(np.zeros(3), mount)                 # the laser at the reference
+    for t, laser_motion in zip(beams, motion):
+        # The robot's motion, linear between the knots and held after the last one.
+        delta = np.array([np.interp(t, times, knots[:, i]) for i in range(3)])
+        laser = compose_pose(delta, mount)
+        seen = relative_pose(laser, np.array([*world, 0.0]))[:2]  # the point from that laser
+        c, s = np.cos(laser_motion[2]), np.sin(laser_motion[2])
+        moved = np.array([c * seen[0] - s * seen[1], s * seen[0] + c * seen[1]]) \
+            + laser_motion[:2]
+        assert moved == pytest.approx(relative_pose(reference, np.array([*world, 0.0]))[:2],
+                                      abs=1e-12)
+    assert motion[0] == pytest.approx([0.0, 0.0, 0.0], abs=1e-15)

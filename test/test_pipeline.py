@@ -7,10 +7,11 @@ from __future__ import annotations
 import math
 
 from ekf_slam_ros.core.ekf import EkfConfig
+from ekf_slam_ros.core.measurement import predict_lines
 from ekf_slam_ros.core.motion import wrap_angle
 from ekf_slam_ros.core.pipeline import (CONTROL_FLOWING, MAX_HELD_SCANS, SCAN_HOLD, ScanInput,
-                                        SlamConfig, SlamPipeline)
-from ekf_slam_ros.core.sim import default_world, LaserConfig, simulate_scan
+                                        ScanResult, SlamConfig, SlamPipeline)
+from ekf_slam_ros.core.sim import cast_rays, default_world, LaserConfig, simulate_scan
 import numpy as np
 import pytest
 
@@ -263,6 +264,85 @@ def test_scan_time_offset_out_of_bounds_is_refused(offset):
     """An offset that is not a latency (not finite, or beyond ±1 s) is a configuration error."""
     with pytest.raises(ValueError, match='scan_time_offset'):
         _config(scan_time_offset=offset)
+
+
+SWEEP = 0.2
+"""Sweep (s) of the deskew tests' laser: 360 beams at 5 Hz, as a TurtleBot's LDS."""
+
+
+def _turning_scan(stamp: float, t0: float, rate: float) -> ScanInput:
+    """Sweep from stamp on, each beam from the pose of a robot turning in place since t0."""
+    laser = LaserConfig()
+    dt = SWEEP / laser.n_beams
+    walls = default_world().segments
+    ranges = np.array([cast_rays(np.zeros(2), np.array([rate * (stamp + i * dt - t0) + a]),
+                                 walls)[0] for i, a in enumerate(laser.beam_angles())])
+    return _scan(stamp, ranges=ranges, time_increment=dt)
+
+
+def _line_errors(result: ScanResult, truth: np.ndarray) -> np.ndarray:
+    """Angle error (rad) of each line of a result against the nearest true line."""
+    z_hat, _, _ = predict_lines(result.odom_pose, truth)
+    return np.array([np.min(np.abs(wrap_angle(z_hat[:, 0] - a)) + 10.0 * np.abs(z_hat[:, 1] - r))
+                     for a, r in zip(result.lines.alpha, result.lines.r)])
+
+
+def test_deskew_takes_every_beam_from_the_pose_at_its_time():
+    """Turning in place at 1.5 rad/s, a 0.2 s sweep ends 17° further: corrected, no error."""
+    rate = 1.5
+    truth = default_world().lines()
+    errors = {}
+    for deskew in (True, False):
+        pipe = SlamPipeline(_config(deskew=deskew))
+        _straight_wheels(pipe, 1.0, 2.5, turn_rate=rate)
+        result = pipe.process_scan(_turning_scan(2.0, 1.0, rate))
+        assert result is not None and len(result.lines) >= 3
+        # The scan's own time is its first beam's: the pose is there.
+        assert result.odom_pose[2] == pytest.approx(wrap_angle(rate * 1.0), abs=1e-9)
+        errors[deskew] = _line_errors(result, truth)
+        assert pipe.scans_deskewed == int(deskew)
+    assert errors[False].max() > np.radians(5.0), np.degrees(errors[False])
+    assert errors[True].max() < 1e-3, errors[True]
+
+
+def test_deskew_waits_for_control_to_the_end_of_the_sweep():
+    """The scan is held until control reaches its last beam, not only its stamp."""
+    for deskew in (True, False):
+        pipe = SlamPipeline(_config(deskew=deskew))
+        _straight_wheels(pipe, 1.0, 2.1, turn_rate=1.0)
+        # Control is at 2.1 s; the sweep runs from 2.0 to 2.2 s.
+        result = pipe.process_scan(_turning_scan(2.0, 1.0, 1.0))
+        assert (result is None) == deskew
+        if deskew:
+            half = 0.5 * SEPARATION * 1.0 * (2.2 - 1.0) / WHEEL_RADIUS
+            pipe.add_wheel_positions(2.2, -half, half)    # the turn goes on to 2.2 s
+            assert [r.stamp for r in pipe.take_results()] == [2.0]
+            assert pipe.scans_deskewed == 1
+
+
+@pytest.mark.parametrize('time_increment', [-1e-4, math.nan, 0.01])
+def test_deskew_with_an_implausible_time_increment_takes_the_scan_from_one_pose(
+        time_increment):
+    """Negative, NaN, or a 3.6 s sweep: a warning, and the scan is used as if taken at once."""
+    pipe = SlamPipeline(_config())
+    _straight_wheels(pipe, 1.0, 3.0, turn_rate=1.0)
+    scan = _turning_scan(2.0, 1.0, 0.0)
+    result = pipe.process_scan(ScanInput(**{**scan.__dict__, 'time_increment': time_increment}))
+    assert result is not None
+    assert pipe.scans_deskewed == 0
+    assert [w.kind for w in pipe.drain_warnings()] == ['scan_time_increment']
+
+
+def test_deskew_ignores_control_faster_than_the_wheels():
+    """Control samples bunched in time (a clamped stamp) cannot be the sweep's motion."""
+    pipe = SlamPipeline(_config())
+    _straight_wheels(pipe, 1.0, 2.0, speed=0.2, rate=10.0)
+    # 0.5 m more within 1 ms: 500 m/s, far above max_wheel_speed.
+    pipe.add_wheel_positions(2.001, 0.7 / WHEEL_RADIUS, 0.7 / WHEEL_RADIUS)
+    pipe.add_wheel_positions(2.4, 0.78 / WHEEL_RADIUS, 0.78 / WHEEL_RADIUS)
+    result = pipe.process_scan(_turning_scan(1.95, 1.0, 0.0))
+    assert result is not None
+    assert (pipe.scans_deskewed, pipe.scans_not_deskewed) == (0, 1)
 
 
 def test_all_no_return_scan_is_processed_with_no_lines():

@@ -195,7 +195,8 @@ def _beam_directions(n: int, angle_min: float, angle_increment: float) -> np.nda
 
 def extract_lines(ranges: np.ndarray, angle_min: float, angle_increment: float,
                   range_min: float, range_max: float, *,
-                  config: LineExtractionConfig = _DEFAULT_CONFIG) -> Lines:
+                  config: LineExtractionConfig = _DEFAULT_CONFIG,
+                  motion: np.ndarray | None = None) -> Lines:
     """
     Extract lines from one laser scan by split-and-merge, each with its covariance.
 
@@ -225,11 +226,17 @@ def extract_lines(ranges: np.ndarray, angle_min: float, angle_increment: float,
         Largest valid range (m).
     config : LineExtractionConfig
         Extraction options.
+    motion : (n, 3) ndarray, optional
+        [x m, y m, θ rad] of the laser when beam i was taken, in the laser frame at the scan's
+        reference time (:func:`~ekf_slam_ros.core.motion.sweep_motion`): each point is moved
+        to where that laser saw it, p ← R(θ_i) p + (x_i, y_i), before anything else. None: all
+        beams from one pose.
 
     Returns
     -------
     Lines
-        The lines in counter-clockwise scan order, laser frame; empty when there are none.
+        The lines in counter-clockwise scan order, laser frame (at the reference time when
+        ``motion`` is given); empty when there are none.
 
     Raises
     ------
@@ -255,9 +262,15 @@ def extract_lines(ranges: np.ndarray, angle_min: float, angle_increment: float,
                          f'non-zero, got {angle_min!r} and {angle_increment!r}')
     angle_min = float(angle_min)
     inc = float(angle_increment)
+    if motion is not None:
+        motion = np.asarray(motion, dtype=float)
+        if motion.shape != (n, 3):
+            raise ValueError(f'motion must have shape ({n}, 3), got {motion.shape}')
     if inc < 0.0:
         # The same beams counter-clockwise: the result does not depend on the sweep sense.
         ranges = ranges[::-1]
+        if motion is not None:
+            motion = motion[::-1]
         angle_min += (n - 1) * inc
         inc = -inc
     n_turn = int((_TWO_PI - 0.5 * inc) // inc) + 1
@@ -265,6 +278,8 @@ def extract_lines(ranges: np.ndarray, angle_min: float, angle_increment: float,
         # Beams beyond one turn repeat bearings already seen.
         n = n_turn
         ranges = ranges[:n]
+        if motion is not None:
+            motion = motion[:n]
     directions = _beam_directions(n, angle_min, inc)
 
     valid = ranges >= max(float(range_min), _RANGE_FLOOR)
@@ -276,6 +291,14 @@ def extract_lines(ranges: np.ndarray, angle_min: float, angle_increment: float,
     rho = ranges.take(beam)
     xy = directions.take(beam, axis=1)
     xy *= rho
+    if motion is not None:
+        # Each point from the pose its beam was taken at (rho stays the measured range: the
+        # noise is along the beam as it was).
+        pose = motion.take(beam, axis=0)
+        c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+        x = c * xy[0] - s * xy[1] + pose[:, 0]
+        xy[1] = s * xy[0] + c * xy[1] + pose[:, 1]
+        xy[0] = x
 
     # Gap cuts: piece g spans points [bounds[g], bounds[g + 1]).
     step = xy[:, 1:] - xy[:, :-1]
@@ -324,7 +347,8 @@ def extract_lines(ranges: np.ndarray, angle_min: float, angle_increment: float,
         beam = beam.take(idx)
         bounds = np.zeros(kept.shape[0] + 1, dtype=np.intp)
         bounds[1:] = lengths.take(kept).cumsum()
-    return _split_fit_merge(xy, rho, beam, bounds, n, angle_min, inc, circular, cfg)
+    return _split_fit_merge(xy, rho, beam, bounds, n, angle_min, inc, circular, cfg,
+                            moved=motion is not None)
 
 
 def _vertex_positions(vertices: np.ndarray, pos_of_beam: np.ndarray, angle_min: float,
@@ -343,9 +367,23 @@ def _vertex_positions(vertices: np.ndarray, pos_of_beam: np.ndarray, angle_min: 
     return pos_of_beam.take(beam)
 
 
+def _vertex_positions_exact(vertices: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """
+    Positions in ``pts`` (m, 2) float32 of the vertices cv2.approxPolyDP returned from it.
+
+    For motion-corrected points, whose bearings no longer give their beams: the vertices are
+    bit copies of points, found by their 8 bytes.
+    """
+    keys = pts.view(np.uint64).reshape(-1)
+    order = np.argsort(keys, kind='stable')
+    wanted = np.ascontiguousarray(vertices.reshape(-1, 2), dtype=np.float32)
+    at = np.searchsorted(keys.take(order), wanted.view(np.uint64).reshape(-1))
+    return order.take(np.minimum(at, order.shape[0] - 1))
+
+
 def _split_fit_merge(xy: np.ndarray, rho: np.ndarray, beam: np.ndarray, bounds: np.ndarray,
                      n: int, angle_min: float, inc: float, circular: bool,
-                     cfg: LineExtractionConfig) -> Lines:
+                     cfg: LineExtractionConfig, *, moved: bool = False) -> Lines:
     """
     Split the gap pieces, fit, merge and filter: the body of :func:`extract_lines`.
 
@@ -367,6 +405,9 @@ def _split_fit_merge(xy: np.ndarray, rho: np.ndarray, beam: np.ndarray, bounds: 
         The scan is a full turn without gaps: its last point joins its first.
     cfg : LineExtractionConfig
         Options.
+    moved : bool
+        The points were moved off their beams (motion correction): vertices are found by
+        their coordinates, not their bearings.
 
     Returns
     -------
@@ -387,9 +428,14 @@ def _split_fit_merge(xy: np.ndarray, rho: np.ndarray, beam: np.ndarray, bounds: 
     # drops nearly collinear vertices, so _enforce_split splits again wherever a point is
     # still farther than min_split_dist from its chord.
     is_vert = np.zeros(m, dtype=bool)
+
+    def positions(vertices: np.ndarray) -> np.ndarray:
+        if moved:
+            return _vertex_positions_exact(vertices, pts)
+        return _vertex_positions(vertices, pos_of_beam, angle_min, inc)
+
     if circular:
-        found = _vertex_positions(cv2.approxPolyDP(pts, eps, True), pos_of_beam, angle_min,
-                                  inc)
+        found = positions(cv2.approxPolyDP(pts, eps, True))
         is_vert[found] = True
         found = is_vert.nonzero()[0]
         if found.shape[0]:
@@ -402,8 +448,7 @@ def _split_fit_merge(xy: np.ndarray, rho: np.ndarray, beam: np.ndarray, bounds: 
     else:
         found = [cv2.approxPolyDP(pts[s:e + 1], eps, False)
                  for s, e in zip(starts.tolist(), ends.tolist())]
-        is_vert[_vertex_positions(found[0] if len(found) == 1 else np.concatenate(found),
-                                  pos_of_beam, angle_min, inc)] = True
+        is_vert[positions(found[0] if len(found) == 1 else np.concatenate(found))] = True
     is_bound = np.zeros(m, dtype=bool)
     is_bound[starts] = True
     is_bound[ends] = True

@@ -373,6 +373,80 @@ def compose_motion(pose: np.ndarray, travels: np.ndarray, wheel_separation: floa
     return np.array([x, y, th]), F, Q
 
 
+def dead_reckon(travels: np.ndarray, wheel_separation: float) -> np.ndarray:
+    """
+    Poses along consecutive wheel travels from the origin (seed §1, no noise).
+
+    Parameters
+    ----------
+    travels : (k, 2) array_like
+        Left and right wheel travel (m) of each step, in order.
+    wheel_separation : float
+        b (m).
+
+    Returns
+    -------
+    (k + 1, 3) ndarray
+        [x m, y m, θ rad] before the first step (zeros) and after each step, in the frame of
+        the first pose; θ is not wrapped, so it stays continuous along the steps.
+
+    """
+    b = float(wheel_separation)
+    x = y = th = 0.0
+    out = [(0.0, 0.0, 0.0)]
+    for ds_l, ds_r in np.asarray(travels, dtype=float).reshape(-1, 2).tolist():
+        ds = 0.5 * (ds_l + ds_r)
+        dth = (ds_r - ds_l) / b
+        heading = th + 0.5 * dth
+        x += ds * math.cos(heading)
+        y += ds * math.sin(heading)
+        th += dth
+        out.append((x, y, th))
+    return np.array(out)
+
+
+def sweep_motion(knot_times: np.ndarray, knot_poses: np.ndarray, beam_times: np.ndarray,
+                 mount: np.ndarray) -> np.ndarray:
+    """
+    Return the laser's pose at each beam's time, in the laser frame at the reference time.
+
+    A laser that sweeps its beams one after the other while the robot moves sees each beam
+    from another pose; with these poses every point is put where the laser was at the
+    reference time: p ← R(θ_i) p + (x_i, y_i). The robot's motion is interpolated linearly
+    between the knots (the control samples of the sweep) and held at the last knot beyond it.
+
+    Parameters
+    ----------
+    knot_times : (k,) ndarray
+        Increasing times (s), the first the scan's reference time.
+    knot_poses : (k, 3) ndarray
+        Robot [x m, y m, θ rad] at those times in the robot frame at the reference time (the
+        first is zeros); θ continuous (not wrapped).
+    beam_times : (n,) ndarray
+        Time (s) of each beam.
+    mount : (3,) ndarray
+        Laser [x_l m, y_l m, φ_l rad] in the robot frame.
+
+    Returns
+    -------
+    (n, 3) ndarray
+        [x m, y m, θ rad] of the laser at each beam's time, in the laser frame at the
+        reference time: M⁻¹ ⊕ δ_i ⊕ M with δ_i the robot's motion and M the mount.
+
+    """
+    knot_poses = np.asarray(knot_poses, dtype=float).reshape(-1, 3)
+    dx = np.interp(beam_times, knot_times, knot_poses[:, 0])
+    dy = np.interp(beam_times, knot_times, knot_poses[:, 1])
+    dth = np.interp(beam_times, knot_times, knot_poses[:, 2])
+    xl, yl, phi = float(mount[0]), float(mount[1]), float(mount[2])
+    c, s = np.cos(dth), np.sin(dth)
+    # δ ⊕ M, then seen from M: the laser at the beam's time in the reference laser frame.
+    qx = dx + c * xl - s * yl - xl
+    qy = dy + s * xl + c * yl - yl
+    cp, sp = math.cos(phi), math.sin(phi)
+    return np.column_stack([cp * qx + sp * qy, -sp * qx + cp * qy, dth])
+
+
 def propagate_composed(P: np.ndarray, F: np.ndarray, Q: np.ndarray) -> None:
     """
     Apply P ← F P Fᵀ + Q in place to the robot rows and columns (F, Q from compose_motion).

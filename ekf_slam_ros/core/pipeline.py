@@ -28,8 +28,8 @@ import time
 
 from ekf_slam_ros.core.ekf import EkfConfig, EkfSlam, UpdateReport
 from ekf_slam_ros.core.lines import extract_lines, LineExtractionConfig, Lines
-from ekf_slam_ros.core.motion import (compose_motion, compose_pose, relative_pose,
-                                      wheel_travel_from_pose_delta)
+from ekf_slam_ros.core.motion import (compose_motion, compose_pose, dead_reckon,
+                                      relative_pose, sweep_motion, wheel_travel_from_pose_delta)
 import numpy as np
 
 CONTROL_SOURCES = ('joint_states', 'odom')
@@ -38,6 +38,9 @@ CONTROL_SOURCES = ('joint_states', 'odom')
 
 MAX_SCAN_TIME_OFFSET = 1.0
 """Largest |scan_time_offset| (s): beyond, the scan and control clocks disagree, not a latency."""
+
+MAX_SWEEP_TIME = 1.0
+"""Longest plausible sweep (s), (beams − 1) · time_increment; beyond, the scan is not corrected."""
 
 
 @dataclass(frozen=True)
@@ -72,6 +75,11 @@ class SlamConfig:
         scan when it has been read out, not when it was taken, needs it: the odometry at the
         stamp then has the robot further on, by its rotation rate times the lag. |offset| ≤
         MAX_SCAN_TIME_OFFSET.
+    deskew : bool
+        Correct every beam for the robot's motion during the sweep: beam i is taken at
+        stamp + offset + i·time_increment (the LaserScan convention: the stamp is the first
+        beam's time), from the pose the control input gives at that time. A scan with
+        time_increment 0 is taken from one pose.
 
     """
 
@@ -83,6 +91,7 @@ class SlamConfig:
     max_stamp_regression: float = 1.0
     laser_frame: str = ''
     scan_time_offset: float = 0.0
+    deskew: bool = True
 
     def __post_init__(self) -> None:
         """Validate the values, naming the bad one."""
@@ -122,6 +131,8 @@ class ScanInput:
         The message's angle (rad) of the last beam, only checked: the beams are placed by
         ``angle_min`` and ``angle_increment``, and a value that disagrees by more than one
         increment gives a warning. None: not checked.
+    time_increment : float
+        Time (s) between two beams; 0: unknown, the scan is taken from one pose.
 
     """
 
@@ -133,6 +144,7 @@ class ScanInput:
     range_max: float
     frame_id: str = ''
     angle_max: float | None = None
+    time_increment: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -296,6 +308,8 @@ class SlamPipeline:
         self.warning_counts: Counter[str] = Counter()
         self.scans_processed = 0
         self.control_samples_used = 0
+        self.scans_deskewed = 0
+        self.scans_not_deskewed = 0
         self._warnings: list[PipelineWarning] = []
         self._track = _ControlTrack()
         self._velocity: tuple[float, np.ndarray] | None = None
@@ -368,12 +382,18 @@ class SlamPipeline:
     def _release_held(self) -> None:
         """Process the held scans that the newest control sample has reached."""
         newest = self._last_control_stamp
-        while self._held and newest is not None and self._held[0].stamp <= newest:
+        while self._held and newest is not None and self._sweep_end(self._held[0]) <= newest:
             self._process_held()
 
-    def _should_hold(self, stamp: float) -> bool:
+    def _sweep_end(self, scan: ScanInput) -> float:
+        """Time (s) of the last beam the scan is corrected for (its stamp without deskew)."""
+        if self.config.deskew and scan.time_increment > 0.0:
+            return scan.stamp + (np.size(scan.ranges) - 1) * scan.time_increment
+        return scan.stamp
+
+    def _should_hold(self, stamp: float, until: float) -> bool:
         newest = self._last_control_stamp
-        if self.scan_hold <= 0.0 or newest is None or newest >= stamp:
+        if self.scan_hold <= 0.0 or newest is None or newest >= until:
             return False
         if stamp - newest > CONTROL_FLOWING:
             return False            # no control lately (or another clock): nothing to wait for
@@ -665,7 +685,15 @@ class SlamPipeline:
                            f'scan angle_max {scan.angle_max!r} rad disagrees with angle_min + '
                            f'(n - 1)·angle_increment = {last_beam:.6f} rad for '
                            f'{np.size(scan.ranges)} ranges; beams placed by angle_increment')
-        if self._should_hold(stamp):
+        if self.config.deskew and scan.time_increment:
+            sweep = (np.size(scan.ranges) - 1) * scan.time_increment
+            if not (scan.time_increment > 0.0 and sweep <= MAX_SWEEP_TIME):
+                self._warn('scan_time_increment',
+                           f'scan time_increment {scan.time_increment!r} s makes a sweep of '
+                           f'{sweep:.3g} s over {np.size(scan.ranges)} beams, not within '
+                           f'(0, {MAX_SWEEP_TIME:g}] s: the scan is taken from one pose')
+                scan = replace(scan, time_increment=0.0)
+        if self._should_hold(stamp, self._sweep_end(scan)):
             while len(self._held) >= MAX_HELD_SCANS:
                 self._process_held()
             self.release_expired(stamp)
@@ -691,9 +719,12 @@ class SlamPipeline:
                        f'newer than scan stamp {used:.6f} s: control and scans are on '
                        'different clocks (use_sim_time?); the robot is taken as standing')
         t0 = time.perf_counter()
+        motion = self._sweep_motion(scan, used)
+        if motion is not None:
+            self.scans_deskewed += 1
         lines = extract_lines(np.asarray(scan.ranges, dtype=float), scan.angle_min,
                               scan.angle_increment, scan.range_min, scan.range_max,
-                              config=self.config.lines)
+                              config=self.config.lines, motion=motion)
         extract_ms = 1e3 * (time.perf_counter() - t0)
         try:
             report = self.filter.update(lines)
@@ -706,6 +737,58 @@ class SlamPipeline:
                           odom_pose=self._odom_pose.copy(), lines=lines, report=report,
                           extract_ms=extract_ms,
                           step_ms=1e3 * (time.perf_counter() - start), frame_id=scan.frame_id)
+
+    def _sweep_motion(self, scan: ScanInput, start: float) -> np.ndarray | None:
+        """
+        Return the laser's pose at each beam of ``scan`` taken from ``start`` (s).
+
+        From the control samples still buffered after the integration to ``start`` (the
+        first is at ``start``), up to the sweep's end, interpolated there. None without
+        deskew, without a time_increment, or without control after ``start``.
+        """
+        dt = scan.time_increment
+        if not (self.config.deskew and dt > 0.0):
+            return None
+        n = int(np.size(scan.ranges))
+        end = start + (n - 1) * dt
+        odom = self.config.control_source == 'odom'
+        interpolate = _lerp_pose if odom else _lerp
+        times: list[float] = []
+        values: list[np.ndarray] = []
+        for t, value in self._track.samples:
+            if times and t <= times[-1]:
+                values[-1] = value          # the same stamp again: the newer value
+                continue
+            if times and t >= end:
+                values.append(interpolate(values[-1], value,
+                                          (end - times[-1]) / (t - times[-1])))
+                times.append(end)
+                break
+            times.append(t)
+            values.append(value)
+            if t >= end:
+                break                       # all control is after the sweep: none known
+        if len(times) < 2:
+            return None
+        b = self.config.ekf.wheel_separation
+        if odom:
+            steps = [relative_pose(v0, v1) for v0, v1 in zip(values[:-1], values[1:])]
+            travel = np.abs([wheel_travel_from_pose_delta(d, b) for d in steps])
+        else:
+            travel = np.abs(np.diff(np.array(values), axis=0))
+        speed = travel.max(axis=1) / np.diff(times)
+        if not (speed <= self.config.max_wheel_speed).all():
+            # Control samples bunched in time (stamps clamped after going backwards) carry the
+            # motion of a longer interval: faster than the wheels go, it is not the sweep's.
+            self.scans_not_deskewed += 1
+            return None
+        if odom:
+            poses = np.array([relative_pose(values[0], v) for v in values])
+            poses[:, 2] = np.unwrap(poses[:, 2])
+        else:
+            poses = dead_reckon(np.diff(np.array(values), axis=0), b)
+        beams = start + dt * np.arange(n)
+        return sweep_motion(np.array(times), poses, beams, np.asarray(self.config.ekf.laser_mount))
 
     def map_to_odom(self) -> np.ndarray:
         """
