@@ -510,6 +510,20 @@ def test_degenerate_scans_give_empty_lines(ranges):
     assert len(lines) == 0
 
 
+def test_misses_reported_as_range_max_are_no_returns():
+    """Simulators and some drivers give a beam that hits nothing range_max, not inf."""
+    pose = (1.0, 1.0, 0.3)
+    n, inc = 720, TWO_PI / 720
+    ranges, _ = ray_cast(L_ROOM, pose, n, -math.pi, inc)
+    ranges[ranges > 3.5] = np.inf             # a 3.5 m laser in a 6 m room: many misses
+    as_inf = extract_lines(ranges, -math.pi, inc, 0.05, 3.5)
+    clamped = np.where(np.isinf(ranges), 3.5, ranges)
+    as_max = extract_lines(clamped, -math.pi, inc, 0.05, 3.5)
+    assert len(as_inf) >= 2
+    for name in ('alpha', 'r', 'cov', 'endpoints', 'n_points'):
+        np.testing.assert_array_equal(getattr(as_max, name), getattr(as_inf, name))
+
+
 def test_nan_and_inf_laden_scan_keeps_the_walls():
     pose = (1.3, 0.9, 0.4)
     ranges, _ = ray_cast(SQUARE, pose, 720, -math.pi, TWO_PI / 720)

@@ -81,11 +81,12 @@ def _lines_equal(a: Lines, b: Lines) -> bool:
 
 
 def test_out_of_limit_ranges_are_exactly_no_returns():
-    """Beams below range_min or above range_max count as no return (same lines as NaN)."""
+    """Beams below range_min or at or above range_max are no returns (same lines as NaN)."""
     clean = _ranges()
     rng = np.random.default_rng(4)
     bad = rng.random(clean.size) < 0.25
-    junk = rng.choice([0.0, -1.0, 0.5 * LASER.range_min, 2.0 * LASER.range_max, 1e9],
+    junk = rng.choice([0.0, -1.0, 0.5 * LASER.range_min, LASER.range_max, 2.0 * LASER.range_max,
+                       1e9],
                       size=int(bad.sum()))
     noisy, holes = clean.copy(), clean.copy()
     noisy[bad] = junk

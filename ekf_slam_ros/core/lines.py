@@ -214,8 +214,8 @@ def extract_lines(ranges: np.ndarray, angle_min: float, angle_increment: float,
     ----------
     ranges : (n,) array_like
         Ranges (m); beam i looks along angle_min + i·angle_increment in the laser frame. NaN,
-        ±inf and values outside [range_min, range_max], below 1 mm or above 10⁹ m are
-        discarded.
+        ±inf and values below range_min, at or above range_max (drivers and simulators that
+        report a miss as range_max), below 1 mm or above 10⁹ m are discarded.
     angle_min : float
         Bearing of the first beam (rad), laser frame.
     angle_increment : float
@@ -223,7 +223,7 @@ def extract_lines(ranges: np.ndarray, angle_min: float, angle_increment: float,
     range_min : float
         Smallest valid range (m).
     range_max : float
-        Largest valid range (m).
+        Range (m) from which readings are no returns.
     config : LineExtractionConfig
         Extraction options.
     motion : (n, 3) ndarray, optional
@@ -283,7 +283,9 @@ def extract_lines(ranges: np.ndarray, angle_min: float, angle_increment: float,
     directions = _beam_directions(n, angle_min, inc)
 
     valid = ranges >= max(float(range_min), _RANGE_FLOOR)
-    valid &= ranges <= min(float(range_max), _RANGE_CAP)
+    # A reading at range_max is no return: many drivers and simulators report a miss so.
+    valid &= ranges < float(range_max)
+    valid &= ranges <= _RANGE_CAP
     beam = valid.nonzero()[0]
     m = beam.shape[0]
     if m < mlp:
