@@ -10,16 +10,16 @@ ekf_slam:
     base_frame: 'base_link'
     # Expected frame_id of the scans; a different one is warned about. Empty: accept any. (default: '')
     laser_frame: ''
-    # sensor_msgs/LaserScan input (sensor-data QoS). (default: '/scan')
-    scan_topic: '/scan'
+    # sensor_msgs/LaserScan input (sensor-data QoS). (default: 'scan')
+    scan_topic: 'scan'
     # Control input: joint_states (wheel angles or velocities) or odom (pose increments). (default: 'joint_states')
     control_source: 'joint_states'
-    # sensor_msgs/JointState input. (default: '/joint_states')
-    joint_states_topic: '/joint_states'
-    # nav_msgs/Odometry input. (default: '/odom')
-    odom_topic: '/odom'
-    # nav_msgs/Odometry ground truth (replay only: scored as ATE when the bag has it). (default: '/ground_truth')
-    ground_truth_topic: '/ground_truth'
+    # sensor_msgs/JointState input. (default: 'joint_states')
+    joint_states_topic: 'joint_states'
+    # nav_msgs/Odometry input. (default: 'odom')
+    odom_topic: 'odom'
+    # nav_msgs/Odometry ground truth (replay only: scored as ATE when the bag has it). (default: 'ground_truth')
+    ground_truth_topic: 'ground_truth'
     # Name of the left wheel joint in JointState. (default: 'wheel_left_joint')
     left_wheel_joint: 'wheel_left_joint'
     # Name of the right wheel joint in JointState. (default: 'wheel_right_joint')

@@ -123,10 +123,10 @@ class NodeConfig:
     odom_frame: str = 'odom'
     base_frame: str = 'base_link'
     laser_frame: str = ''
-    scan_topic: str = '/scan'
-    joint_states_topic: str = '/joint_states'
-    odom_topic: str = '/odom'
-    ground_truth_topic: str = '/ground_truth'
+    scan_topic: str = 'scan'
+    joint_states_topic: str = 'joint_states'
+    odom_topic: str = 'odom'
+    ground_truth_topic: str = 'ground_truth'
     control_source: str = 'joint_states'
     left_wheel_joint: str = 'wheel_left_joint'
     right_wheel_joint: str = 'wheel_right_joint'
@@ -158,16 +158,18 @@ PARAMETERS: tuple[Param, ...] = (
     _p('laser_frame', str, '', '', 'Expected frame_id of the scans; a different one is '
        'warned about. Empty: accept any.', 'node.laser_frame'),
     # Topics.
-    _p('scan_topic', str, '/scan', '', 'sensor_msgs/LaserScan input (sensor-data QoS).',
+    # Relative names, as ROS drivers publish them: a namespace (__ns:=/robot1) applies to
+    # the inputs as it does to the outputs.
+    _p('scan_topic', str, 'scan', '', 'sensor_msgs/LaserScan input (sensor-data QoS).',
        'node.scan_topic', required=True),
     _p('control_source', str, 'joint_states', '', 'Control input: joint_states (wheel '
        'angles or velocities) or odom (pose increments).', 'node.control_source',
        choices=CONTROL_SOURCES),
-    _p('joint_states_topic', str, '/joint_states', '', 'sensor_msgs/JointState input.',
+    _p('joint_states_topic', str, 'joint_states', '', 'sensor_msgs/JointState input.',
        'node.joint_states_topic', required=True),
-    _p('odom_topic', str, '/odom', '', 'nav_msgs/Odometry input.', 'node.odom_topic',
+    _p('odom_topic', str, 'odom', '', 'nav_msgs/Odometry input.', 'node.odom_topic',
        required=True),
-    _p('ground_truth_topic', str, '/ground_truth', '', 'nav_msgs/Odometry ground truth '
+    _p('ground_truth_topic', str, 'ground_truth', '', 'nav_msgs/Odometry ground truth '
        '(replay only: scored as ATE when the bag has it).', 'node.ground_truth_topic'),
     _p('left_wheel_joint', str, 'wheel_left_joint', '', 'Name of the left wheel joint in '
        'JointState.', 'node.left_wheel_joint'),

@@ -2013,7 +2013,7 @@ def _replay_into(out_dir: Path, bag: Path, config: Any, *, values: Mapping[str, 
 def _no_control(run: ReplayRun, config: Any) -> None:
     """Say, as an error of the run, that scans were processed without any control input."""
     source = config.control_source
-    topic = config.odom_topic if source == 'odom' else config.joint_states_topic
+    topic = resolve_topic(config.odom_topic if source == 'odom' else config.joint_states_topic)
     found = run.topics.get('control')
     why = (f'every message on {found} was refused (see the warnings)' if found else
            f'the bag has no {topic}')

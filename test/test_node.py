@@ -275,6 +275,22 @@ def test_drives_forward_with_joint_states_and_params_file(harness, run, tmp_path
     assert harness.got['diagnostics'][-1].status[0].level == adapters.DIAG_OK
 
 
+def test_a_namespace_applies_to_the_inputs_as_to_the_outputs(harness):
+    """Started in /robot1 the node reads /robot1/scan, not another robot's /scan."""
+    node = EkfSlamNode(context=harness.context, namespace='/robot1')
+    try:
+        harness.executor.add_node(node)
+        assert harness.spin_until(
+            lambda: harness.driver.count_subscribers('/robot1/scan') == 1
+            and harness.driver.count_subscribers('/robot1/joint_states') == 1
+            and harness.driver.count_publishers('/robot1/ekf_slam/pose') == 1)
+        assert harness.driver.count_subscribers('/scan') == 0
+        assert harness.driver.count_subscribers('/joint_states') == 0
+    finally:
+        harness.executor.remove_node(node)
+        node.destroy_node()
+
+
 def test_drives_forward_with_odometry(harness, run):
     overrides = [Parameter(k, value=v) for k, v in robot_parameters(run).items()]
     overrides.append(Parameter('control_source', value='odom'))
