@@ -668,7 +668,12 @@ class EkfSlamNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Run the node until shutdown (``ros2 run ekf_slam_ros ekf_slam_node``)."""
-    rclpy.init(args=args)
+    try:
+        rclpy.init(args=args)
+    except RuntimeError as err:
+        # rcl's own error (RCLError): a params file that does not parse or exist, a malformed -p.
+        get_logger(params.NODE_NAME).error(f'invalid command line: {err}')
+        raise SystemExit(2) from None
     node = None
     failure = None
     try:

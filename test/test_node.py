@@ -497,6 +497,20 @@ def test_invalid_topic_name_exits_non_zero():
     assert 'Traceback' not in proc.stderr
 
 
+@pytest.mark.parametrize('case', ['unparsable params file', 'missing params file',
+                                  'override without a value'])
+def test_invalid_command_line_exits_2_without_a_traceback(case, tmp_path):
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('ekf_slam:\n  ros__parameters:\n    wheel_radius: [1, 2\n')
+    args = {'unparsable params file': ['--params-file', str(bad)],
+            'missing params file': ['--params-file', str(tmp_path / 'none.yaml')],
+            'override without a value': ['-p', 'wheel_radius']}[case]
+    proc = subprocess.run([sys.executable, '-m', 'ekf_slam_ros.node', '--ros-args', *args],
+                          env=dict(os.environ), capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 2, proc.stderr
+    assert 'invalid command line' in proc.stderr and 'Traceback' not in proc.stderr
+
+
 def test_corrupt_map_file_exits_non_zero(tmp_path):
     bad = tmp_path / 'bad.yaml'
     bad.write_text('version: 7\nmap: {}\n')
