@@ -508,11 +508,14 @@ class EkfSlamNode(Node):
         """
         Return the robot's odom → base pose [x m, y m, θ rad] at the scan's time.
 
-        With odometry input it is the odometry itself (``result.odom_pose``). With joint
+        With odometry input it is the odometry itself (``result.input_odom_pose``, the
+        odometry's own frame, which a reset of the odometry moves). With joint
         states it is looked up in TF (the driver's frame), at the scan's stamp or, when TF
         has nothing that recent yet, the latest; without it, the node's own dead reckoning,
         with a warning (it is the robot's odom frame only if nothing else publishes one).
         """
+        if result.input_odom_pose is not None:
+            return result.input_odom_pose
         if self._tf_buffer is None:
             return result.odom_pose
         cfg = self.config

@@ -20,7 +20,7 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticArray
 from ekf_slam_ros import adapters, mapfile
-from ekf_slam_ros.core.motion import compose_pose
+from ekf_slam_ros.core.motion import compose_pose, relative_pose, wrap_angle
 from ekf_slam_ros.core.pipeline import ScanInput
 from ekf_slam_ros.core.sim import SimConfig, simulate
 from ekf_slam_ros.node import EkfSlamNode, StartupError
@@ -156,22 +156,35 @@ class Harness:
             angle_increment=run.angle_increment, range_min=run.range_min,
             range_max=run.range_max, frame_id='laser'))
 
-    def drive(self, run, *, control: str = 'joint_states', stamp_offset: float = 0.0) -> int:
-        """Publish the run, pacing each scan after its control; return the scans sent."""
+    def drive(self, run, *, control: str = 'joint_states', stamp_offset: float = 0.0,
+              odometry_reset: int | None = None) -> int:
+        """
+        Publish the run, pacing each scan after its control; return the scans sent.
+
+        ``odometry_reset``: from this step on the odometry restarts at zero (a driver's reset);
+        the poses sent are kept in ``self.odometry_sent``.
+        """
         sent = 0
         scans = 0
         per_scan = ('pose', 'odometry', 'path', 'scan_lines')
         before = {k: len(self.got[k]) for k in per_scan}
         start_calls = self.control_calls
-        for step in run.steps():
+        self.odometry_sent = []
+        origin = None
+        for i, step in enumerate(run.steps()):
             stamp = step.stamp + stamp_offset
             if control == 'odom':
+                pose = np.asarray(step.true_pose, dtype=float)
+                if odometry_reset is not None and i >= odometry_reset:
+                    origin = pose.copy() if origin is None else origin
+                    pose = relative_pose(origin, pose)
+                self.odometry_sent.append(pose)
                 msg = Odometry()
                 msg.header.stamp.sec, msg.header.stamp.nanosec = adapters.sec_to_stamp(stamp)
                 msg.header.frame_id, msg.child_frame_id = 'odom', 'base_link'
-                msg.pose.pose.position.x = float(step.true_pose[0])
-                msg.pose.pose.position.y = float(step.true_pose[1])
-                msg.pose.pose.orientation = adapters.quaternion_from_yaw(step.true_pose[2])
+                msg.pose.pose.position.x = float(pose[0])
+                msg.pose.pose.position.y = float(pose[1])
+                msg.pose.pose.orientation = adapters.quaternion_from_yaw(pose[2])
                 self.odom_pub.publish(msg)
             else:
                 self.joint_pub.publish(adapters.joint_state_msg(
@@ -557,6 +570,32 @@ def test_tf_map_to_odom_when_tf2_is_available(harness, run, monkeypatch, capfd, 
         assert (t.x, t.y) == pytest.approx((last.pose.pose.position.x,
                                             last.pose.pose.position.y))
     assert 'TF is not published' not in capfd.readouterr().err
+
+
+def test_tf_map_to_odom_follows_the_odometry_through_a_reset(harness, run, monkeypatch):
+    """
+    The driver resets its odometry to zero 1 m on: map → odom moves with it.
+
+    The estimate goes on (the reset is ignored as a jump), and map → odom ⊕ the driver's
+    odom → base (the odometry as published) is still the estimated pose.
+    """
+    import ekf_slam_ros.node as node_module
+    monkeypatch.setattr(node_module, 'TransformBroadcaster', FakeBroadcaster)
+    FakeBroadcaster.sent = []
+    values = dict(robot_parameters(run), control_source='odom')
+    harness.start(parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
+    travelled = np.array([math.hypot(s.true_pose[0], s.true_pose[1]) for s in run.steps()])
+    # A reset is told from motion by its size (max_wheel_speed): 1 m in one sample.
+    harness.drive(run, control='odom', odometry_reset=int(np.argmax(travelled >= 1.0)))
+    tf = FakeBroadcaster.sent[-1]
+    map_odom = np.array([tf.transform.translation.x, tf.transform.translation.y,
+                         adapters.yaw_from_quaternion(tf.transform.rotation)])
+    chain = compose_pose(map_odom, harness.odometry_sent[-1])
+    estimate = final_pose(harness.got['pose'][-1])
+    assert chain[:2] == pytest.approx(estimate[:2], abs=1e-6)
+    assert wrap_angle(chain[2] - estimate[2]) == pytest.approx(0.0, abs=1e-6)
+    # The reset did not move the estimate: the robot went on to the end of the run.
+    assert estimate[:2] == pytest.approx(run.scan_poses[-1][:2], abs=0.05)
 
 
 class FakeTfBuffer:

@@ -202,6 +202,11 @@ def test_odometry_teleport_is_ignored_with_a_warning():
     assert pipe.warning_counts['odom_jump'] == 1
     assert result.odom_pose[:2] == pytest.approx([0.04, 0.0], abs=1e-9)
     assert wrap_angle(result.odom_pose[2]) == pytest.approx(0.0, abs=1e-9)
+    # The odometry's own frame (its odom → base TF) jumped with it: map → odom is computed
+    # against that pose, which the result gives as well.
+    assert result.input_odom_pose == pytest.approx(
+        [5.02 + 0.02 * math.cos(1.0), 3.0 + 0.02 * math.sin(1.0), 1.0], abs=1e-9)
+    assert SlamPipeline(_config()).process_scan(_scan(1.0)).input_odom_pose is None
 
 
 @pytest.mark.parametrize('change, kind', [

@@ -181,6 +181,11 @@ class ScanResult:
         Whole-scan wall time (ms): integration, extraction, association and update.
     frame_id : str
         The scan's frame.
+    input_odom_pose : (3,) ndarray or None
+        With odometry input: the robot [x m, y m, θ rad] in the odometry's own frame at the
+        same time. It differs from ``odom_pose`` after a jump of the odometry (a reset, a
+        teleport): the dead reckoning goes on from where it was, the odometry does not (its
+        odom → base TF neither). None: ``odom_pose``.
 
     """
 
@@ -193,6 +198,7 @@ class ScanResult:
     extract_ms: float
     step_ms: float
     frame_id: str = ''
+    input_odom_pose: np.ndarray | None = None
 
 
 class _ControlTrack:
@@ -735,6 +741,7 @@ class SlamPipeline:
         return ScanResult(stamp=stamp, pose=self.filter.pose.copy(),
                           pose_cov=self.filter.pose_cov.copy(),
                           odom_pose=self._odom_pose.copy(), lines=lines, report=report,
+                          input_odom_pose=self._input_odom_pose(),
                           extract_ms=extract_ms,
                           step_ms=1e3 * (time.perf_counter() - start), frame_id=scan.frame_id)
 
@@ -789,6 +796,13 @@ class SlamPipeline:
             poses = dead_reckon(np.diff(np.array(values), axis=0), b)
         beams = start + dt * np.arange(n)
         return sweep_motion(np.array(times), poses, beams, np.asarray(self.config.ekf.laser_mount))
+
+    def _input_odom_pose(self) -> np.ndarray | None:
+        """Return the dead reckoning in the odometry input's own frame (odom control), or None."""
+        if self.config.control_source != 'odom':
+            return None
+        # The samples are offset ⊕ raw (the offset keeps the dead reckoning going over jumps).
+        return relative_pose(self._odom_offset, self._odom_pose)
 
     def map_to_odom(self) -> np.ndarray:
         """
