@@ -189,6 +189,27 @@ def test_wheel_steps_between_scans_predict_as_one_step_at_a_time():
     np.testing.assert_allclose(result.odom_pose, reference.pose, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize('turn_rate', [0.0, 0.8])
+def test_wheel_angles_reported_modulo_one_turn_are_unwrapped(turn_rate):
+    """A driver giving each wheel's angle in (−π, π]: the wraps are turns, not jumps back."""
+    results = {}
+    for wrapped in (False, True):
+        pipe = SlamPipeline(_config())
+        pipe.process_scan(_scan(1.0, ranges=np.full(360, np.inf)))
+        for t in np.arange(1.0, 3.0 + 1e-9, 0.02):
+            centre = 0.5 * (t - 1.0)                                  # 0.5 m/s
+            half = 0.5 * SEPARATION * turn_rate * (t - 1.0)
+            left, right = (centre - half) / WHEEL_RADIUS, (centre + half) / WHEEL_RADIUS
+            if wrapped:
+                left, right = wrap_angle(left), wrap_angle(right)
+            pipe.add_wheel_positions(float(t), left, right)
+        results[wrapped] = pipe.process_scan(_scan(3.0, ranges=np.full(360, np.inf)))
+        assert not pipe.warning_counts, pipe.warning_counts
+    # 1 m is more than three turns of a 5 cm wheel: every wrap was taken as the turn it is.
+    assert results[True].odom_pose == pytest.approx(results[False].odom_pose, abs=1e-9)
+    assert np.hypot(*results[True].odom_pose[:2]) > 0.85
+
+
 def test_odometry_teleport_is_ignored_with_a_warning():
     """An odometry jump of metres in one message does not move the robot."""
     pipe = SlamPipeline(_config(control_source='odom'))

@@ -263,6 +263,10 @@ MAX_HELD_SCANS = 3
 CONTROL_FLOWING = 0.5
 """A scan is held only if the newest control sample is at most this much (s) older."""
 
+_TWO_PI = 2.0 * math.pi
+_WRAP_LIMIT = math.pi + 1e-6
+"""Largest |wheel angle| (rad) of a driver reporting angles modulo one turn."""
+
 MIN_ANGLE_INCREMENT = 1e-5
 """Smallest plausible |angle_increment| (rad) of a scan: 628 000 beams per turn."""
 
@@ -321,6 +325,7 @@ class SlamPipeline:
         self._velocity: tuple[float, np.ndarray] | None = None
         self._odom_pose = np.zeros(3)
         self._wheel_offset = (0.0, 0.0)
+        self._last_wheel_angles: tuple[float, float] | None = None
         self._odom_offset = np.zeros(3)
         self._last_scan_stamp: float | None = None
         self._last_control_stamp: float | None = None
@@ -337,6 +342,7 @@ class SlamPipeline:
         self._velocity = None
         self._odom_pose = np.zeros(3)
         self._wheel_offset = (0.0, 0.0)
+        self._last_wheel_angles = None
         self._odom_offset = np.zeros(3)
         self._last_scan_stamp = None
         self._last_control_stamp = None
@@ -517,8 +523,10 @@ class SlamPipeline:
             return
         # Plain floats: a few operations per sample, at the encoders' rate.
         radius = self.config.wheel_radius
-        travel_l = radius * float(left)
-        travel_r = radius * float(right)
+        left, right = float(left), float(right)
+        self._unwrap_wheels(left, right)
+        travel_l = radius * left
+        travel_r = radius * right
         offset_l, offset_r = self._wheel_offset
         last = self._track.last
         if last is not None:
@@ -538,6 +546,26 @@ class SlamPipeline:
         # not from a velocity sample before these positions.
         self._velocity = None
         self._release_held()
+
+    def _unwrap_wheels(self, left: float, right: float) -> None:
+        """
+        Take a wheel angle that went once round (±2π) as the turn it is, not a jump back.
+
+        Some drivers report each wheel's angle modulo one turn, in (−π, π]. Between two such
+        readings a change of more than π (half a turn in one sample, 10 cm for a 3.3 cm wheel)
+        is the wrap: the wheel's offset takes the 2π so its travel goes on. Angles outside
+        [−π, π] are cumulative and never unwrapped.
+        """
+        previous = self._last_wheel_angles
+        self._last_wheel_angles = (left, right)
+        if previous is None:
+            return
+        offsets = list(self._wheel_offset)
+        for side, (before, now) in enumerate(zip(previous, (left, right))):
+            change = now - before
+            if abs(before) <= _WRAP_LIMIT and abs(now) <= _WRAP_LIMIT and abs(change) > math.pi:
+                offsets[side] -= math.copysign(_TWO_PI, change) * self.config.wheel_radius
+        self._wheel_offset = (offsets[0], offsets[1])
 
     def add_wheel_velocities(self, stamp: float, left: float, right: float) -> None:
         """Integrate wheel angular velocities (rad/s) measured at ``stamp`` (s)."""
