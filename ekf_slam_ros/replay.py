@@ -61,14 +61,13 @@ import threading
 import time
 from typing import Any
 
-from ekf_slam_ros import adapters, evaluation, mapfile, params, plot
+from ekf_slam_ros import adapters, bagio, evaluation, mapfile, params, plot
 from ekf_slam_ros.core.ekf import EkfSlam
 from ekf_slam_ros.core.motion import compose_pose, relative_pose
 from ekf_slam_ros.core.pipeline import ScanInput, SlamPipeline
 from ekf_slam_ros.datasets import read_relations
 import numpy as np
-from rosbags.interfaces import (Connection, ConnectionExtRosbag2, MessageDefinition,
-                                MessageDefinitionFormat)
+from rosbags.interfaces import Connection
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 import yaml
@@ -278,16 +277,12 @@ def _storage_name(path: Path) -> str:
 
 def open_bag(path: Path) -> tuple[Any, str | None]:
     """
-    Open a rosbag2 bag (folder with ``metadata.yaml``, or a bare ``.mcap`` / ``.db3`` file).
-
-    A folder without ``metadata.yaml`` (a recording cut off before it was written) is read
-    through its storage files. A bag the regular reader cannot open is read with
-    :class:`SalvageReader`, which recovers the messages before the damage.
+    Open a bag with :func:`ekf_slam_ros.bagio.open_bag`, its failure raised as a ReplayError.
 
     Parameters
     ----------
     path : Path
-        The bag.
+        The bag: a folder (with or without ``metadata.yaml``), or a ``.mcap`` / ``.db3`` file.
 
     Returns
     -------
@@ -302,243 +297,10 @@ def open_bag(path: Path) -> tuple[Any, str | None]:
         When the bag does not exist or nothing at all can be read from it, with the reason.
 
     """
-    path = Path(path)
-    if not path.exists():
-        raise ReplayError(f'bag {path} does not exist')
-    target: Path | None = path
-    files = _storage_files(path)
-    if path.is_dir() and not (path / 'metadata.yaml').exists():
-        if not files:
-            raise ReplayError(f'bag folder {path} has no metadata.yaml and no storage file '
-                              '(.mcap/.db3)')
-        LOG.warning('bag folder %s has no metadata.yaml; reading %s directly', path,
-                    ', '.join(f.name for f in files))
-        target = files[0] if len(files) == 1 else None
-    error: Exception | None = None
-    if target is not None:
-        try:
-            reader = Reader(target)
-            reader.open()
-            return reader, None
-        except Exception as err:  # noqa: B902 - any storage failure means "cannot open"
-            error = err
-    reason = f'{type(error).__name__}: {error}' if error is not None else 'no metadata.yaml'
-    if not files:
-        raise ReplayError(f'cannot open bag {path}: {reason}')
-    salvage = SalvageReader(files)
-    if not salvage.connections:
-        raise ReplayError(f'cannot open bag {path}: {reason}'
-                          + (f' ({"; ".join(salvage.problems)})' if salvage.problems else ''))
-    if error is None and not salvage.problems:
-        return salvage, None
-    return salvage, (f'bag {path} is damaged ({reason}); recovered {salvage.message_count} '
-                     'messages recorded before the damage'
-                     + (f': {"; ".join(salvage.problems)}' if salvage.problems else ''))
-
-
-# ---------------------------------------------------------------------------------------------
-# Damaged bags: read what is left
-
-MCAP_MAGIC = b'\x89MCAP0\r\n'
-SQLITE_MAGIC = b'SQLite format 3\x00'
-
-
-class SalvageReader:
-    """
-    A stand-in for :class:`rosbags.rosbag2.Reader` over what is left of damaged storage files.
-
-    A recording cut off mid-write (a full disk, a crash, a copy that stopped) cannot be opened
-    by the regular readers: an MCAP file has no footer and summary, a SQLite file is shorter
-    than its header says. Their beginnings are intact, though, and hold the messages recorded
-    up to the damage. They are read here, in full, when the bag is opened: MCAP record by
-    record (chunks decompressed, an incomplete last chunk as far as it goes), SQLite by padding
-    a private copy to its announced size and reading the ``messages`` table in insertion
-    order until the first missing page. Messages are then given in record-time order.
-
-    Parameters
-    ----------
-    files : sequence of Path
-        The storage files (``.mcap`` or ``.db3``) of the bag, in file order.
-
-    """
-
-    def __init__(self, files: Sequence[Path]) -> None:
-        """Read every message that can be recovered from ``files``."""
-        self.connections: list[Connection] = []
-        self.problems: list[str] = []
-        self._messages: list[tuple[int, int, bytes]] = []
-        by_key: dict[tuple[str, str], int] = {}
-        for path in files:
-            reader = _salvage_mcap if path.suffix == '.mcap' else _salvage_sqlite
-            try:
-                topics, rows, problem = reader(path)
-            except Exception as err:  # noqa: B902 - salvage is best effort, never fatal
-                topics, rows, problem = {}, [], f'unreadable ({type(err).__name__}: {err})'
-            if problem:
-                self.problems.append(f'{path.name}: {problem}')
-            local: dict[int, int] = {}
-            for key, (name, msgtype, msgdef) in topics.items():
-                conn_id = by_key.setdefault((name, msgtype), len(by_key) + 1)
-                local[key] = conn_id
-                if conn_id > len(self.connections):
-                    self.connections.append(Connection(
-                        id=conn_id, topic=name, msgtype=msgtype,
-                        msgdef=MessageDefinition(MessageDefinitionFormat.MSG, msgdef),
-                        digest='', msgcount=0,
-                        ext=ConnectionExtRosbag2(serialization_format='cdr',
-                                                 offered_qos_profiles=[]),
-                        owner=self))
-            self._messages.extend((local[key], ns, raw) for key, ns, raw in rows
-                                  if key in local)
-        self._messages.sort(key=lambda m: m[1])
-        counts = Counter(m[0] for m in self._messages)
-        self.connections = [c._replace(msgcount=counts.get(c.id, 0)) for c in self.connections]
-
-    @property
-    def duration(self) -> int:
-        """Return the record-time span (ns) of the recovered messages."""
-        if not self._messages:
-            return 0
-        return self._messages[-1][1] - self._messages[0][1]
-
-    @property
-    def message_count(self) -> int:
-        """Return the number of recovered messages."""
-        return len(self._messages)
-
-    def messages(self, connections: Sequence[Connection] = ()) -> Any:
-        """Yield (connection, record time ns, raw CDR) of ``connections``, in record order."""
-        wanted = {c.id for c in connections} or {c.id for c in self.connections}
-        by_id = {c.id: c for c in self.connections}
-        for conn_id, record_ns, raw in self._messages:
-            if conn_id in wanted:
-                yield by_id[conn_id], record_ns, raw
-
-    def close(self) -> None:
-        """Forget the recovered messages."""
-        self._messages = []
-
-
-def _mcap_string(buf: memoryview, pos: int) -> tuple[str, int]:
-    size = int.from_bytes(buf[pos:pos + 4], 'little')
-    return bytes(buf[pos + 4:pos + 4 + size]).decode('utf-8'), pos + 4 + size
-
-
-def _mcap_walk(buf: memoryview, topics: dict, rows: list, schemas: dict) -> str | None:
-    """Parse MCAP records in ``buf`` until its end; return what stopped it early, if anything."""
-    pos = 0
-    end = len(buf)
-    while pos < end:
-        if pos + 9 > end:
-            return f'cut off inside a record header at byte {pos}'
-        opcode = buf[pos]
-        size = int.from_bytes(buf[pos + 1:pos + 9], 'little')
-        body = buf[pos + 9:pos + 9 + size]
-        complete = pos + 9 + size <= end
-        pos += 9 + size
-        if opcode == 0x06:  # chunk: its records, decompressed
-            problem = _mcap_chunk(body, complete, topics, rows, schemas)
-            if problem or not complete:
-                return problem or 'cut off inside a chunk'
-            continue
-        if not complete:
-            return f'cut off inside a record (opcode 0x{opcode:02x})'
-        if opcode == 0x03:  # schema
-            key = int.from_bytes(body[0:2], 'little')
-            name, at = _mcap_string(body, 2)
-            _, at = _mcap_string(body, at)
-            data_size = int.from_bytes(body[at:at + 4], 'little')
-            schemas[key] = (name, bytes(body[at + 4:at + 4 + data_size]).decode('utf-8',
-                                                                                'replace'))
-        elif opcode == 0x04:  # channel
-            key = int.from_bytes(body[0:2], 'little')
-            schema = schemas.get(int.from_bytes(body[2:4], 'little'), ('', ''))
-            topic, _ = _mcap_string(body, 4)
-            topics[key] = (topic, schema[0], schema[1])
-        elif opcode == 0x05:  # message
-            key = int.from_bytes(body[0:2], 'little')
-            log_time = int.from_bytes(body[6:14], 'little')
-            rows.append((key, log_time, bytes(body[22:])))
-        elif opcode in (0x02, 0x0F):  # footer, data end: the data section is over
-            return None
-    return None
-
-
-def _mcap_chunk(body: memoryview, complete: bool, topics: dict, rows: list,
-                schemas: dict) -> str | None:
-    if len(body) < 32:
-        return 'cut off inside a chunk header'
-    compression, at = _mcap_string(body, 28)
-    records_size = int.from_bytes(body[at:at + 8], 'little')
-    records = bytes(body[at + 8:at + 8 + records_size])
-    if compression == 'zstd':
-        try:
-            from backports import zstd
-        except ImportError:  # pragma: no cover - Python 3.14 has it built in
-            from compression import zstd
-        try:
-            # A streaming decompressor gives everything before the cut of a partial frame.
-            records = zstd.ZstdDecompressor().decompress(records)
-        except Exception as err:  # noqa: B902 - a damaged frame ends the salvage
-            return f'chunk not decompressible ({err})'
-    elif compression == 'lz4':
-        if not complete:
-            return 'cut off inside an lz4 chunk'
-        from lz4.frame import decompress
-        records = decompress(records)
-    elif compression:
-        return f'unknown chunk compression {compression!r}'
-    inner = _mcap_walk(memoryview(records), topics, rows, schemas)
-    return inner if complete else None
-
-
-def _salvage_mcap(path: Path) -> tuple[dict, list, str | None]:
-    data = path.read_bytes()
-    if not data.startswith(MCAP_MAGIC):
-        return {}, [], 'not an MCAP file (bad magic)'
-    topics: dict[int, tuple[str, str, str]] = {}
-    rows: list[tuple[int, int, bytes]] = []
-    problem = _mcap_walk(memoryview(data)[len(MCAP_MAGIC):], topics, rows, {})
-    return topics, rows, problem
-
-
-def _salvage_sqlite(path: Path) -> tuple[dict, list, str | None]:
-    import sqlite3
-    import tempfile
-    data = path.read_bytes()
-    if not data.startswith(SQLITE_MAGIC) or len(data) < 100:
-        return {}, [], 'not a SQLite file (bad header)'
-    page_size = int.from_bytes(data[16:18], 'big')
-    page_size = 65536 if page_size == 1 else page_size
-    announced = page_size * int.from_bytes(data[28:32], 'big')
-    topics: dict[int, tuple[str, str, str]] = {}
-    rows: list[tuple[int, int, bytes]] = []
-    problem = None
-    with tempfile.TemporaryDirectory(prefix='ekf_slam_salvage_') as tmp:
-        copy = Path(tmp) / path.name
-        # Missing pages read as zeros: SQLite then stops at the first one it needs.
-        copy.write_bytes(data + b'\0' * max(0, announced - len(data)))
-        con = sqlite3.connect(f'file:{copy}?mode=ro', uri=True)
-        try:
-            for key, name, msgtype in con.execute('SELECT id, name, type FROM topics'):
-                topics[int(key)] = (str(name), str(msgtype), '')
-            for key, stamp, raw in con.execute(
-                    'SELECT topic_id, timestamp, data FROM messages ORDER BY id'):
-                if key is None or stamp is None or raw is None:
-                    problem = f'damaged row after {len(rows)} messages'
-                    break
-                rows.append((int(key), int(stamp), bytes(raw)))
-        except sqlite3.DatabaseError as err:
-            problem = f'{err} after {len(rows)} messages'
-        finally:
-            con.close()
-    return topics, rows, problem
-
-
-def _storage_files(path: Path) -> list[Path]:
-    if path.is_file():
-        return [path]
-    return sorted([*path.glob('*.mcap'), *path.glob('*.db3')])
+    try:
+        return bagio.open_bag(path)
+    except bagio.BagError as err:
+        raise ReplayError(str(err)) from err
 
 
 def resolve_topic(topic: str) -> str:
