@@ -6,8 +6,9 @@ Trajectory scoring: the relation metric of Kümmerle et al. 2009 and the absolut
 ``ekf_slam_eval relations TRAJECTORY.tum RELATIONS [--json] [--max-dt S]`` scores an estimated
 trajectory against benchmark relations; ``ekf_slam_eval ate TRAJ.tum GT [--json]`` gives the
 absolute trajectory error after an SE(2) alignment, GT being a TUM file or a bag with
-``/ground_truth``. Both are also pure functions (:func:`relation_errors`,
-:func:`absolute_trajectory_error`) on numpy arrays.
+``/ground_truth`` (its folder, with or without ``metadata.yaml``, or its ``.mcap`` / ``.db3``
+file, opened as ``ekf_slam_replay`` opens it). Both are also pure functions
+(:func:`relation_errors`, :func:`absolute_trajectory_error`) on numpy arrays.
 
 Relation metric (Kümmerle et al., "On measuring the accuracy of SLAM algorithms", Autonomous
 Robots 27:397-407, 2009): for each relation (t1, t2, true δ) the estimated relative pose is
@@ -204,8 +205,8 @@ def read_tum(path: str | Path) -> Trajectory:
         try:
             lines = stream.readlines()
         except UnicodeDecodeError as err:
-            raise ValueError(f'{path} is not a text TUM file (a bag? give its folder): '
-                             f'{err}') from err
+            raise ValueError(f'{path} is not a text TUM file (a rosbag2 bag is read as ground '
+                             f'truth only, as a folder or a .mcap / .db3 file): {err}') from err
         for number, line in enumerate(lines, start=1):
             text = line.strip()
             if not text or text.startswith('#'):
@@ -242,10 +243,14 @@ def read_trajectory(path: str | Path, *, topic: str = '/ground_truth') -> Trajec
     """
     Read a trajectory from a TUM file or from a rosbag2 bag's odometry topic.
 
+    A folder or a ``.mcap`` / ``.db3`` file is a bag, opened as ``ekf_slam_replay`` opens it
+    (:func:`ekf_slam_ros.bagio.open_bag`: with or without ``metadata.yaml``, a damaged one up to
+    the damage with a warning); any other file is read as a TUM file.
+
     Parameters
     ----------
     path : str or Path
-        A TUM file, or a bag folder (holding ``metadata.yaml``).
+        A TUM file, or a bag: its folder or its ``.mcap`` / ``.db3`` storage file.
     topic : str, keyword-only
         For a bag: the ``nav_msgs/msg/Odometry`` topic to read, by header stamp.
 
@@ -254,16 +259,29 @@ def read_trajectory(path: str | Path, *, topic: str = '/ground_truth') -> Trajec
     Trajectory
         Stamps (n,) s and poses (n, 3) [x m, y m, θ rad].
 
+    Raises
+    ------
+    FileNotFoundError
+        When ``path`` does not exist.
+    ValueError
+        When ``path`` is neither a TUM file (see :func:`read_tum`) nor a bag that can be read,
+        or the bag holds no message on ``topic``.
+
     """
-    path = Path(path)
-    if not (path / 'metadata.yaml').is_file():
-        return read_tum(path)
     from ekf_slam_ros import bagio
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f'no such trajectory file or bag: {path}')
+    if not path.is_dir() and path.suffix not in bagio.BAG_FILE_SUFFIXES:
+        return read_tum(path)
     stamps: list[float] = []
     poses: list[np.ndarray] = []
-    for _, _, msg in bagio.read_messages(path, [topic]):
-        stamps.append(bagio.ns_to_sec(bagio.header_ns(msg)))
-        poses.append(bagio.pose_from_odometry(msg))
+    try:
+        for _, _, msg in bagio.read_messages(path, [topic]):
+            stamps.append(bagio.ns_to_sec(bagio.header_ns(msg)))
+            poses.append(bagio.pose_from_odometry(msg))
+    except bagio.BagError as err:
+        raise ValueError(str(err)) from err
     if not stamps:
         raise ValueError(f'bag {path} holds no message on {topic}')
     return Trajectory(stamps=np.asarray(stamps), poses=np.asarray(poses).reshape(-1, 3))
@@ -506,7 +524,8 @@ def _build_parser() -> argparse.ArgumentParser:
     ate = sub.add_parser('ate', help='absolute trajectory error after SE(2) alignment')
     ate.add_argument('trajectory', type=Path, help='estimated trajectory, TUM format')
     ate.add_argument('ground_truth', type=Path,
-                     help='ground truth: TUM file, or a bag folder with the --gt-topic')
+                     help='ground truth: TUM file, or a bag (folder, or .mcap / .db3 file) '
+                          'with the --gt-topic')
     ate.add_argument('--gt-topic', default='/ground_truth',
                      help='nav_msgs/Odometry topic when the ground truth is a bag '
                           '(default %(default)s)')

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+import shutil
 
 from ekf_slam_ros import evaluation
 from ekf_slam_ros.core.motion import wrap_angle
@@ -235,6 +236,60 @@ def test_ate_against_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
     assert evaluation.main(['ate', str(est), str(bag), '--json']) == 0
     assert json.loads(capsys.readouterr().out)['rmse'] == pytest.approx(0.0, abs=1e-5)
     assert evaluation.main(['ate', str(est), str(bag), '--gt-topic', '/other']) == 2
+
+
+def _write_ground_truth_bag(bag: Path, stamps: np.ndarray, gt: np.ndarray, storage: str) -> None:
+    from ekf_slam_ros import bagio
+    with bagio.BagWriter(bag, storage=storage) as writer:
+        for stamp, pose in zip(stamps, gt):
+            stamp_ns = bagio.stamp_to_ns(stamp, resolution_ns=1000)
+            writer.write('/ground_truth', bagio.odometry(stamp_ns, 'map', 'base_link', pose))
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_ate_against_a_storage_file_or_a_folder_without_metadata(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], storage: str) -> None:
+    """Ground truth from a bare .mcap / .db3 file or a bag folder without metadata.yaml."""
+    stamps, gt = _random_walk(30, seed=37)
+    bag = tmp_path / 'gt_bag'
+    _write_ground_truth_bag(bag, stamps, gt, storage)
+    (storage_file,) = bag.glob('*.mcap' if storage == 'mcap' else '*.db3')
+    bare = tmp_path / storage_file.name
+    shutil.copy(storage_file, bare)
+    (bag / 'metadata.yaml').unlink()
+    est = tmp_path / 'est.tum'
+    evaluation.write_tum(est, stamps, evaluation.transform_poses(np.array([1.0, 2.0, 0.5]), gt))
+    for ground_truth in (bare, bag):
+        traj = evaluation.read_trajectory(ground_truth)
+        np.testing.assert_allclose(traj.stamps, stamps, atol=1e-6)
+        np.testing.assert_allclose(traj.poses, gt, atol=1e-9)
+        assert evaluation.main(['ate', str(est), str(ground_truth), '--json']) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out['n_matched'] == 30 and out['rmse'] == pytest.approx(0.0, abs=1e-5)
+
+
+def test_ground_truth_neither_tum_nor_bag_is_refused(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    stamps, gt = _random_walk(10, seed=41)
+    est = tmp_path / 'est.tum'
+    evaluation.write_tum(est, stamps, gt)
+    binary = tmp_path / 'gt.bin'
+    binary.write_bytes(b'\x00\xff\xfe\x89 not text')
+    fake_mcap = tmp_path / 'gt.mcap'
+    fake_mcap.write_bytes(b'not an mcap file at all')
+    empty = tmp_path / 'empty_folder'
+    empty.mkdir()
+    cases = [(binary, 'is not a text TUM file'), (fake_mcap, 'cannot open bag'),
+             (empty, 'no metadata.yaml and no storage file'),
+             (tmp_path / 'missing.db3', 'no such trajectory file or bag')]
+    for ground_truth, expected in cases:
+        assert evaluation.main(['ate', str(est), str(ground_truth)]) == 2
+        err = capsys.readouterr().err
+        assert expected in err and str(ground_truth) in err
+    with pytest.raises(FileNotFoundError, match='missing.db3'):
+        evaluation.read_trajectory(tmp_path / 'missing.db3')
+    with pytest.raises(ValueError, match='cannot open bag'):
+        evaluation.read_trajectory(fake_mcap)
 
 
 def test_intel_raw_odometry_reproduces_readme(shared_datasets: Path) -> None:
