@@ -3,11 +3,11 @@
 """
 Trajectory scoring: the relation metric of Kümmerle et al. 2009 and the absolute trajectory error.
 
-``ekf_slam_eval relations TRAJECTORY.tum RELATIONS [--json] [--max-dt S]`` scores an estimated
-trajectory against benchmark relations; ``ekf_slam_eval ate TRAJ.tum GT [--json]`` gives the
-absolute trajectory error after an SE(2) alignment, GT being a TUM file or a bag with
-``/ground_truth`` (its folder, with or without ``metadata.yaml``, or its ``.mcap`` / ``.db3``
-file, opened as ``ekf_slam_replay`` opens it). Both are also pure functions
+``ekf_slam_eval relations TRAJECTORY.tum RELATIONS [--json] [--max-dt S] [--time-offset S]``
+scores an estimated trajectory against benchmark relations; ``ekf_slam_eval ate TRAJ.tum GT
+[--json]`` gives the absolute trajectory error after an SE(2) alignment, GT being a TUM file or a
+bag with ``/ground_truth`` (its folder, with or without ``metadata.yaml``, or its ``.mcap`` /
+``.db3`` file, opened as ``ekf_slam_replay`` opens it). Both are also pure functions
 (:func:`relation_errors`, :func:`absolute_trajectory_error`) on numpy arrays.
 
 Relation metric (Kümmerle et al., "On measuring the accuracy of SLAM algorithms", Autonomous
@@ -22,7 +22,10 @@ pose per processed scan stamped with that scan's header stamp. So each relation 
 to the nearest trajectory stamp, and accepted only within ``max_dt`` (default 1 ms); a relation
 with a stamp outside the trajectory or without a pose within ``max_dt`` is skipped and counted,
 never interpolated (an interpolated pose would be scored as if the estimator had produced it).
-Where a trajectory repeats a stamp, its last pose (the latest estimate) is used.
+Where a trajectory repeats a stamp, its last pose (the latest estimate) is used. A replay with a
+``scan_time_offset`` stamps each pose at its scan's stamp + the offset: that offset
+(``--time-offset``, ``relations.time_offset_s`` in its ``report.json``) is subtracted from the
+trajectory stamps before matching.
 """
 
 from __future__ import annotations
@@ -359,30 +362,43 @@ def match_stamps(stamps: np.ndarray, queries: np.ndarray, *,
 
 
 def relation_errors(stamps: np.ndarray, poses: np.ndarray, relations: Relations, *,
-                    max_dt: float = DEFAULT_MAX_DT) -> RelationScore:
+                    max_dt: float = DEFAULT_MAX_DT, time_offset: float = 0.0) -> RelationScore:
     """
     Score a trajectory with the relation metric of Kümmerle et al. 2009.
 
     Parameters
     ----------
     stamps : (n,) ndarray
-        Trajectory stamps (s), on the relations' clock (the scan header stamps).
+        Trajectory stamps (s): the relations' clock (the scan header stamps) plus
+        ``time_offset``.
     poses : (n, 3) ndarray
         Estimated poses [x m, y m, θ rad] in any fixed frame (the metric is frame-free).
     relations : Relations
         The ground-truth relations.
     max_dt : float, keyword-only
         Largest accepted distance (s) between a relation stamp and its trajectory stamp.
+    time_offset : float, keyword-only
+        Offset (s) the trajectory stamps carry, subtracted from them before matching: the
+        ``scan_time_offset`` of a replay, whose poses are stamped at scan stamp + offset while
+        relations are keyed by the scan stamps. Default 0.
 
     Returns
     -------
     RelationScore
         Mean and population std of the translational (m) and rotational (deg) errors.
 
+    Raises
+    ------
+    ValueError
+        When ``stamps`` and ``poses`` differ in length, or ``time_offset`` is not finite.
+
     """
     poses = np.asarray(poses, dtype=float).reshape(-1, 3)
     if np.asarray(stamps).reshape(-1).shape[0] != poses.shape[0]:
         raise ValueError(f'{np.asarray(stamps).size} stamps but {poses.shape[0]} poses')
+    if not math.isfinite(time_offset):
+        raise ValueError(f'time_offset must be a finite number of seconds, got {time_offset!r}')
+    stamps = np.asarray(stamps, dtype=float).reshape(-1) - time_offset
     i1, ok1 = match_stamps(stamps, relations.t1, max_dt=max_dt)
     i2, ok2 = match_stamps(stamps, relations.t2, max_dt=max_dt)
     scored = ok1 & ok2
@@ -520,6 +536,11 @@ def _build_parser() -> argparse.ArgumentParser:
     rel.add_argument('relations', type=Path, help='relations file (t1 t2 dx dy dz r p dyaw)')
     rel.add_argument('--max-dt', type=float, default=DEFAULT_MAX_DT,
                      help='stamp matching tolerance in s (default %(default)s)')
+    rel.add_argument('--time-offset', type=float, default=0.0, metavar='SECONDS',
+                     help='offset in s the trajectory stamps carry against the relation stamps, '
+                          'subtracted before matching: the scan_time_offset of the '
+                          'ekf_slam_replay run that wrote the trajectory (its report.json '
+                          'relations.time_offset_s) (default %(default)s)')
     rel.add_argument('--json', action='store_true', help='print the result as JSON')
     ate = sub.add_parser('ate', help='absolute trajectory error after SE(2) alignment')
     ate.add_argument('trajectory', type=Path, help='estimated trajectory, TUM format')
@@ -557,9 +578,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == 'relations':
             relations = read_relations(args.relations)
             score = relation_errors(trajectory.stamps, trajectory.poses, relations,
-                                    max_dt=args.max_dt)
-            result: dict = {'metric': 'relations', **score.summary()}
-            text = (f'relations scored {score.n_scored}, skipped {score.n_skipped}\n'
+                                    max_dt=args.max_dt, time_offset=args.time_offset)
+            result: dict = {'metric': 'relations', 'time_offset_s': args.time_offset,
+                            **score.summary()}
+            shifted = f' (time offset {args.time_offset:g} s)' if args.time_offset else ''
+            text = (f'relations scored {score.n_scored}, skipped {score.n_skipped}{shifted}\n'
                     f'translation {score.translation_mean:.4f} +- {score.translation_std:.4f} m\n'
                     f'rotation    {score.rotation_mean_deg:.3f} +- '
                     f'{score.rotation_std_deg:.3f} deg')
@@ -584,8 +607,12 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(text)
     if failed:
-        print('ekf_slam_eval: error: no relation could be matched to the trajectory '
-              '(check the stamps and --max-dt)', file=sys.stderr)
+        print(f'ekf_slam_eval: error: no relation could be matched to the trajectory '
+              f'(--max-dt {args.max_dt:g} s, --time-offset {args.time_offset:g} s). A trajectory '
+              f'written by ekf_slam_replay with a scan_time_offset is stamped at scan stamp + '
+              f'that offset, while relations are keyed by the scan stamps: give the offset with '
+              f'--time-offset SECONDS (report.json: relations.time_offset_s). Otherwise check '
+              f'the stamps and --max-dt', file=sys.stderr)
         return 1
     return 0
 

@@ -1384,7 +1384,9 @@ def score_run(run: ReplayRun, relations_path: Path | None) -> dict[str, Any]:
     -------
     dict
         Report entries: ``ate_m``, ``ate`` and ``ate_odometry_m`` with ground truth;
-        ``relations`` (estimate and odometry) with relations. The estimate is that of
+        ``relations`` (estimate and odometry, and ``time_offset_s``: the run's
+        ``scan_time_offset``, subtracted from the pose stamps to match the relations, the
+        ``--time-offset`` of ``ekf_slam_eval relations``) with relations. The estimate is that of
         ``trajectory.tum``; with a final-map pass the online trajectory is scored too
         (``ate_online_m``, ``relations.estimate_online``).
 
@@ -1420,17 +1422,18 @@ def score_run(run: ReplayRun, relations_path: Path | None) -> dict[str, Any]:
             run.error(f'relations file {relations_path} unreadable: {err}')
         else:
             # Relations are keyed by the scans' own stamps; the poses are at stamp + offset.
-            back = -run.scan_time_offset
-            est = evaluation.relation_errors(stamps + back, poses, relations)
-            odo = evaluation.relation_errors(np.asarray(run.odom_stamps) + back,
+            offset = run.scan_time_offset
+            est = evaluation.relation_errors(stamps, poses, relations, time_offset=offset)
+            odo = evaluation.relation_errors(np.asarray(run.odom_stamps),
                                              np.asarray(run.odom_poses).reshape(-1, 3),
-                                             relations)
-            out['relations'] = {'file': str(relations_path),
+                                             relations, time_offset=offset)
+            # time_offset_s is what ekf_slam_eval relations takes as --time-offset.
+            out['relations'] = {'file': str(relations_path), 'time_offset_s': offset,
                                 'estimate': _relation_summary(est),
                                 'odometry': _relation_summary(odo)}
             if refined:
                 out['relations']['estimate_online'] = _relation_summary(
-                    evaluation.relation_errors(online[0] + back, online[1], relations))
+                    evaluation.relation_errors(*online, relations, time_offset=offset))
             if len(stamps) and not est.n_scored:
                 run.error(f'none of the {len(relations.t1)} relations of {relations_path} '
                           "has poses at its stamps: they are not on this bag's scan clock")

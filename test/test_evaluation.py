@@ -220,6 +220,80 @@ def test_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert out['n_scored'] == 0 and out['translation_mean'] is None
 
 
+def test_time_offset_is_subtracted_before_matching() -> None:
+    """Poses stamped at scan stamp + offset meet relations keyed by the scan stamps."""
+    stamps, poses = _random_walk(100, seed=23)
+    pairs = np.column_stack([np.arange(0, 90), np.arange(10, 100)])
+    rel = _relations_of(stamps, poses, pairs)
+    offset = -0.01   # 10 ms: farther than the 1 ms tolerance, nearer than the 0.1 s spacing
+    assert evaluation.relation_errors(stamps + offset, poses, rel).n_scored == 0
+    score = evaluation.relation_errors(stamps + offset, poses, rel, time_offset=offset)
+    assert score.n_scored == 90 and score.n_skipped == 0
+    assert score.translation_mean == pytest.approx(0.0, abs=1e-9)
+    # Subtracted, not added: the opposite sign is twice as far off.
+    assert evaluation.relation_errors(stamps + offset, poses, rel,
+                                      time_offset=-offset).n_scored == 0
+    with pytest.raises(ValueError, match='time_offset must be a finite number.*nan'):
+        evaluation.relation_errors(stamps, poses, rel, time_offset=math.nan)
+
+
+def _write_relations(path: Path, rel: Relations) -> None:
+    path.write_text(''.join(f'{a:.6f} {b:.6f} {d[0]} {d[1]} 0 0 0 {d[2]}\n'
+                            for a, b, d in zip(rel.t1, rel.t2, rel.delta)))
+
+
+def test_cli_time_offset(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A trajectory with a scan_time_offset: refused with a hint, scored with --time-offset."""
+    stamps, poses = _random_walk(40, seed=29)
+    rel_path = tmp_path / 'r.relations'
+    _write_relations(rel_path, _relations_of(stamps, poses, [(0, 10), (5, 30), (12, 39)]))
+    traj = tmp_path / 'offset.tum'
+    evaluation.write_tum(traj, stamps - 0.067, poses)
+    assert evaluation.main(['relations', str(traj), str(rel_path)]) == 1
+    err = capsys.readouterr().err
+    assert 'scan_time_offset' in err and '--time-offset SECONDS' in err
+    assert 'relations.time_offset_s' in err
+    assert evaluation.main(['relations', str(traj), str(rel_path), '--time-offset', '-0.067',
+                            '--json']) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out['time_offset_s'] == -0.067
+    assert out['n_scored'] == 3 and out['translation_mean'] == pytest.approx(0.0, abs=1e-5)
+    assert evaluation.main(['relations', str(traj), str(rel_path), '--time-offset',
+                            '-0.067']) == 0
+    assert 'relations scored 3, skipped 0 (time offset -0.067 s)' in capsys.readouterr().out
+    assert evaluation.main(['relations', str(traj), str(rel_path), '--time-offset',
+                            'nan']) == 2
+    assert 'time_offset must be a finite number' in capsys.readouterr().err
+
+
+def test_cli_time_offset_is_the_replay_reports_offset(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """report.json's relations.time_offset_s, given as --time-offset, scores as the report."""
+    from ekf_slam_ros.replay import ReplayRun, score_run
+    scan_stamps, poses = _random_walk(60, seed=31)
+    offset = -0.05
+    drift = poses + np.column_stack([0.01 * np.arange(60), np.zeros(60), np.zeros(60)])
+    run = ReplayRun(bag=Path('bag'), scan_time_offset=offset,
+                    stamps=list(scan_stamps + offset), poses=list(drift),
+                    odom_stamps=list(scan_stamps + offset), odom_poses=list(poses))
+    rel_path = tmp_path / 'r.relations'
+    _write_relations(rel_path, _relations_of(scan_stamps, poses,
+                                             [(i, i + 7) for i in range(0, 53, 4)]))
+    report = json.loads(json.dumps(score_run(run, rel_path)))   # as report.json holds it
+    assert not run.errors
+    assert report['relations']['time_offset_s'] == offset
+    traj = tmp_path / 'trajectory.tum'
+    evaluation.write_tum(traj, *run.primary())
+    assert evaluation.main(['relations', str(traj), str(rel_path), '--json', '--time-offset',
+                            str(report['relations']['time_offset_s'])]) == 0
+    cli = json.loads(capsys.readouterr().out)
+    estimate = report['relations']['estimate']
+    assert cli['n_scored'] == estimate['count'] == 14 and estimate['skipped'] == 0
+    assert cli['translation_mean'] == pytest.approx(estimate['translation_mean_m'], abs=1e-6)
+    assert estimate['translation_mean_m'] > 0.01
+    assert cli['rotation_mean_deg'] == pytest.approx(estimate['rotation_mean_deg'], abs=1e-6)
+
+
 def test_ate_against_bag(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from ekf_slam_ros import bagio
     stamps, gt = _random_walk(30, seed=19)
