@@ -47,12 +47,11 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 __all__ = [
     'DIAG_ERROR', 'DIAG_OK', 'DIAG_WARN', 'LandmarkMarkers', 'ScanInput', 'WheelReading',
-    'WheelSample', 'delete_all_markers', 'diagnostics_msg', 'feed_wheels', 'joint_state_msg',
-    'landmark_markers', 'laser_scan_msg', 'map_to_odom_transform', 'odom_pose', 'odometry_cdr',
-    'odometry_msg', 'parse_state_msg', 'path_msg', 'pose_cdr', 'pose_msg', 'pose_stamped',
-    'quaternion_from_yaw', 'scan_input',
-    'scan_line_markers', 'sec_to_stamp', 'stamp_to_sec', 'state_msg', 'wheel_sample',
-    'yaw_from_quaternion',
+    'WheelSample', 'delete_all_markers', 'diagnostics_msg', 'feed_wheels', 'initial_pose',
+    'joint_state_msg', 'landmark_markers', 'laser_scan_msg', 'map_to_odom_transform',
+    'odom_pose', 'odometry_cdr', 'odometry_msg', 'parse_state_msg', 'path_msg', 'pose_cdr',
+    'pose_msg', 'pose_stamped', 'quaternion_from_yaw', 'scan_input', 'scan_line_markers',
+    'sec_to_stamp', 'stamp_to_sec', 'state_msg', 'wheel_sample', 'yaw_from_quaternion',
 ]
 
 # Indices of x, y and yaw in the 6×6 (x, y, z, roll, pitch, yaw) covariance of geometry_msgs.
@@ -268,6 +267,33 @@ def quaternion_from_yaw(yaw: float) -> Quaternion:
     """Return the ``geometry_msgs/Quaternion`` of a rotation by ``yaw`` (rad) about z."""
     half = 0.5 * float(yaw)
     return Quaternion(x=0.0, y=0.0, z=math.sin(half), w=math.cos(half))
+
+
+def initial_pose(msg: Any) -> tuple[str, np.ndarray, np.ndarray]:
+    """
+    Read a ``geometry_msgs/PoseWithCovarianceStamped`` initial pose (RViz's 2D Pose Estimate).
+
+    Parameters
+    ----------
+    msg : object
+        rclpy or rosbags PoseWithCovarianceStamped.
+
+    Returns
+    -------
+    frame : str
+        Its frame_id.
+    pose : (3,) ndarray
+        [x m, y m, θ rad] in that frame (the yaw of the quaternion).
+    cov : (3, 3) ndarray
+        The x, y, yaw entries (rows and columns 0, 1, 5) of its 6 × 6 covariance.
+
+    """
+    p = msg.pose.pose
+    pose = np.array([float(p.position.x), float(p.position.y),
+                     yaw_from_quaternion(p.orientation)])
+    cov6 = np.asarray(msg.pose.covariance, dtype=float).reshape(6, 6)
+    idx = np.array(_COV6_INDEX)
+    return str(msg.header.frame_id), pose, cov6[np.ix_(idx, idx)]
 
 
 def odom_pose(msg: Any) -> tuple[float, np.ndarray]:

@@ -229,6 +229,9 @@ class EkfSlamNode(Node):
             self.destroy_node()
             raise StartupError(f'invalid topic name: {err}') from err
 
+        # RViz's 2D Pose Estimate and Nav2 publish it here, as for AMCL.
+        self.create_subscription(PoseWithCovarianceStamped, 'initialpose',
+                                 self._guarded(self._on_initial_pose), 10)
         self.create_service(Trigger, '~/reset', self._on_reset)
         self.create_service(Trigger, '~/save_map', self._on_save_map)
 
@@ -629,6 +632,32 @@ class EkfSlamNode(Node):
             level=level, message=message))
 
     # -- services ----------------------------------------------------------------------------
+
+    def _on_initial_pose(self, msg: PoseWithCovarianceStamped) -> None:
+        """Put the robot at a given pose in the map (localization, or before any landmark)."""
+        cfg = self.config
+        frame, pose, cov = adapters.initial_pose(msg)
+        if frame and frame != cfg.map_frame:
+            self._problem('initial_pose_frame', f'initial pose in frame {frame!r}, not the map '
+                          f'frame {cfg.map_frame!r}: ignored')
+            return
+        filt = self.pipeline.filter
+        if cfg.mode == 'mapping' and filt.num_landmarks:
+            self._problem('initial_pose_while_mapping',
+                          'initial pose ignored: the map is built from where the robot started '
+                          '(call ~/reset first to start a new map at that pose, or run with '
+                          'mode:=localization on a saved map)')
+            return
+        try:
+            # The map (fixed in localization) is kept; its correlation with the old pose goes.
+            filt.reset(pose=pose, pose_cov=cov, keep_map=True)
+        except ValueError as err:
+            self._problem('initial_pose_invalid', f'initial pose ignored: {err}')
+            return
+        self.get_logger().info(
+            f'initial pose set: x {pose[0]:.3f} m, y {pose[1]:.3f} m, yaw {pose[2]:.3f} rad '
+            f'(σ {math.sqrt(max(cov[0, 0], 0.0)):.3f} m, '
+            f'{math.sqrt(max(cov[2, 2], 0.0)):.3f} rad)')
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response
                   ) -> Trigger.Response:

@@ -427,6 +427,60 @@ def test_reset_save_map_and_localization(harness, run, tmp_path):
     assert node.pipeline.filter.num_landmarks == n_landmarks
 
 
+def test_initial_pose_places_the_robot_in_a_saved_map(harness, run, tmp_path):
+    """Localization started 0.3 m to the side: /initialpose (RViz's 2D Pose Estimate) fixes it."""
+    map_file = tmp_path / 'corridor.yaml'
+    values = dict(robot_parameters(run), map_file=str(map_file))
+    harness.start(parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
+    harness.drive(run)
+    assert harness.call('/ekf_slam/save_map').success
+    harness.stop_node()
+    side = simulate(SimConfig(waypoints=((1.2, 0.3),), loop=False, duration=10.0,
+                              start_time=100.0, initial_pose=(0.0, 0.3, 0.0)), seed=4)
+    publisher = harness.driver.create_publisher(PoseWithCovarianceStamped, '/initialpose', 10)
+    finals = {}
+    for given in (False, True):
+        harness.got['pose'].clear()
+        values['mode'] = 'localization'
+        node = harness.start(
+            parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
+        if given:
+            msg = PoseWithCovarianceStamped()
+            msg.header.frame_id = 'map'
+            msg.pose.pose.position.y = 0.3
+            msg.pose.pose.orientation.w = 1.0
+            cov = np.zeros((6, 6))
+            cov[[0, 1, 5], [0, 1, 5]] = [0.25, 0.25, 0.0685]   # RViz's defaults
+            msg.pose.covariance = cov.reshape(36).tolist()
+            publisher.publish(msg)
+            assert harness.spin_until(lambda: node.pipeline.filter.pose[1] == 0.3)
+            assert node.pipeline.filter.pose_cov[0, 0] == pytest.approx(0.25)
+        harness.drive(side, stamp_offset=100.0 * (2 + given))
+        finals[given] = final_pose(harness.got['pose'][-1])
+        harness.stop_node()
+    truth = side.scan_poses[-1]
+    assert abs(finals[True][1] - truth[1]) < 0.05, finals
+    # Without it the estimate starts at the map origin and stays 0.3 m off.
+    assert abs(finals[False][1] - truth[1]) > 0.2, finals
+
+
+def test_initial_pose_in_another_frame_or_over_a_map_being_built_is_ignored(harness, run):
+    node = harness.start(parameter_overrides=[Parameter(k, value=v)
+                                              for k, v in robot_parameters(run).items()])
+    harness.drive(run)
+    assert node.pipeline.filter.num_landmarks >= 3
+    before = node.pipeline.filter.pose.copy()
+    publisher = harness.driver.create_publisher(PoseWithCovarianceStamped, '/initialpose', 10)
+    for frame, kind in (('odom', 'initial_pose_frame'), ('map', 'initial_pose_while_mapping')):
+        msg = PoseWithCovarianceStamped()
+        msg.header.frame_id = frame
+        msg.pose.pose.position.x = 5.0
+        msg.pose.pose.orientation.w = 1.0
+        publisher.publish(msg)
+        assert harness.spin_until(lambda: node._input_problems[kind] == 1)
+    np.testing.assert_array_equal(node.pipeline.filter.pose, before)
+
+
 def test_save_map_without_map_file_fails_cleanly(harness):
     harness.start()
     response = harness.call('/ekf_slam/save_map')
