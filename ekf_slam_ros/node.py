@@ -8,7 +8,8 @@ the same :class:`~ekf_slam_ros.core.pipeline.SlamPipeline` method the bag replay
 
 Subscribed: ``scan_topic`` (sensor_msgs/LaserScan, sensor-data QoS) and, per
 ``control_source``, ``joint_states_topic`` (sensor_msgs/JointState) or ``odom_topic``
-(nav_msgs/Odometry).
+(nav_msgs/Odometry), all relative names; ``initialpose`` (PoseWithCovarianceStamped in the map
+frame, RViz's 2D Pose Estimate).
 
 Published (stamped with the time the scan was taken, its stamp + ``scan_time_offset``):
 ``~/pose`` (PoseWithCovarianceStamped, map frame), ``~/odometry`` (nav_msgs/Odometry,
