@@ -31,6 +31,7 @@ from collections import Counter, deque
 from dataclasses import replace
 import math
 from pathlib import Path
+import sys
 import time
 from typing import Any, Callable
 
@@ -178,6 +179,11 @@ class EkfSlamNode(Node):
 
         """
         super().__init__(params.NODE_NAME, **node_kwargs)
+        # Arguments of the process (ros2 run, launch) and of this node alone.
+        for path in params.params_file_paths([*sys.argv, *node_kwargs.get('cli_args', [])]):
+            problem = params.foreign_params_file(path)
+            if problem is not None:
+                self.get_logger().warning(problem)
         try:
             self.config = self._declare_table_parameters()
             self.pipeline = SlamPipeline(self.config.slam)

@@ -11,7 +11,7 @@ imports no ROS package.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 import math
 from pathlib import Path
@@ -304,6 +304,57 @@ def load_params_file(path: str | Path, *, node_name: str = NODE_NAME) -> dict[st
                                  'ros__parameters mapping')
         out.update(_flatten(section['ros__parameters']))
     return out
+
+
+def params_file_paths(args: Sequence[str]) -> list[Path]:
+    """Return the ``--params-file`` paths of ROS command-line arguments (inside --ros-args)."""
+    paths: list[Path] = []
+    inside = False
+    for i, arg in enumerate(args):
+        if arg == '--ros-args':
+            inside = True
+        elif arg == '--':
+            inside = False
+        elif inside and arg == '--params-file' and i + 1 < len(args):
+            paths.append(Path(args[i + 1]))
+    return paths
+
+
+def foreign_params_file(path: str | Path, *, node_name: str = NODE_NAME) -> str | None:
+    """
+    Say why a params file gives this node nothing, or return None when a section may apply.
+
+    rcl applies a file's sections silently by name: one written for another node name
+    (``ekf_slam_node:``) leaves every value at its default. A section named like the node (with
+    or without a namespace), ``/**`` or any key with a wildcard may apply.
+
+    Parameters
+    ----------
+    path : str or Path
+        The YAML file (rcl has already parsed it).
+    node_name : str
+        The node's name.
+
+    Returns
+    -------
+    str or None
+        The message naming the file and its sections, or None.
+
+    """
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError):
+        return None                         # rcl read it; nothing more to say here
+    if not isinstance(data, dict):
+        return None
+    name = node_name.strip('/')
+    for key in data:
+        key = str(key)
+        if '*' in key or key.strip('/') == name or key.strip('/').endswith('/' + name):
+            return None
+    return (f'params file {str(path)!r} has no section for this node (sections: '
+            f'{sorted(map(str, data))}; expected {name}:, /<namespace>/{name}: or /**:): '
+            'none of its values apply')
 
 
 def _flatten(tree: Mapping, prefix: str = '') -> dict[str, Any]:

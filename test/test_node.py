@@ -304,6 +304,22 @@ def test_a_namespace_applies_to_the_inputs_as_to_the_outputs(harness):
         node.destroy_node()
 
 
+def test_params_file_for_another_node_name_is_warned_about(harness, tmp_path, capfd):
+    """Sections apply by node name: a file for 'ekf_slam_node' gives nothing, so say so."""
+    wrong = tmp_path / 'wrong.yaml'
+    wrong.write_text('ekf_slam_node:\n  ros__parameters:\n    wheel_radius: 0.1\n')
+    right = tmp_path / 'right.yaml'
+    right.write_text('/**:\n  ros__parameters:\n    wheel_separation: 0.3\n')
+    for path, warned in ((wrong, True), (right, False)):
+        node = EkfSlamNode(context=harness.context,
+                           cli_args=['--ros-args', '--params-file', str(path)])
+        node.destroy_node()
+        err = capfd.readouterr().err
+        assert ('has no section for this node' in err) == warned, err
+        if warned:
+            assert "'ekf_slam_node'" in err and str(wrong) in err
+
+
 def test_drives_forward_with_odometry(harness, run):
     overrides = [Parameter(k, value=v) for k, v in robot_parameters(run).items()]
     overrides.append(Parameter('control_source', value='odom'))
