@@ -33,8 +33,9 @@ Outputs in ``DIR``:
 - ``output.mcap``: a rosbag2 (MCAP storage, single file) of the pose, odometry, landmarks,
   state and final path topics, as the node publishes them.
 
-The outputs are written into a staging folder beside ``DIR`` and moved into it at the end,
-so ``DIR`` never mixes two runs. A run that processes no scan leaves the outputs of an earlier
+The outputs are written into a hidden staging folder inside ``DIR`` (``.replay-partial-*``)
+and moved into place at the end (renames within ``DIR``, which work wherever ``DIR`` is), so
+``DIR`` never mixes two runs. A run that processes no scan leaves the outputs of an earlier
 run in place (into a new ``DIR`` it still writes the empty set, with the report saying why).
 
 Exit status: 0 when at least one scan was processed, 1 when nothing could be processed, 2 for
@@ -109,6 +110,9 @@ REFINE_START_STD = (0.1, 0.1, 0.05)
 """Start pose standard deviations (m, m, rad) of the final-map pass: the SLAM pass started at
 the map origin exactly, but its loop closures may have moved the final map against it."""
 
+STAGE_PREFIX = '.replay-partial-'
+"""Name prefix of the staging folder a run writes into, inside the output folder."""
+
 EXIT_OK = 0
 EXIT_NOTHING_PROCESSED = 1
 EXIT_USAGE = 2
@@ -117,6 +121,10 @@ EXIT_INTERRUPTED = 130
 
 class ReplayError(RuntimeError):
     """The bag cannot be replayed at all (unreadable, no scan topic, wrong message type)."""
+
+
+class OutputError(RuntimeError):
+    """The output folder cannot be created or written into; nothing was replayed."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1928,18 +1936,25 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
     ------
     ekf_slam_ros.params.ParameterError
         When a parameter value is invalid.
+    OutputError
+        When ``out_dir`` cannot be created or written into (before the bag is read).
 
     """
     started = time.perf_counter()
     config = params.build_config(values)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    # Every output is written into a staging folder beside out_dir and moved in at the end:
-    # a run that processes nothing (a mistyped bag path) leaves the outputs of an earlier run
-    # as they were (a fresh folder still gets the empty set, with the report saying why), and
-    # out_dir never mixes the files of two runs.
+    # Every output is written into a staging folder and moved in at the end: a run that
+    # processes nothing (a mistyped bag path) leaves the outputs of an earlier run as they were
+    # (a fresh folder still gets the empty set, with the report saying why), and out_dir never
+    # mixes the files of two runs. The staging folder is inside out_dir, so that the moves are
+    # renames on one filesystem and need no more than out_dir itself: beside it, they fail when
+    # out_dir is another filesystem's folder (EXDEV) or its parent cannot be written.
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=STAGE_PREFIX, dir=out_dir))
+    except OSError as err:
+        raise OutputError(f'cannot write into {out_dir}: {err}') from err
     earlier = any((out_dir / name).exists() for name in OUTPUT_FILES)
-    stage = Path(tempfile.mkdtemp(prefix=f'.{out_dir.name}.partial-', dir=out_dir.parent))
     try:
         report = _replay_into(stage, bag, config, values=values, relations_path=relations_path,
                               over_dds=over_dds, rate=rate, progress=progress, refine=refine,
@@ -2111,9 +2126,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as err:
         print(f'ekf_slam_replay: error: cannot create --out {args.out}: {err}', file=sys.stderr)
         return EXIT_USAGE
-    report = replay(args.bag, args.out, values=values, relations_path=args.relations,
-                    over_dds=args.over_dds, rate=args.rate, progress=args.progress,
-                    refine=args.refine, record_time=args.record_time)
+    try:
+        report = replay(args.bag, args.out, values=values, relations_path=args.relations,
+                        over_dds=args.over_dds, rate=args.rate, progress=args.progress,
+                        refine=args.refine, record_time=args.record_time)
+    except OutputError as err:
+        print(f'ekf_slam_replay: error: --out: {err}', file=sys.stderr)
+        return EXIT_USAGE
     print(summary_text(report))
     if report.get('outputs_written'):
         print(f'outputs in {args.out}/: ' + ', '.join(OUTPUT_FILES))

@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -11,13 +12,14 @@ from pathlib import Path
 import shutil
 import subprocess
 import sys
+import tempfile
 
 from ekf_slam_ros import bagio
 from ekf_slam_ros.core import sim
 from ekf_slam_ros.core.motion import relative_pose
 from ekf_slam_ros.evaluation import read_tum
 from ekf_slam_ros.plot import plot_replay, segments_from_extents
-from ekf_slam_ros.replay import main
+from ekf_slam_ros.replay import main, OUTPUT_FILES, STAGE_PREFIX
 import numpy as np
 import pytest
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
@@ -518,7 +520,7 @@ def test_a_failed_run_keeps_the_earlier_outputs(tmp_path, sim_replay, capsys):
                  *SIM_PARAMS]) == 1
     assert 'keeps the outputs of the earlier run' in capsys.readouterr().out
     assert {f.name: f.read_bytes() for f in out.iterdir() if f.is_file()} == before
-    assert not list(tmp_path.glob('.out.partial-*'))
+    assert not list(out.glob(f'{STAGE_PREFIX}*'))
 
 
 def test_ctrl_c_writes_what_was_processed(tmp_path, sim_bag, monkeypatch, capsys):
@@ -539,7 +541,7 @@ def test_ctrl_c_writes_what_was_processed(tmp_path, sim_bag, monkeypatch, capsys
     assert any('interrupted (Ctrl-C)' in e for e in report['errors'])
     assert len(_tum_rows(out / 'trajectory_online.tum')) == 19
     assert report['trajectory'] == 'online'       # no final-map pass after an interrupt
-    assert (out / 'output.mcap').is_file() and not list(tmp_path.glob('.out.partial-*'))
+    assert (out / 'output.mcap').is_file() and not list(out.glob(f'{STAGE_PREFIX}*'))
 
 
 def test_scans_without_any_control_are_an_error_of_the_run(tmp_path, capsys):
@@ -561,6 +563,79 @@ def test_unwritable_out_is_a_usage_error(tmp_path, sim_bag, capsys):
     assert main([str(sim_bag), '--out', str(blocker / 'out'), '--no-progress',
                  *SIM_PARAMS]) == 2
     assert 'cannot create --out' in capsys.readouterr().err
+
+
+def _outputs(out: Path) -> set[str]:
+    return {f.name for f in out.iterdir()}
+
+
+def test_out_on_another_filesystem(tmp_path, sim_bag):
+    """--out a symlink to a folder on another filesystem (tmpfs): the outputs land there."""
+    shm = Path('/dev/shm')
+    if not shm.is_dir() or shm.stat().st_dev == tmp_path.stat().st_dev:
+        pytest.skip('no /dev/shm on another filesystem than tmp_path')
+    target = Path(tempfile.mkdtemp(prefix='ekf_slam_test_out_', dir=shm))
+    try:
+        (tmp_path / 'linkout').symlink_to(target)
+        assert main([str(sim_bag), '--out', str(tmp_path / 'linkout'), '--no-progress',
+                     *SIM_PARAMS]) == 0
+        assert _outputs(target) == set(OUTPUT_FILES)
+        assert _report(target)['scans_processed'] > 0
+    finally:
+        shutil.rmtree(target)
+
+
+def test_out_as_its_own_filesystem_needs_no_rename_across_it(tmp_path, sim_bag, monkeypatch):
+    """Renames into --out from outside it fail (EXDEV, --out a mount point): never needed."""
+    out = tmp_path / 'mounted'
+    out.mkdir()
+    real_replace = os.replace
+
+    def replace(src, dst, **kwargs):
+        inside = [Path(p).resolve().is_relative_to(out.resolve()) for p in (src, dst)]
+        if inside[0] != inside[1]:
+            raise OSError(errno.EXDEV, os.strerror(errno.EXDEV), str(src), None, str(dst))
+        return real_replace(src, dst, **kwargs)
+    monkeypatch.setattr(os, 'replace', replace)
+    assert main([str(sim_bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 0
+    assert _outputs(out) == set(OUTPUT_FILES)
+    assert list(tmp_path.iterdir()) == [out]
+
+
+def _write_protect(folder: Path) -> None:
+    """Make ``folder`` read-only, or skip when that does not stop writing (running as root)."""
+    folder.chmod(0o555)
+    probe = folder / 'probe'
+    try:
+        probe.mkdir()
+    except PermissionError:
+        return
+    probe.rmdir()
+    folder.chmod(0o755)
+    pytest.skip('a read-only folder can still be written into (running as root)')
+
+
+def test_out_in_a_read_only_folder_and_a_read_only_out(tmp_path, sim_bag, capsys):
+    """--out that can be written under a parent that cannot: fine; --out itself read-only: 2."""
+    parent = tmp_path / 'ro'
+    (parent / 'out').mkdir(parents=True)
+    _write_protect(parent)
+    try:
+        assert main([str(sim_bag), '--out', str(parent / 'out'), '--no-progress',
+                     *SIM_PARAMS]) == 0
+        assert _outputs(parent / 'out') == set(OUTPUT_FILES)
+        assert sorted(p.name for p in parent.iterdir()) == ['out']
+        # Nothing at all can be written: a usage error, before the bag is read.
+        _write_protect(parent / 'out')
+        before = {f.name: f.read_bytes() for f in (parent / 'out').iterdir()}
+        assert main([str(sim_bag), '--out', str(parent / 'out'), '--no-progress',
+                     *SIM_PARAMS]) == 2
+        err = capsys.readouterr().err
+        assert f'cannot write into {parent / "out"}' in err and 'Permission denied' in err
+        assert {f.name: f.read_bytes() for f in (parent / 'out').iterdir()} == before
+    finally:
+        (parent / 'out').chmod(0o755)
+        parent.chmod(0o755)
 
 
 def test_bag_folder_without_metadata(tmp_path, sim_bag):
