@@ -1604,7 +1604,9 @@ def _relation_summary(score: Any) -> dict[str, float | int | None]:
 
 def relations_file_for(bag: Path) -> Path | None:
     """Return ``<bag>.relations`` when it sits next to the bag, else None."""
-    bag = Path(bag)
+    # Absolute and normalised first: a bag given as '.' or 'bags/intel/..' has no name of its
+    # own until then.
+    bag = Path(os.path.abspath(bag))
     candidate = bag.with_name(bag.name + '.relations')
     if candidate.is_file():
         return candidate
@@ -1843,7 +1845,8 @@ def write_outputs(run: ReplayRun, out_dir: Path, *, relations_path: Path | None,
     report = build_report(run, scores,
                           output_counts=output.counts if output is not None else None)
     try:
-        plot.plot_replay(out_dir / 'replay.png', title=title or run.bag.name,
+        plot.plot_replay(out_dir / 'replay.png',
+                         title=title or Path(os.path.abspath(run.bag)).name,
                          segments=run.segments, path_xy=poses,
                          odometry=np.asarray(run.odom_poses, dtype=float).reshape(-1, 3),
                          ground_truth=ground_truth_in_map(run), report=report)

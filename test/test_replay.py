@@ -405,6 +405,29 @@ def test_relations_next_to_the_bag_and_explicit(tmp_path, sim_bag, sim_run):
     assert _report(out2)['relations']['estimate']['count'] == 3
 
 
+def test_bag_given_as_dot_from_its_folder(tmp_path, sim_bag, sim_run, monkeypatch):
+    """``cd bag && ekf_slam_replay . --out ...``: replayed, and <bag>.relations beside it found."""
+    from ekf_slam_ros.datasets import Relations, write_relations
+    from ekf_slam_ros.evaluation import relative_poses
+    from ekf_slam_ros.replay import relations_file_for
+    bag = tmp_path / 'here_bag'
+    shutil.copytree(sim_bag, bag)
+    i = np.array([0, 10])
+    write_relations(tmp_path / 'here_bag.relations',
+                    Relations(t1=sim_run.scan_stamps[i], t2=sim_run.scan_stamps[i + 20],
+                              delta=relative_poses(sim_run.scan_poses[i],
+                                                   sim_run.scan_poses[i + 20])))
+    monkeypatch.chdir(bag)
+    assert relations_file_for(Path('.')) == tmp_path / 'here_bag.relations'
+    assert relations_file_for(Path('sub/..')) == tmp_path / 'here_bag.relations'
+    out = tmp_path / 'out'
+    assert main(['.', '--out', str(out), '--no-progress', '--no-refine', *SIM_PARAMS]) == 0
+    report = _report(out)
+    assert report['scans_processed'] > 0
+    assert report['relations']['file'] == str(tmp_path / 'here_bag.relations')
+    assert report['relations']['estimate']['count'] == 2 and report['errors'] == []
+
+
 # ---------------------------------------------------------------------------------------------
 # Bad bags
 
