@@ -275,9 +275,7 @@ class EkfSlamNode(Node):
                 # rclpy's own type and range checks, as a second line.
                 raise StartupError(f'invalid parameter {param.name!r}: {err}') from err
             values[param.name] = declared.value
-        known = {p.name for p in params.PARAMETERS} | {'use_sim_time'}
-        unknown = sorted(n for n in overrides if n not in known
-                         and not n.startswith('qos_overrides.'))
+        unknown = params.unknown_names(overrides)
         if unknown:
             self.get_logger().warning(f'ignoring unknown parameter(s) {unknown}')
         try:

@@ -11,7 +11,7 @@ imports no ROS package.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, fields, replace
 import math
 from pathlib import Path
@@ -30,6 +30,14 @@ MODES = ('mapping', 'localization')
 
 MAX_PERIOD = 3600.0
 """Longest period (s) of the node's periodic topics: beyond it a timer cannot be created."""
+
+ROS_PARAMETERS = ('use_sim_time',)
+"""Parameters every rclpy node has: never unknown, and not in the table."""
+
+QOS_OVERRIDES_PREFIX = 'qos_overrides.'
+"""Prefix of rclpy's QoS override parameters (``qos_overrides./scan.subscription.reliability``):
+ROS's own names, never unknown. The node creates its endpoints without QoS overriding options,
+so they change nothing; the in-process replay reads the bag directly."""
 
 
 class ParameterError(ValueError):
@@ -311,6 +319,29 @@ def _flatten(tree: Mapping, prefix: str = '') -> dict[str, Any]:
     return out
 
 
+def unknown_names(names: Iterable[str]) -> list[str]:
+    """
+    Return the names that are no parameter of the node, sorted.
+
+    :data:`ROS_PARAMETERS` and ``qos_overrides.*`` are ROS's own names, not unknown. The node
+    and the replay ignore the unknown ones with a warning, as rclpy does: a shared ``/**:``
+    section holds other nodes' parameters too.
+
+    Parameters
+    ----------
+    names : iterable of str
+        Parameter names, e.g. the keys of :func:`load_params_file`.
+
+    Returns
+    -------
+    list of str
+        The names that are neither in :data:`PARAMETERS` nor ROS's own.
+
+    """
+    return sorted(n for n in set(names) if n not in _BY_NAME and n not in ROS_PARAMETERS
+                  and not n.startswith(QOS_OVERRIDES_PREFIX))
+
+
 def build_config(values: Mapping[str, Any], *, strict: bool = True) -> NodeConfig:
     """
     Validate parameter values and build the node's configuration.
@@ -320,7 +351,7 @@ def build_config(values: Mapping[str, Any], *, strict: bool = True) -> NodeConfi
     values : Mapping
         {name: value}; missing names take their defaults.
     strict : bool
-        Reject names that are not parameters (a typo in a params file).
+        Reject names that are not parameters (see :func:`unknown_names`); False: ignore them.
 
     Returns
     -------
@@ -334,8 +365,8 @@ def build_config(values: Mapping[str, Any], *, strict: bool = True) -> NodeConfi
         message names the parameter.
 
     """
-    unknown = sorted(set(values) - set(_BY_NAME) - {'use_sim_time'})
-    if strict and unknown:
+    unknown = unknown_names(values) if strict else []
+    if unknown:
         raise ParameterError(f'unknown parameter(s) {unknown}; known: see the README table')
     groups: dict[str, dict[str, Any]] = {'node': {}, 'slam': {}, 'ekf': {}, 'lines': {}}
     mount = list(_EKF.laser_mount)

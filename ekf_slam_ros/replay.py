@@ -48,6 +48,7 @@ import argparse
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+import difflib
 import json
 import logging
 import math
@@ -134,6 +135,11 @@ def load_values(params_file: Path | None, overrides: Mapping[str, object]) -> di
     """
     Return the parameter values: defaults, then the params file, then the overrides.
 
+    Names the node does not know are kept (and ignored by :func:`replay`), with a warning
+    naming them, as the node warns; ``qos_overrides.*`` only at INFO level (see
+    :func:`ekf_slam_ros.params.unknown_names`). Invalid values of known parameters are left to
+    :func:`ekf_slam_ros.params.build_config` to refuse.
+
     Parameters
     ----------
     params_file : Path or None
@@ -149,9 +155,31 @@ def load_values(params_file: Path | None, overrides: Mapping[str, object]) -> di
     """
     values = dict(params.defaults())
     if params_file is not None:
-        values.update(params.load_params_file(params_file, node_name=NODE_NAME))
+        from_file = params.load_params_file(params_file, node_name=NODE_NAME)
+        _report_unknown(from_file, f'params file {params_file}')
+        values.update(from_file)
+    _report_unknown(overrides, '-p')
     values.update(overrides)
     return values
+
+
+def _report_unknown(values: Mapping[str, object], source: str) -> None:
+    """Log the names in ``values`` that are no parameter of the node, as the node does."""
+    qos = sorted(n for n in values if n.startswith(params.QOS_OVERRIDES_PREFIX))
+    if qos:
+        LOG.info('%s: %s not applied (the replay reads the bag directly; the node takes no '
+                 'QoS overrides either)', source, ', '.join(qos))
+    unknown = params.unknown_names(values)
+    if not unknown:
+        return
+    known = [p.name for p in params.PARAMETERS]
+    hints = []
+    for name in unknown:
+        close = difflib.get_close_matches(name, known, n=1, cutoff=0.8)
+        if close:
+            hints.append(f'{name!r}: did you mean {close[0]!r}?')
+    LOG.warning('%s: ignoring unknown parameter(s) %s, as the node does%s', source, unknown,
+                f' ({"; ".join(hints)})' if hints else '')
 
 
 def parse_overrides(items: Sequence[str]) -> dict[str, object]:
@@ -1915,7 +1943,8 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
     out_dir : Path
         Output folder (created).
     values : mapping
-        Every parameter value (see :func:`load_values`).
+        Every parameter value (see :func:`load_values`); names that are no parameter are
+        ignored.
     relations_path : Path, optional
         Relations to score against (default: ``<bag>.relations`` when present).
     over_dds : bool
@@ -1944,7 +1973,7 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
 
     """
     started = time.perf_counter()
-    config = params.build_config(values)
+    config = params.build_config(values, strict=False)
     out_dir = Path(out_dir)
     # Every output is written into a staging folder and moved in at the end: a run that
     # processes nothing (a mistyped bag path) leaves the outputs of an earlier run as they were
@@ -2120,7 +2149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                      'messages as recorded)')
     try:
         values = load_values(args.params, parse_overrides(args.overrides))
-        params.build_config(values)
+        params.build_config(values, strict=False)
     except (OSError, ValueError) as err:
         print(f'ekf_slam_replay: error: {err}', file=sys.stderr)
         return EXIT_USAGE

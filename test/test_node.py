@@ -415,6 +415,16 @@ def test_empty_map_saves_and_loads(harness, tmp_path):
     assert node.pipeline.filter.num_landmarks == 0
 
 
+def test_unknown_parameters_are_warned_qos_overrides_passed(harness, capfd):
+    """As the replay: another node's parameter warned about, qos_overrides.* taken silently."""
+    harness.start(parameter_overrides=[
+        Parameter('robot_description', value='<robot/>'),
+        Parameter('qos_overrides./scan.subscription.reliability', value='best_effort')])
+    err = capfd.readouterr().err
+    assert "ignoring unknown parameter(s) ['robot_description']" in err
+    assert 'qos_overrides' not in err
+
+
 def test_parameter_descriptors_and_runtime_changes(harness):
     node = harness.start()
     radius = node.describe_parameter('wheel_radius')

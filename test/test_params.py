@@ -114,6 +114,22 @@ def test_params_file_sections_and_overrides(tmp_path):
         params.load_params_file(path)
 
 
+def test_unknown_names_and_ros_own_parameters():
+    """use_sim_time and qos_overrides.* are ROS's own; other unknown names refused or ignored."""
+    values = {'use_sim_time': True, 'qos_overrides./scan.subscription.reliability': 'best_effort',
+              'wheel_radius': 0.05, 'robot_description': '<robot/>', 'wheel_radus': 0.05}
+    assert params.unknown_names(values) == ['robot_description', 'wheel_radus']
+    assert params.unknown_names(['use_sim_time', 'qos_overrides./odom.subscription.depth']) == []
+    with pytest.raises(params.ParameterError, match=r"\['robot_description', 'wheel_radus'\]"):
+        params.build_config(values)
+    assert params.build_config(values, strict=False).slam.wheel_radius == 0.05
+    ros_own = {k: v for k, v in values.items() if k not in ('robot_description', 'wheel_radus')}
+    assert params.build_config(ros_own).slam.wheel_radius == 0.05
+    # Ignoring unknown names never lets an invalid value of a known one through.
+    with pytest.raises(params.ParameterError, match='wheel_radius'):
+        params.build_config({**values, 'wheel_radius': -1.0}, strict=False)
+
+
 def test_open_bounds_are_refused_and_shown_as_open():
     """A bound the code excludes is excluded by the check and written ( or ) in the table."""
     by_name = {p.name: p for p in params.PARAMETERS}

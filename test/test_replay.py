@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import errno
 import json
+import logging
 import math
 import os
 from pathlib import Path
@@ -375,9 +376,36 @@ def test_bad_parameter_is_a_usage_error(tmp_path, sim_bag, capsys):
     code = main([str(sim_bag), '--out', str(tmp_path / 'o'), '-p', 'wheel_radius:=-1'])
     assert code == 2
     assert 'wheel_radius' in capsys.readouterr().err
-    code = main([str(sim_bag), '--out', str(tmp_path / 'o'), '-p', 'no_such_param:=1'])
-    assert code == 2
-    assert 'no_such_param' in capsys.readouterr().err
+    assert not (tmp_path / 'o').exists()
+
+
+def test_params_file_entries_the_node_ignores_are_ignored(tmp_path, sim_bag, caplog, capsys):
+    """Another node's parameter in /**:, a typo, QoS overrides: warned (QoS: info), not refused."""
+    caplog.set_level(logging.INFO, logger='ekf_slam_replay')
+    path = tmp_path / 'shared.yaml'
+    path.write_text(
+        '/**:\n  ros__parameters:\n    use_sim_time: true\n    robot_description: urdf\n'
+        'ekf_slam:\n  ros__parameters:\n'
+        '    qos_overrides:\n      /scan:\n        subscription:\n'
+        '          reliability: best_effort\n'
+        f'    wheel_separation: {sim.RobotConfig().wheel_separation}\n'
+        f'    wheel_radius: {sim.RobotConfig().wheel_radius}\n')
+    out = tmp_path / 'out'
+    assert main([str(sim_bag), '--out', str(out), '--no-progress', '--params', str(path),
+                 '-p', 'path_max_lenght:=5']) == 0
+    assert _report(out)['scans_processed'] > 0
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    (in_file,) = [m for m in warned if str(path) in m]
+    assert "ignoring unknown parameter(s) ['robot_description']" in in_file
+    (typo,) = [m for m in warned if m.startswith('-p: ')]
+    assert "'path_max_lenght': did you mean 'path_max_length'?" in typo
+    assert not any('qos_overrides' in m or 'use_sim_time' in m for m in warned)
+    assert any('qos_overrides./scan.subscription.reliability not applied' in r.getMessage()
+               for r in caplog.records if r.levelno == logging.INFO)
+    # The same file with an invalid value of a known parameter is still refused.
+    path.write_text(path.read_text() + '    lines.min_line_points: 1\n')
+    assert main([str(sim_bag), '--out', str(tmp_path / 'o2'), '--params', str(path)]) == 2
+    assert 'lines.min_line_points' in capsys.readouterr().err
 
 
 def test_relations_next_to_the_bag_and_explicit(tmp_path, sim_bag, sim_run):
