@@ -4,7 +4,8 @@
 Line maps on disk: a versioned YAML file, written atomically.
 
 The file holds ``version`` (:data:`MAP_FORMAT_VERSION`), ``format`` (:data:`MAP_FORMAT`) and
-``map``, the dict of the filter's ``to_map_dict()``, which ``load_map_dict()`` takes back. A save
+``map``, the dict of the filter's ``to_map_dict()``, which ``load_map_dict()`` takes back. The
+map's ``frame`` is the ``map_frame`` it was built in; a map is loaded only into that frame. A save
 writes a temporary file in the target's folder and renames it over the target, so a reader (or a
 crash) never sees half a map.
 """
@@ -113,7 +114,7 @@ def save_map(path: str | os.PathLike, map_dict: Mapping[str, Any]) -> Path:
     return target
 
 
-def load_map(path: str | os.PathLike) -> dict[str, Any]:
+def load_map(path: str | os.PathLike, *, frame: str | None = None) -> dict[str, Any]:
     """
     Read a map file written by :func:`save_map`.
 
@@ -121,6 +122,9 @@ def load_map(path: str | os.PathLike) -> dict[str, Any]:
     ----------
     path : str or PathLike
         The file.
+    frame : str, optional
+        The map frame it is loaded into (``map_frame``): a map of another frame is refused. A
+        map without a ``frame`` key fits any frame. None: not checked.
 
     Returns
     -------
@@ -132,8 +136,8 @@ def load_map(path: str | os.PathLike) -> dict[str, Any]:
     FileNotFoundError
         No such file.
     ValueError
-        The file is not valid YAML, is not a map file, or has another format version; the
-        message names the file and what was expected.
+        The file is not valid YAML, is not a map file, has another format version or is in
+        another frame than ``frame``; the message names the file and what was expected.
 
     """
     source = Path(path).expanduser()
@@ -156,10 +160,14 @@ def load_map(path: str | os.PathLike) -> dict[str, Any]:
     if not isinstance(content, dict):
         raise ValueError(f'map file {str(source)!r} has no map mapping (got '
                          f'{type(content).__name__})')
+    found = content.get('frame')
+    if frame is not None and found is not None and found != frame:
+        raise ValueError(f'map file {str(source)!r} is a map in frame {found!r}, expected '
+                         f'{frame!r} (the map_frame it is loaded into)')
     return content
 
 
-def filter_map_dict(filt: Any) -> dict[str, Any]:
+def filter_map_dict(filt: Any, *, frame: str = 'map') -> dict[str, Any]:
     """
     Return the map dict of a filter as it goes into a map file.
 
@@ -167,6 +175,8 @@ def filter_map_dict(filt: Any) -> dict[str, Any]:
     ----------
     filt : EkfSlam
         The filter.
+    frame : str
+        The map frame of its estimate (``map_frame``), written as the map's ``frame``.
 
     Returns
     -------
@@ -176,4 +186,4 @@ def filter_map_dict(filt: Any) -> dict[str, Any]:
 
     """
     return filt.to_map_dict(
-        full_covariance=filt.num_landmarks <= FULL_COVARIANCE_MAX_LANDMARKS)
+        full_covariance=filt.num_landmarks <= FULL_COVARIANCE_MAX_LANDMARKS, frame=frame)

@@ -374,7 +374,7 @@ class EkfSlamNode(Node):
             level(f'map_file {str(path)!r} does not exist yet: starting with an empty map')
             return
         try:
-            content = mapfile.load_map(path)
+            content = mapfile.load_map(path, frame=cfg.map_frame)
             if not content.get('landmarks'):
                 # An empty map's 0 × 0 covariance reads back from YAML as [], which the
                 # filter's shape check refuses; with no landmarks there is nothing to restore.
@@ -648,8 +648,8 @@ class EkfSlamNode(Node):
             response.message = 'map_file parameter is empty: nowhere to save the map'
             return response
         try:
-            path = mapfile.save_map(self.config.map_file,
-                                    mapfile.filter_map_dict(self.pipeline.filter))
+            path = mapfile.save_map(self.config.map_file, mapfile.filter_map_dict(
+                self.pipeline.filter, frame=self.config.map_frame))
         except (OSError, ValueError) as err:
             response.success = False
             response.message = f'cannot save map to {self.config.map_file!r}: {err}'

@@ -25,7 +25,7 @@ Outputs in ``DIR``:
 - ``trajectory_online.tum``: the pose the node publishes live after each scan (the filter's
   causal estimate), the same file as ``trajectory.tum`` when there is no refinement;
 - ``odometry.tum``: the control-only dead reckoning (odom frame) at the same stamps;
-- ``map.yaml``: the final map, in the format of the node's ``save_map``;
+- ``map.yaml``: the final map, in the format of the node's ``save_map`` (in ``map_frame``);
 - ``report.json``: counts, timings, association statistics, warnings, and the ATE (when the
   bag has ``/ground_truth``) or the relation metric (with ``--relations`` or a
   ``<bag>.relations`` file next to the bag);
@@ -962,7 +962,7 @@ def load_map_file(pipeline: Any, config: Any) -> bool:
                 'map_file %s does not exist yet: starting with an empty map', path)
         return False
     try:
-        pipeline.filter.load_map_dict(mapfile.load_map(path))
+        pipeline.filter.load_map_dict(mapfile.load_map(path, frame=config.map_frame))
     except (OSError, ValueError) as err:
         raise ReplayError(f'cannot load map_file {str(path)!r}: {err}') from err
     LOG.info('loaded %d landmarks from %s', pipeline.filter.num_landmarks, path)
@@ -1815,7 +1815,8 @@ def ground_truth_in_map(run: ReplayRun) -> np.ndarray | None:
 
 def write_outputs(run: ReplayRun, out_dir: Path, *, relations_path: Path | None,
                   output: OutputBag | None, filt: Any | None, title: str | None = None,
-                  started: float | None = None, earlier: bool = False) -> dict[str, Any]:
+                  started: float | None = None, earlier: bool = False,
+                  map_frame: str = 'map') -> dict[str, Any]:
     """
     Write the trajectories, map, report and plot of a run into ``out_dir``.
 
@@ -1839,6 +1840,8 @@ def write_outputs(run: ReplayRun, out_dir: Path, *, relations_path: Path | None,
     earlier : bool
         The destination holds an earlier run's outputs: a run that processed no scan is then
         not published (``outputs_written`` in the report, see :func:`replay`).
+    map_frame : str
+        The map frame of the run (``map_frame``), written as the frame of ``map.yaml``.
 
     Returns
     -------
@@ -1860,7 +1863,8 @@ def write_outputs(run: ReplayRun, out_dir: Path, *, relations_path: Path | None,
         filt_for_map = filt
     if filt_for_map is not None:
         try:
-            mapfile.save_map(out_dir / 'map.yaml', mapfile.filter_map_dict(filt_for_map))
+            mapfile.save_map(out_dir / 'map.yaml',
+                             mapfile.filter_map_dict(filt_for_map, frame=map_frame))
             run.map_written = run.map_written or filt is not None
         except Exception as err:  # noqa: B902 - the map must not cost the other outputs
             run.error(f'map.yaml not written: {type(err).__name__}: {err}')
@@ -2047,7 +2051,8 @@ def _replay_into(out_dir: Path, bag: Path, config: Any, *, values: Mapping[str, 
                         storage=_storage_name(Path(bag)))
         run.error(str(err))
     return write_outputs(run, out_dir, relations_path=relations_path, output=output,
-                         filt=filt, started=started, earlier=earlier)
+                         filt=filt, started=started, earlier=earlier,
+                         map_frame=config.map_frame)
 
 
 def _no_control(run: ReplayRun, config: Any) -> None:

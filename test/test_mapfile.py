@@ -81,6 +81,24 @@ def test_missing_file():
         mapfile.load_map('/nonexistent/dir/map.yaml')
 
 
+def test_the_map_frame_is_written_and_checked_on_loading(tmp_path):
+    """A map says the map_frame it was built in; loading it into another frame is refused."""
+    ekf = pytest.importorskip('ekf_slam_ros.core.ekf')
+    filt = ekf.EkfSlam(ekf.EkfConfig())
+    assert mapfile.filter_map_dict(filt)['frame'] == 'map'
+    path = mapfile.save_map(tmp_path / 'world.yaml',
+                            mapfile.filter_map_dict(filt, frame='world'))
+    assert yaml.safe_load(path.read_text())['map']['frame'] == 'world'
+    assert mapfile.load_map(path, frame='world')['frame'] == 'world'
+    assert mapfile.load_map(path)['frame'] == 'world'        # no frame given: not checked
+    with pytest.raises(ValueError, match="in frame 'world', expected 'map'") as info:
+        mapfile.load_map(path, frame='map')
+    assert str(path) in str(info.value)
+    # A map without a frame key (written by hand) fits any frame.
+    mapfile.save_map(path, {'version': 1, 'landmarks': []})
+    assert mapfile.load_map(path, frame='map') == {'version': 1, 'landmarks': []}
+
+
 def test_filter_map_round_trip(tmp_path):
     ekf = pytest.importorskip('ekf_slam_ros.core.ekf')
     source = ekf.EkfSlam(ekf.EkfConfig())

@@ -398,6 +398,23 @@ def test_reset_save_map_and_localization(harness, run, tmp_path):
     assert node.pipeline.filter.num_landmarks == n_landmarks
 
 
+def test_save_map_writes_the_map_frame_and_loading_checks_it(harness, tmp_path):
+    map_file = tmp_path / 'world.yaml'
+    harness.start(parameter_overrides=[Parameter('map_file', value=str(map_file)),
+                                       Parameter('map_frame', value='world')])
+    assert harness.call('/ekf_slam/save_map').success
+    assert mapfile.load_map(map_file)['frame'] == 'world'
+    harness.stop_node()
+    node = harness.start(parameter_overrides=[Parameter('map_file', value=str(map_file)),
+                                              Parameter('map_frame', value='world')])
+    assert node.config.map_frame == 'world'
+    harness.stop_node()
+    with pytest.raises(StartupError, match=r'cannot load map_file .*world\.yaml.*in frame '
+                                           r"'world', expected 'map'"):
+        EkfSlamNode(context=harness.context,
+                    parameter_overrides=[Parameter('map_file', value=str(map_file))])
+
+
 def test_save_map_without_map_file_fails_cleanly(harness):
     harness.start()
     response = harness.call('/ekf_slam/save_map')

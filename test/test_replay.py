@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
+import yaml
 
 STORE = get_typestore(Stores.ROS2_JAZZY)
 START = 100.0
@@ -370,6 +371,27 @@ def test_localization_on_a_saved_map(tmp_path, sim_bag, sim_replay):
     assert report['associations']['new'] == 0
     assert report['associations']['matched'] > 0
     assert report['ate_m'] < 0.1
+
+
+def test_map_yaml_is_in_the_map_frame(tmp_path, sim_bag, sim_run):
+    """-p map_frame:=world: map.yaml and the poses say so; the map loads only into world."""
+    out = tmp_path / 'world'
+    assert main([str(sim_bag), '--out', str(out), '--no-progress', '--no-refine', *SIM_PARAMS,
+                 '-p', 'map_frame:=world']) == 0
+    assert yaml.safe_load((out / 'map.yaml').read_text())['map']['frame'] == 'world'
+    with Reader(out / 'output.mcap') as reader:
+        (conn,) = [c for c in reader.connections if c.topic == '/ekf_slam/pose']
+        _, _, raw = next(reader.messages(connections=[conn]))
+        assert STORE.deserialize_cdr(raw, conn.msgtype).header.frame_id == 'world'
+    saved = out / 'map.yaml'
+    loc = ['--no-progress', *SIM_PARAMS, '-p', 'mode:=localization', '-p', f'map_file:={saved}']
+    assert main([str(sim_bag), '--out', str(tmp_path / 'loc'), *loc,
+                 '-p', 'map_frame:=world']) == 0
+    assert _report(tmp_path / 'loc')['associations']['matched'] > 0
+    assert main([str(sim_bag), '--out', str(tmp_path / 'other'), *loc]) == 1
+    (error,) = _report(tmp_path / 'other')['errors']
+    assert f'cannot load map_file {str(saved)!r}' in error
+    assert "in frame 'world', expected 'map'" in error
 
 
 def test_bad_parameter_is_a_usage_error(tmp_path, sim_bag, capsys):

@@ -1426,7 +1426,8 @@ class EkfSlam:
 
     # ----------------------------------------------------------------------------- maps
 
-    def to_map_dict(self, *, full_covariance: bool = True) -> dict[str, Any]:
+    def to_map_dict(self, *, full_covariance: bool = True,
+                    frame: str = 'map') -> dict[str, Any]:
         """
         Return the map as plain Python types (for a YAML map file).
 
@@ -1435,11 +1436,13 @@ class EkfSlam:
         full_covariance : bool
             Also store the full (2m × 2m) landmark covariance block; per-landmark 2 × 2 blocks
             are always stored.
+        frame : str
+            Name of the map frame the landmarks are in (the node's ``map_frame``).
 
         Returns
         -------
         dict
-            ``{'version': 1, 'frame': 'map', 'next_id': int, 'landmarks': [{'id', 'alpha' rad,
+            ``{'version': 1, 'frame': frame, 'next_id': int, 'landmarks': [{'id', 'alpha' rad,
             'r' m, 'extent' [t_min m, t_max m], 'cov' 2 × 2}, ...], 'covariance': 2m × 2m}``
             (``covariance`` only with ``full_covariance``), in state order.
 
@@ -1455,7 +1458,7 @@ class EkfSlam:
                               'r': float(lines[j, 1]),
                               'extent': [float(self._ext[j, 0]), float(self._ext[j, 1])],
                               'cov': block.tolist()})
-        out: dict[str, Any] = {'version': MAP_VERSION, 'frame': 'map',
+        out: dict[str, Any] = {'version': MAP_VERSION, 'frame': str(frame),
                                'next_id': int(self._next_id), 'landmarks': landmarks}
         if full_covariance:
             out['covariance'] = P_ll.tolist()
