@@ -231,6 +231,8 @@ class ReplayRun:
         Lines that pass matched over those the SLAM pass matched (None without the pass).
     control_used : int
         Control samples (joint states or odometry) the pipeline used.
+    control_problem : str
+        Why the control topic is not read although the bag has it (its message type), or ''.
     interrupted : bool
         The reading was stopped by the user (Ctrl-C); the outputs hold what was processed.
     scan_time_offset : float
@@ -269,6 +271,7 @@ class ReplayRun:
     refine_wall_s: float = 0.0
     refine_matched_ratio: float | None = None
     control_used: int = 0
+    control_problem: str = ''
     interrupted: bool = False
     scan_time_offset: float = 0.0
 
@@ -891,6 +894,7 @@ class _Plan:
     kind: dict[int, str]
     topics: dict[str, str | None]
     total: int
+    control_problem: str = ''
 
 
 def _plan(reader: Reader, config: Any) -> _Plan:
@@ -900,10 +904,16 @@ def _plan(reader: Reader, config: Any) -> _Plan:
         control = _connections(reader, config.odom_topic, ODOMETRY_TYPE, 'odometry',
                                required=False)
         control_topic, control_kind = resolve_topic(config.odom_topic), 'odom'
+        control_type = ODOMETRY_TYPE
     else:
         control = _connections(reader, config.joint_states_topic, JOINT_STATE_TYPE,
                                'joint states', required=False)
         control_topic, control_kind = resolve_topic(config.joint_states_topic), 'joints'
+        control_type = JOINT_STATE_TYPE
+    # The topic is there but of another type: the run's error must say so, not "no topic".
+    recorded = sorted({c.msgtype for c in reader.connections if c.topic == control_topic})
+    control_problem = (f'{control_topic} has message type {", ".join(recorded)}, expected '
+                       f'{control_type}' if recorded and not control else '')
     truth_topic = resolve_topic(config.ground_truth_topic) if config.ground_truth_topic else ''
     truth = [c for c in reader.connections
              if truth_topic and c.topic == truth_topic and c.msgtype == ODOMETRY_TYPE]
@@ -922,7 +932,7 @@ def _plan(reader: Reader, config: Any) -> _Plan:
                  topics={'scan': resolve_topic(config.scan_topic),
                          'control': control_topic if control else None,
                          'ground_truth': truth_topic if truth else None},
-                 total=sum(c.msgcount for c in connections))
+                 total=sum(c.msgcount for c in connections), control_problem=control_problem)
 
 
 def _bag_duration_s(reader: Any) -> float:
@@ -1029,6 +1039,7 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
     try:
         plan = _plan(reader, config)
         run.topics = plan.topics
+        run.control_problem = plan.control_problem
         if plan.total == 0:
             run.error(f'bag {bag} holds no message on the scan/control topics')
         if output is not None:
@@ -2058,10 +2069,12 @@ def _replay_into(out_dir: Path, bag: Path, config: Any, *, values: Mapping[str, 
 def _no_control(run: ReplayRun, config: Any) -> None:
     """Say, as an error of the run, that scans were processed without any control input."""
     source = config.control_source
-    topic = config.odom_topic if source == 'odom' else config.joint_states_topic
+    topic = resolve_topic(config.odom_topic if source == 'odom' else config.joint_states_topic)
     found = run.topics.get('control')
-    why = (f'every message on {found} was refused (see the warnings)' if found else
-           f'the bag has no {topic}')
+    if found:
+        why = f'every message on {found} was refused (see the warnings)'
+    else:
+        why = run.control_problem or f'the bag has no {topic}'
     hint = ('check control_source, the topic names and left_wheel_joint / right_wheel_joint'
             if source == 'joint_states' else 'check control_source and odom_topic')
     run.error(f'no {source} sample was used ({why}): the robot was taken as standing still at '

@@ -630,6 +630,24 @@ def test_scans_without_any_control_are_an_error_of_the_run(tmp_path, capsys):
     assert 'no joint_states sample was used' in capsys.readouterr().out
 
 
+def test_control_topic_of_a_wrong_type_is_named_in_the_error(tmp_path, capsys):
+    """/joint_states recorded as nav_msgs/Odometry: the run's error names that type."""
+    messages = [('/joint_states' if topic == '/odom' else topic, msgtype, ns, msg)
+                for topic, msgtype, ns, msg in _sim_messages(_simulate(2.0), control='odom',
+                                                             truth=False)]
+    bag = tmp_path / 'odometry_as_joint_states'
+    write_bag(bag, messages)
+    out = tmp_path / 'out'
+    assert main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 0
+    report = _report(out)
+    assert report['scans_processed'] > 0 and report['control_samples_used'] == 0
+    (error,) = report['errors']
+    assert ('no joint_states sample was used (/joint_states has message type '
+            'nav_msgs/msg/Odometry, expected sensor_msgs/msg/JointState)') in error
+    assert 'has no /joint_states' not in error
+    assert 'nav_msgs/msg/Odometry' in capsys.readouterr().out
+
+
 def test_unwritable_out_is_a_usage_error(tmp_path, sim_bag, capsys):
     blocker = tmp_path / 'a_file'
     blocker.write_text('x')
