@@ -285,9 +285,7 @@ class EkfSlamNode(Node):
                 # rclpy's own type and range checks, as a second line.
                 raise StartupError(f'invalid parameter {param.name!r}: {err}') from err
             values[param.name] = declared.value
-        known = {p.name for p in params.PARAMETERS} | {'use_sim_time'}
-        unknown = sorted(n for n in overrides if n not in known
-                         and not n.startswith('qos_overrides.'))
+        unknown = params.unknown_names(overrides)
         if unknown:
             self.get_logger().warning(f'ignoring unknown parameter(s) {unknown}')
         try:
@@ -386,7 +384,7 @@ class EkfSlamNode(Node):
             level(f'map_file {str(path)!r} does not exist yet: starting with an empty map')
             return
         try:
-            content = mapfile.load_map(path)
+            content = mapfile.load_map(path, frame=cfg.map_frame)
             if not content.get('landmarks'):
                 # An empty map's 0 × 0 covariance reads back from YAML as [], which the
                 # filter's shape check refuses; with no landmarks there is nothing to restore.
@@ -691,8 +689,8 @@ class EkfSlamNode(Node):
             response.message = 'map_file parameter is empty: nowhere to save the map'
             return response
         try:
-            path = mapfile.save_map(self.config.map_file,
-                                    mapfile.filter_map_dict(self.pipeline.filter))
+            path = mapfile.save_map(self.config.map_file, mapfile.filter_map_dict(
+                self.pipeline.filter, frame=self.config.map_frame))
         except (OSError, ValueError) as err:
             response.success = False
             response.message = f'cannot save map to {self.config.map_file!r}: {err}'

@@ -25,7 +25,7 @@ Outputs in ``DIR``:
 - ``trajectory_online.tum``: the pose the node publishes live after each scan (the filter's
   causal estimate), the same file as ``trajectory.tum`` when there is no refinement;
 - ``odometry.tum``: the control-only dead reckoning (odom frame) at the same stamps;
-- ``map.yaml``: the final map, in the format of the node's ``save_map``;
+- ``map.yaml``: the final map, in the format of the node's ``save_map`` (in ``map_frame``);
 - ``report.json``: counts, timings, association statistics, warnings, and the ATE (when the
   bag has ``/ground_truth``) or the relation metric (with ``--relations`` or a
   ``<bag>.relations`` file next to the bag);
@@ -33,8 +33,9 @@ Outputs in ``DIR``:
 - ``output.mcap``: a rosbag2 (MCAP storage, single file) of the pose, odometry, landmarks,
   state and final path topics, as the node publishes them.
 
-The outputs are written into a staging folder beside ``DIR`` and moved into it at the end,
-so ``DIR`` never mixes two runs. A run that processes no scan leaves the outputs of an earlier
+The outputs are written into a hidden staging folder inside ``DIR`` (``.replay-partial-*``)
+and moved into place at the end (renames within ``DIR``, which work wherever ``DIR`` is), so
+``DIR`` never mixes two runs. A run that processes no scan leaves the outputs of an earlier
 run in place (into a new ``DIR`` it still writes the empty set, with the report saying why).
 
 Exit status: 0 when at least one scan was processed, 1 when nothing could be processed, 2 for
@@ -47,6 +48,7 @@ import argparse
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+import difflib
 import json
 import logging
 import math
@@ -108,6 +110,9 @@ REFINE_START_STD = (0.1, 0.1, 0.05)
 """Start pose standard deviations (m, m, rad) of the final-map pass: the SLAM pass started at
 the map origin exactly, but its loop closures may have moved the final map against it."""
 
+STAGE_PREFIX = '.replay-partial-'
+"""Name prefix of the staging folder a run writes into, inside the output folder."""
+
 EXIT_OK = 0
 EXIT_NOTHING_PROCESSED = 1
 EXIT_USAGE = 2
@@ -118,12 +123,23 @@ class ReplayError(RuntimeError):
     """The bag cannot be replayed at all (unreadable, no scan topic, wrong message type)."""
 
 
+class OutputError(RuntimeError):
+    """The output folder cannot be created or written into; nothing was replayed."""
+
+
 # ---------------------------------------------------------------------------------------------
 # Parameters
 
 def load_values(params_file: Path | None, overrides: Mapping[str, object]) -> dict[str, object]:
     """
     Return the parameter values: defaults, then the params file, then the overrides.
+
+    Names in the params file the node does not know are kept (and ignored by :func:`replay`),
+    with a warning naming them, as the node warns (a shared ``/**:`` section holds other nodes'
+    parameters); ``qos_overrides.*`` only at INFO level (see
+    :func:`ekf_slam_ros.params.unknown_names`). An unknown name given with ``-p`` is a typo on
+    this command line: refused (:class:`~ekf_slam_ros.params.ParameterError`). Invalid values of
+    known parameters are left to :func:`ekf_slam_ros.params.build_config` to refuse.
 
     Parameters
     ----------
@@ -140,9 +156,35 @@ def load_values(params_file: Path | None, overrides: Mapping[str, object]) -> di
     """
     values = dict(params.defaults())
     if params_file is not None:
-        values.update(params.load_params_file(params_file, node_name=NODE_NAME))
+        from_file = params.load_params_file(params_file, node_name=NODE_NAME)
+        _report_unknown(from_file, f'params file {params_file}')
+        values.update(from_file)
+    _report_unknown(overrides, '-p', refuse=True)
     values.update(overrides)
     return values
+
+
+def _report_unknown(values: Mapping[str, object], source: str, *,
+                    refuse: bool = False) -> None:
+    """Log (or with ``refuse``, raise on) the names in ``values`` the node does not know."""
+    qos = sorted(n for n in values if n.startswith(params.QOS_OVERRIDES_PREFIX))
+    if qos:
+        LOG.info('%s: %s not applied (the replay reads the bag directly; the node takes no '
+                 'QoS overrides either)', source, ', '.join(qos))
+    unknown = params.unknown_names(values)
+    if not unknown:
+        return
+    known = [p.name for p in params.PARAMETERS]
+    hints = []
+    for name in unknown:
+        close = difflib.get_close_matches(name, known, n=1, cutoff=0.8)
+        if close:
+            hints.append(f'{name!r}: did you mean {close[0]!r}?')
+    hint = f' ({"; ".join(hints)})' if hints else ''
+    if refuse:
+        raise params.ParameterError(f'{source}: unknown parameter(s) {unknown}{hint}')
+    LOG.warning('%s: ignoring unknown parameter(s) %s, as the node does%s', source, unknown,
+                hint)
 
 
 def parse_overrides(items: Sequence[str]) -> dict[str, object]:
@@ -197,6 +239,8 @@ class ReplayRun:
     deskewed : tuple of int
         Scans corrected for the motion during their sweep, and scans whose control was too
         fast to be the sweep's (taken from one pose).
+    control_problem : str
+        Why the control topic is not read although the bag has it (its message type), or ''.
     interrupted : bool
         The reading was stopped by the user (Ctrl-C); the outputs hold what was processed.
     scan_time_offset : float
@@ -236,6 +280,7 @@ class ReplayRun:
     refine_matched_ratio: float | None = None
     control_used: int = 0
     deskewed: tuple[int, int] = (0, 0)
+    control_problem: str = ''
     interrupted: bool = False
     scan_time_offset: float = 0.0
 
@@ -621,6 +666,7 @@ class _Plan:
     kind: dict[int, str]
     topics: dict[str, str | None]
     total: int
+    control_problem: str = ''
 
 
 def _plan(reader: Reader, config: Any) -> _Plan:
@@ -630,10 +676,16 @@ def _plan(reader: Reader, config: Any) -> _Plan:
         control = _connections(reader, config.odom_topic, ODOMETRY_TYPE, 'odometry',
                                required=False)
         control_topic, control_kind = resolve_topic(config.odom_topic), 'odom'
+        control_type = ODOMETRY_TYPE
     else:
         control = _connections(reader, config.joint_states_topic, JOINT_STATE_TYPE,
                                'joint states', required=False)
         control_topic, control_kind = resolve_topic(config.joint_states_topic), 'joints'
+        control_type = JOINT_STATE_TYPE
+    # The topic is there but of another type: the run's error must say so, not "no topic".
+    recorded = sorted({c.msgtype for c in reader.connections if c.topic == control_topic})
+    control_problem = (f'{control_topic} has message type {", ".join(recorded)}, expected '
+                       f'{control_type}' if recorded and not control else '')
     truth_topic = resolve_topic(config.ground_truth_topic) if config.ground_truth_topic else ''
     truth = [c for c in reader.connections
              if truth_topic and c.topic == truth_topic and c.msgtype == ODOMETRY_TYPE]
@@ -652,7 +704,7 @@ def _plan(reader: Reader, config: Any) -> _Plan:
                  topics={'scan': resolve_topic(config.scan_topic),
                          'control': control_topic if control else None,
                          'ground_truth': truth_topic if truth else None},
-                 total=sum(c.msgcount for c in connections))
+                 total=sum(c.msgcount for c in connections), control_problem=control_problem)
 
 
 def _bag_duration_s(reader: Any) -> float:
@@ -692,7 +744,7 @@ def load_map_file(pipeline: Any, config: Any) -> bool:
                 'map_file %s does not exist yet: starting with an empty map', path)
         return False
     try:
-        pipeline.filter.load_map_dict(mapfile.load_map(path))
+        pipeline.filter.load_map_dict(mapfile.load_map(path, frame=config.map_frame))
     except (OSError, ValueError) as err:
         raise ReplayError(f'cannot load map_file {str(path)!r}: {err}') from err
     LOG.info('loaded %d landmarks from %s', pipeline.filter.num_landmarks, path)
@@ -759,6 +811,7 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
     try:
         plan = _plan(reader, config)
         run.topics = plan.topics
+        run.control_problem = plan.control_problem
         if plan.total == 0:
             run.error(f'bag {bag} holds no message on the scan/control topics')
         if output is not None:
@@ -1363,7 +1416,9 @@ def _relation_summary(score: Any) -> dict[str, float | int | None]:
 
 def relations_file_for(bag: Path) -> Path | None:
     """Return ``<bag>.relations`` when it sits next to the bag, else None."""
-    bag = Path(bag)
+    # Absolute and normalised first: a bag given as '.' or 'bags/intel/..' has no name of its
+    # own until then.
+    bag = Path(os.path.abspath(bag))
     candidate = bag.with_name(bag.name + '.relations')
     if candidate.is_file():
         return candidate
@@ -1549,7 +1604,8 @@ def ground_truth_in_map(run: ReplayRun) -> np.ndarray | None:
 
 def write_outputs(run: ReplayRun, out_dir: Path, *, relations_path: Path | None,
                   output: OutputBag | None, filt: Any | None, title: str | None = None,
-                  started: float | None = None, earlier: bool = False) -> dict[str, Any]:
+                  started: float | None = None, earlier: bool = False,
+                  map_frame: str = 'map') -> dict[str, Any]:
     """
     Write the trajectories, map, report and plot of a run into ``out_dir``.
 
@@ -1573,6 +1629,8 @@ def write_outputs(run: ReplayRun, out_dir: Path, *, relations_path: Path | None,
     earlier : bool
         The destination holds an earlier run's outputs: a run that processed no scan is then
         not published (``outputs_written`` in the report, see :func:`replay`).
+    map_frame : str
+        The map frame of the run (``map_frame``), written as the frame of ``map.yaml``.
 
     Returns
     -------
@@ -1594,7 +1652,8 @@ def write_outputs(run: ReplayRun, out_dir: Path, *, relations_path: Path | None,
         filt_for_map = filt
     if filt_for_map is not None:
         try:
-            mapfile.save_map(out_dir / 'map.yaml', mapfile.filter_map_dict(filt_for_map))
+            mapfile.save_map(out_dir / 'map.yaml',
+                             mapfile.filter_map_dict(filt_for_map, frame=map_frame))
             run.map_written = run.map_written or filt is not None
         except Exception as err:  # noqa: B902 - the map must not cost the other outputs
             run.error(f'map.yaml not written: {type(err).__name__}: {err}')
@@ -1607,7 +1666,8 @@ def write_outputs(run: ReplayRun, out_dir: Path, *, relations_path: Path | None,
     report = build_report(run, scores,
                           output_counts=output.counts if output is not None else None)
     try:
-        plot.plot_replay(out_dir / 'replay.png', title=title or run.bag.name,
+        plot.plot_replay(out_dir / 'replay.png',
+                         title=title or Path(os.path.abspath(run.bag)).name,
                          segments=run.segments, path_xy=poses,
                          odometry=np.asarray(run.odom_poses, dtype=float).reshape(-1, 3),
                          ground_truth=ground_truth_in_map(run), report=report)
@@ -1676,7 +1736,8 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
     out_dir : Path
         Output folder (created).
     values : mapping
-        Every parameter value (see :func:`load_values`).
+        Every parameter value (see :func:`load_values`); names that are no parameter are
+        ignored.
     relations_path : Path, optional
         Relations to score against (default: ``<bag>.relations`` when present).
     over_dds : bool
@@ -1700,18 +1761,25 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
     ------
     ekf_slam_ros.params.ParameterError
         When a parameter value is invalid.
+    OutputError
+        When ``out_dir`` cannot be created or written into (before the bag is read).
 
     """
     started = time.perf_counter()
-    config = params.build_config(values)
+    config = params.build_config(values, strict=False)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    # Every output is written into a staging folder beside out_dir and moved in at the end:
-    # a run that processes nothing (a mistyped bag path) leaves the outputs of an earlier run
-    # as they were (a fresh folder still gets the empty set, with the report saying why), and
-    # out_dir never mixes the files of two runs.
+    # Every output is written into a staging folder and moved in at the end: a run that
+    # processes nothing (a mistyped bag path) leaves the outputs of an earlier run as they were
+    # (a fresh folder still gets the empty set, with the report saying why), and out_dir never
+    # mixes the files of two runs. The staging folder is inside out_dir, so that the moves are
+    # renames on one filesystem and need no more than out_dir itself: beside it, they fail when
+    # out_dir is another filesystem's folder (EXDEV) or its parent cannot be written.
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=STAGE_PREFIX, dir=out_dir))
+    except OSError as err:
+        raise OutputError(f'cannot write into {out_dir}: {err}') from err
     earlier = any((out_dir / name).exists() for name in OUTPUT_FILES)
-    stage = Path(tempfile.mkdtemp(prefix=f'.{out_dir.name}.partial-', dir=out_dir.parent))
     try:
         report = _replay_into(stage, bag, config, values=values, relations_path=relations_path,
                               over_dds=over_dds, rate=rate, progress=progress, refine=refine,
@@ -1772,7 +1840,8 @@ def _replay_into(out_dir: Path, bag: Path, config: Any, *, values: Mapping[str, 
                         storage=_storage_name(Path(bag)))
         run.error(str(err))
     return write_outputs(run, out_dir, relations_path=relations_path, output=output,
-                         filt=filt, started=started, earlier=earlier)
+                         filt=filt, started=started, earlier=earlier,
+                         map_frame=config.map_frame)
 
 
 def _no_control(run: ReplayRun, config: Any) -> None:
@@ -1780,8 +1849,10 @@ def _no_control(run: ReplayRun, config: Any) -> None:
     source = config.control_source
     topic = resolve_topic(config.odom_topic if source == 'odom' else config.joint_states_topic)
     found = run.topics.get('control')
-    why = (f'every message on {found} was refused (see the warnings)' if found else
-           f'the bag has no {topic}')
+    if found:
+        why = f'every message on {found} was refused (see the warnings)'
+    else:
+        why = run.control_problem or f'the bag has no {topic}'
     hint = ('check control_source, the topic names and left_wheel_joint / right_wheel_joint'
             if source == 'joint_states' else 'check control_source and odom_topic')
     run.error(f'no {source} sample was used ({why}): the robot was taken as standing still at '
@@ -1874,7 +1945,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                      'messages as recorded)')
     try:
         values = load_values(args.params, parse_overrides(args.overrides))
-        params.build_config(values)
+        params.build_config(values, strict=False)
     except (OSError, ValueError) as err:
         print(f'ekf_slam_replay: error: {err}', file=sys.stderr)
         return EXIT_USAGE
@@ -1883,9 +1954,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as err:
         print(f'ekf_slam_replay: error: cannot create --out {args.out}: {err}', file=sys.stderr)
         return EXIT_USAGE
-    report = replay(args.bag, args.out, values=values, relations_path=args.relations,
-                    over_dds=args.over_dds, rate=args.rate, progress=args.progress,
-                    refine=args.refine, record_time=args.record_time)
+    try:
+        report = replay(args.bag, args.out, values=values, relations_path=args.relations,
+                        over_dds=args.over_dds, rate=args.rate, progress=args.progress,
+                        refine=args.refine, record_time=args.record_time)
+    except OutputError as err:
+        print(f'ekf_slam_replay: error: --out: {err}', file=sys.stderr)
+        return EXIT_USAGE
     print(summary_text(report))
     if report.get('outputs_written'):
         print(f'outputs in {args.out}/: ' + ', '.join(OUTPUT_FILES))

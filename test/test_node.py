@@ -497,6 +497,23 @@ def test_initial_pose_in_another_frame_or_over_a_map_being_built_is_ignored(harn
     np.testing.assert_array_equal(node.pipeline.filter.pose, before)
 
 
+def test_save_map_writes_the_map_frame_and_loading_checks_it(harness, tmp_path):
+    map_file = tmp_path / 'world.yaml'
+    harness.start(parameter_overrides=[Parameter('map_file', value=str(map_file)),
+                                       Parameter('map_frame', value='world')])
+    assert harness.call('/ekf_slam/save_map').success
+    assert mapfile.load_map(map_file)['frame'] == 'world'
+    harness.stop_node()
+    node = harness.start(parameter_overrides=[Parameter('map_file', value=str(map_file)),
+                                              Parameter('map_frame', value='world')])
+    assert node.config.map_frame == 'world'
+    harness.stop_node()
+    with pytest.raises(StartupError, match=r'cannot load map_file .*world\.yaml.*in frame '
+                                           r"'world', expected 'map'"):
+        EkfSlamNode(context=harness.context,
+                    parameter_overrides=[Parameter('map_file', value=str(map_file))])
+
+
 def test_save_map_without_map_file_fails_cleanly(harness):
     harness.start()
     response = harness.call('/ekf_slam/save_map')
@@ -512,6 +529,16 @@ def test_empty_map_saves_and_loads(harness, tmp_path):
     node = harness.start(parameter_overrides=[Parameter('map_file', value=str(map_file)),
                                               Parameter('mode', value='localization')])
     assert node.pipeline.filter.num_landmarks == 0
+
+
+def test_unknown_parameters_are_warned_qos_overrides_passed(harness, capfd):
+    """As the replay: another node's parameter warned about, qos_overrides.* taken silently."""
+    harness.start(parameter_overrides=[
+        Parameter('robot_description', value='<robot/>'),
+        Parameter('qos_overrides./scan.subscription.reliability', value='best_effort')])
+    err = capfd.readouterr().err
+    assert "ignoring unknown parameter(s) ['robot_description']" in err
+    assert 'qos_overrides' not in err
 
 
 def test_parameter_descriptors_and_runtime_changes(harness):

@@ -4,24 +4,28 @@
 
 from __future__ import annotations
 
+import errno
 import json
+import logging
 import math
 import os
 from pathlib import Path
 import shutil
 import subprocess
 import sys
+import tempfile
 
 from ekf_slam_ros import bagio
 from ekf_slam_ros.core import sim
 from ekf_slam_ros.core.motion import relative_pose
 from ekf_slam_ros.evaluation import read_tum
 from ekf_slam_ros.plot import plot_replay, segments_from_extents
-from ekf_slam_ros.replay import main
+from ekf_slam_ros.replay import main, OUTPUT_FILES, STAGE_PREFIX
 import numpy as np
 import pytest
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
+import yaml
 
 STORE = get_typestore(Stores.ROS2_JAZZY)
 START = 100.0
@@ -369,13 +373,62 @@ def test_localization_on_a_saved_map(tmp_path, sim_bag, sim_replay):
     assert report['ate_m'] < 0.1
 
 
+def test_map_yaml_is_in_the_map_frame(tmp_path, sim_bag, sim_run):
+    """-p map_frame:=world: map.yaml and the poses say so; the map loads only into world."""
+    out = tmp_path / 'world'
+    assert main([str(sim_bag), '--out', str(out), '--no-progress', '--no-refine', *SIM_PARAMS,
+                 '-p', 'map_frame:=world']) == 0
+    assert yaml.safe_load((out / 'map.yaml').read_text())['map']['frame'] == 'world'
+    with Reader(out / 'output.mcap') as reader:
+        (conn,) = [c for c in reader.connections if c.topic == '/ekf_slam/pose']
+        _, _, raw = next(reader.messages(connections=[conn]))
+        assert STORE.deserialize_cdr(raw, conn.msgtype).header.frame_id == 'world'
+    saved = out / 'map.yaml'
+    loc = ['--no-progress', *SIM_PARAMS, '-p', 'mode:=localization', '-p', f'map_file:={saved}']
+    assert main([str(sim_bag), '--out', str(tmp_path / 'loc'), *loc,
+                 '-p', 'map_frame:=world']) == 0
+    assert _report(tmp_path / 'loc')['associations']['matched'] > 0
+    assert main([str(sim_bag), '--out', str(tmp_path / 'other'), *loc]) == 1
+    (error,) = _report(tmp_path / 'other')['errors']
+    assert f'cannot load map_file {str(saved)!r}' in error
+    assert "in frame 'world', expected 'map'" in error
+
+
 def test_bad_parameter_is_a_usage_error(tmp_path, sim_bag, capsys):
     code = main([str(sim_bag), '--out', str(tmp_path / 'o'), '-p', 'wheel_radius:=-1'])
     assert code == 2
     assert 'wheel_radius' in capsys.readouterr().err
-    code = main([str(sim_bag), '--out', str(tmp_path / 'o'), '-p', 'no_such_param:=1'])
+    # A name that is no parameter, on the command line: a typo, refused with the near name.
+    code = main([str(sim_bag), '--out', str(tmp_path / 'o'), '-p', 'wheel_radus:=0.05'])
     assert code == 2
-    assert 'no_such_param' in capsys.readouterr().err
+    assert "'wheel_radus': did you mean 'wheel_radius'?" in capsys.readouterr().err
+    assert not (tmp_path / 'o').exists()
+
+
+def test_params_file_entries_the_node_ignores_are_ignored(tmp_path, sim_bag, caplog, capsys):
+    """Another node's parameter in /**:, QoS overrides: warned (QoS: info), not refused."""
+    caplog.set_level(logging.INFO, logger='ekf_slam_replay')
+    path = tmp_path / 'shared.yaml'
+    path.write_text(
+        '/**:\n  ros__parameters:\n    use_sim_time: true\n    robot_description: urdf\n'
+        'ekf_slam:\n  ros__parameters:\n'
+        '    qos_overrides:\n      /scan:\n        subscription:\n'
+        '          reliability: best_effort\n'
+        f'    wheel_separation: {sim.RobotConfig().wheel_separation}\n'
+        f'    wheel_radius: {sim.RobotConfig().wheel_radius}\n')
+    out = tmp_path / 'out'
+    assert main([str(sim_bag), '--out', str(out), '--no-progress', '--params', str(path)]) == 0
+    assert _report(out)['scans_processed'] > 0
+    warned = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    (in_file,) = [m for m in warned if str(path) in m]
+    assert "ignoring unknown parameter(s) ['robot_description']" in in_file
+    assert not any('qos_overrides' in m or 'use_sim_time' in m for m in warned)
+    assert any('qos_overrides./scan.subscription.reliability not applied' in r.getMessage()
+               for r in caplog.records if r.levelno == logging.INFO)
+    # The same file with an invalid value of a known parameter is still refused.
+    path.write_text(path.read_text() + '    lines.min_line_points: 1\n')
+    assert main([str(sim_bag), '--out', str(tmp_path / 'o2'), '--params', str(path)]) == 2
+    assert 'lines.min_line_points' in capsys.readouterr().err
 
 
 def test_relations_next_to_the_bag_and_explicit(tmp_path, sim_bag, sim_run):
@@ -401,6 +454,29 @@ def test_relations_next_to_the_bag_and_explicit(tmp_path, sim_bag, sim_run):
     assert main([str(bag), '--out', str(out2), '--no-progress', *SIM_PARAMS,
                  '--relations', str(tmp_path / 'other.relations')]) == 0
     assert _report(out2)['relations']['estimate']['count'] == 3
+
+
+def test_bag_given_as_dot_from_its_folder(tmp_path, sim_bag, sim_run, monkeypatch):
+    """``cd bag && ekf_slam_replay . --out ...``: replayed, and <bag>.relations beside it found."""
+    from ekf_slam_ros.datasets import Relations, write_relations
+    from ekf_slam_ros.evaluation import relative_poses
+    from ekf_slam_ros.replay import relations_file_for
+    bag = tmp_path / 'here_bag'
+    shutil.copytree(sim_bag, bag)
+    i = np.array([0, 10])
+    write_relations(tmp_path / 'here_bag.relations',
+                    Relations(t1=sim_run.scan_stamps[i], t2=sim_run.scan_stamps[i + 20],
+                              delta=relative_poses(sim_run.scan_poses[i],
+                                                   sim_run.scan_poses[i + 20])))
+    monkeypatch.chdir(bag)
+    assert relations_file_for(Path('.')) == tmp_path / 'here_bag.relations'
+    assert relations_file_for(Path('sub/..')) == tmp_path / 'here_bag.relations'
+    out = tmp_path / 'out'
+    assert main(['.', '--out', str(out), '--no-progress', '--no-refine', *SIM_PARAMS]) == 0
+    report = _report(out)
+    assert report['scans_processed'] > 0
+    assert report['relations']['file'] == str(tmp_path / 'here_bag.relations')
+    assert report['relations']['estimate']['count'] == 2 and report['errors'] == []
 
 
 # ---------------------------------------------------------------------------------------------
@@ -518,7 +594,7 @@ def test_a_failed_run_keeps_the_earlier_outputs(tmp_path, sim_replay, capsys):
                  *SIM_PARAMS]) == 1
     assert 'keeps the outputs of the earlier run' in capsys.readouterr().out
     assert {f.name: f.read_bytes() for f in out.iterdir() if f.is_file()} == before
-    assert not list(tmp_path.glob('.out.partial-*'))
+    assert not list(out.glob(f'{STAGE_PREFIX}*'))
 
 
 def test_ctrl_c_writes_what_was_processed(tmp_path, sim_bag, monkeypatch, capsys):
@@ -539,7 +615,7 @@ def test_ctrl_c_writes_what_was_processed(tmp_path, sim_bag, monkeypatch, capsys
     assert any('interrupted (Ctrl-C)' in e for e in report['errors'])
     assert len(_tum_rows(out / 'trajectory_online.tum')) == 19
     assert report['trajectory'] == 'online'       # no final-map pass after an interrupt
-    assert (out / 'output.mcap').is_file() and not list(tmp_path.glob('.out.partial-*'))
+    assert (out / 'output.mcap').is_file() and not list(out.glob(f'{STAGE_PREFIX}*'))
 
 
 def test_scans_without_any_control_are_an_error_of_the_run(tmp_path, capsys):
@@ -555,12 +631,103 @@ def test_scans_without_any_control_are_an_error_of_the_run(tmp_path, capsys):
     assert 'no joint_states sample was used' in capsys.readouterr().out
 
 
+def test_control_topic_of_a_wrong_type_is_named_in_the_error(tmp_path, capsys):
+    """/joint_states recorded as nav_msgs/Odometry: the run's error names that type."""
+    messages = [('/joint_states' if topic == '/odom' else topic, msgtype, ns, msg)
+                for topic, msgtype, ns, msg in _sim_messages(_simulate(2.0), control='odom',
+                                                             truth=False)]
+    bag = tmp_path / 'odometry_as_joint_states'
+    write_bag(bag, messages)
+    out = tmp_path / 'out'
+    assert main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 0
+    report = _report(out)
+    assert report['scans_processed'] > 0 and report['control_samples_used'] == 0
+    (error,) = report['errors']
+    assert ('no joint_states sample was used (/joint_states has message type '
+            'nav_msgs/msg/Odometry, expected sensor_msgs/msg/JointState)') in error
+    assert 'has no /joint_states' not in error
+    assert 'nav_msgs/msg/Odometry' in capsys.readouterr().out
+
+
 def test_unwritable_out_is_a_usage_error(tmp_path, sim_bag, capsys):
     blocker = tmp_path / 'a_file'
     blocker.write_text('x')
     assert main([str(sim_bag), '--out', str(blocker / 'out'), '--no-progress',
                  *SIM_PARAMS]) == 2
     assert 'cannot create --out' in capsys.readouterr().err
+
+
+def _outputs(out: Path) -> set[str]:
+    return {f.name for f in out.iterdir()}
+
+
+def test_out_on_another_filesystem(tmp_path, sim_bag):
+    """--out a symlink to a folder on another filesystem (tmpfs): the outputs land there."""
+    shm = Path('/dev/shm')
+    if not shm.is_dir() or shm.stat().st_dev == tmp_path.stat().st_dev:
+        pytest.skip('no /dev/shm on another filesystem than tmp_path')
+    target = Path(tempfile.mkdtemp(prefix='ekf_slam_test_out_', dir=shm))
+    try:
+        (tmp_path / 'linkout').symlink_to(target)
+        assert main([str(sim_bag), '--out', str(tmp_path / 'linkout'), '--no-progress',
+                     *SIM_PARAMS]) == 0
+        assert _outputs(target) == set(OUTPUT_FILES)
+        assert _report(target)['scans_processed'] > 0
+    finally:
+        shutil.rmtree(target)
+
+
+def test_out_as_its_own_filesystem_needs_no_rename_across_it(tmp_path, sim_bag, monkeypatch):
+    """Renames into --out from outside it fail (EXDEV, --out a mount point): never needed."""
+    out = tmp_path / 'mounted'
+    out.mkdir()
+    real_replace = os.replace
+
+    def replace(src, dst, **kwargs):
+        inside = [Path(p).resolve().is_relative_to(out.resolve()) for p in (src, dst)]
+        if inside[0] != inside[1]:
+            raise OSError(errno.EXDEV, os.strerror(errno.EXDEV), str(src), None, str(dst))
+        return real_replace(src, dst, **kwargs)
+    monkeypatch.setattr(os, 'replace', replace)
+    assert main([str(sim_bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 0
+    assert _outputs(out) == set(OUTPUT_FILES)
+    assert list(tmp_path.iterdir()) == [out]
+
+
+def _write_protect(folder: Path) -> None:
+    """Make ``folder`` read-only, or skip when that does not stop writing (running as root)."""
+    folder.chmod(0o555)
+    probe = folder / 'probe'
+    try:
+        probe.mkdir()
+    except PermissionError:
+        return
+    probe.rmdir()
+    folder.chmod(0o755)
+    pytest.skip('a read-only folder can still be written into (running as root)')
+
+
+def test_out_in_a_read_only_folder_and_a_read_only_out(tmp_path, sim_bag, capsys):
+    """--out that can be written under a parent that cannot: fine; --out itself read-only: 2."""
+    parent = tmp_path / 'ro'
+    (parent / 'out').mkdir(parents=True)
+    _write_protect(parent)
+    try:
+        assert main([str(sim_bag), '--out', str(parent / 'out'), '--no-progress',
+                     *SIM_PARAMS]) == 0
+        assert _outputs(parent / 'out') == set(OUTPUT_FILES)
+        assert sorted(p.name for p in parent.iterdir()) == ['out']
+        # Nothing at all can be written: a usage error, before the bag is read.
+        _write_protect(parent / 'out')
+        before = {f.name: f.read_bytes() for f in (parent / 'out').iterdir()}
+        assert main([str(sim_bag), '--out', str(parent / 'out'), '--no-progress',
+                     *SIM_PARAMS]) == 2
+        err = capsys.readouterr().err
+        assert f'cannot write into {parent / "out"}' in err and 'Permission denied' in err
+        assert {f.name: f.read_bytes() for f in (parent / 'out').iterdir()} == before
+    finally:
+        (parent / 'out').chmod(0o755)
+        parent.chmod(0o755)
 
 
 def test_bag_folder_without_metadata(tmp_path, sim_bag):
