@@ -248,6 +248,7 @@ class EkfSlamNode(Node):
         except StartupError:
             self.destroy_node()
             raise
+        self.add_pre_set_parameters_callback(self._coerce_runtime_types)
         self.add_on_set_parameters_callback(self._check_runtime_parameters)
         self.add_post_set_parameters_callback(self._apply_runtime_parameters)
 
@@ -292,6 +293,18 @@ class EkfSlamNode(Node):
             return params.build_config(values)
         except params.ParameterError as err:
             raise StartupError(f'invalid parameter: {err}') from err
+
+    def _coerce_runtime_types(self, changes: list[Parameter]) -> list[Parameter]:
+        """Take an integer for a floating-point parameter as its value, as at start-up."""
+        by_name = {p.name: p for p in params.PARAMETERS}
+        out = []
+        for change in changes:
+            param = by_name.get(change.name)
+            if param is not None and param.value_type is float \
+                    and change.type_ == Parameter.Type.INTEGER:
+                change = Parameter(change.name, Parameter.Type.DOUBLE, float(change.value))
+            out.append(change)
+        return out
 
     def _check_runtime_parameters(self, changes: list[Parameter]) -> SetParametersResult:
         by_name = {p.name: p for p in params.PARAMETERS}

@@ -562,6 +562,12 @@ def test_parameter_descriptors_and_runtime_changes(harness):
     assert not result.successful and 'diagnostics_period' in result.reason
     assert node.config.diagnostics_period == pytest.approx(1.0)
     assert node.set_parameters([Parameter('diagnostics_period', value=3600.0)])[0].successful
+    # `ros2 param set /ekf_slam state_publish_period 2` sends an integer: taken as 2.0 s, as
+    # an integer is at start-up; a string is still the wrong type.
+    assert node.set_parameters([Parameter('state_publish_period', value=2)])[0].successful
+    assert node.get_parameter('state_publish_period').value == 2.0
+    assert node.config.state_publish_period == 2.0
+    assert not node.set_parameters([Parameter('state_publish_period', value='2')])[0].successful
 
 
 def test_invalid_parameter_in_process():
