@@ -44,6 +44,8 @@ ekf_slam:
     laser_y: 0.0
     # Laser yaw in the robot frame (wrapped to (−π, π]: 3.1416 is a laser facing backwards). [rad] (default: 0.0)
     laser_yaw: 0.0
+    # The laser is mounted upside down (rolled 180° about its x axis) and its driver does not say so: each bearing is mirrored (a → −a) before use; laser_yaw is that of the turned-over laser. (default: false)
+    laser_upside_down: false
     # mapping: build the map; localization: the loaded map is fixed and no landmark is added. (default: 'mapping')
     mode: 'mapping'
     # Map YAML loaded at start when present and written by ~/save_map. Empty: no file. (default: '')

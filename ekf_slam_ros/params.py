@@ -212,6 +212,10 @@ PARAMETERS: tuple[Param, ...] = (
     _p('laser_yaw', float, 0.0, 'rad', 'Laser yaw in the robot frame (wrapped to (−π, π]: '
        '3.1416 is a laser facing backwards).', 'ekf.laser_mount[2]', minimum=-2.0 * math.pi,
        maximum=2.0 * math.pi),
+    _p('laser_upside_down', bool, SlamConfig.laser_upside_down, '', 'The laser is mounted '
+       'upside down (rolled 180° about its x axis) and its driver does not say so: each '
+       'bearing is mirrored (a → −a) before use; laser_yaw is that of the turned-over laser.',
+       'slam.laser_upside_down'),
     # Mode and map.
     _p('mode', str, 'mapping', '', 'mapping: build the map; localization: the loaded map is '
        'fixed and no landmark is added.', 'node.mode', choices=MODES),

@@ -371,6 +371,24 @@ def test_deskew_ignores_control_faster_than_the_wheels():
     assert (pipe.scans_deskewed, pipe.scans_not_deskewed) == (0, 1)
 
 
+def test_an_upside_down_laser_gives_the_lines_of_the_upright_one():
+    """Turned over, beam i looks along −(angle_min + i·increment): mirrored back, same lines."""
+    upright = _scan(1.0, pose=(0.3, 0.2, 0.4))
+    n = upright.ranges.size
+    assert upright.angle_min == 0.0 and n * upright.angle_increment == pytest.approx(2 * math.pi)
+    mirrored = ScanInput(**{**upright.__dict__, 'ranges': upright.ranges[(-np.arange(n)) % n]})
+    results = {}
+    for flag, scan in ((False, upright), (True, mirrored), (False, mirrored)):
+        result = SlamPipeline(_config(laser_upside_down=flag)).process_scan(scan)
+        order = np.lexsort((result.lines.r, result.lines.alpha))
+        results[flag, scan is upright] = np.column_stack([result.lines.alpha,
+                                                          result.lines.r])[order]
+    np.testing.assert_allclose(results[True, False], results[False, True], atol=1e-9)
+    # Taken for upright, the mirrored scan is another room.
+    assert results[False, False].shape != results[False, True].shape or not np.allclose(
+        results[False, False], results[False, True], atol=1e-3)
+
+
 def test_all_no_return_scan_is_processed_with_no_lines():
     """A scan with only NaN/inf is a valid scan that sees nothing."""
     pipe = SlamPipeline(_config())

@@ -80,6 +80,10 @@ class SlamConfig:
         stamp + offset + i·time_increment (the LaserScan convention: the stamp is the first
         beam's time), from the pose the control input gives at that time. A scan with
         time_increment 0 is taken from one pose.
+    laser_upside_down : bool
+        The laser is mounted upside down (rolled π about its x axis) and reports its scans as
+        seen from below: beam bearings are mirrored, a → −a, into the laser frame the mount
+        (x_l, y_l, φ_l) is given in.
 
     """
 
@@ -92,6 +96,7 @@ class SlamConfig:
     laser_frame: str = ''
     scan_time_offset: float = 0.0
     deskew: bool = True
+    laser_upside_down: bool = False
 
     def __post_init__(self) -> None:
         """Validate the values, naming the bad one."""
@@ -756,9 +761,13 @@ class SlamPipeline:
         motion = self._sweep_motion(scan, used)
         if motion is not None:
             self.scans_deskewed += 1
-        lines = extract_lines(np.asarray(scan.ranges, dtype=float), scan.angle_min,
-                              scan.angle_increment, scan.range_min, scan.range_max,
-                              config=self.config.lines, motion=motion)
+        angle_min, increment = scan.angle_min, scan.angle_increment
+        if self.config.laser_upside_down:
+            # Seen from below, the bearings turn the other way.
+            angle_min, increment = -angle_min, -increment
+        lines = extract_lines(np.asarray(scan.ranges, dtype=float), angle_min, increment,
+                              scan.range_min, scan.range_max, config=self.config.lines,
+                              motion=motion)
         extract_ms = 1e3 * (time.perf_counter() - t0)
         try:
             report = self.filter.update(lines)
