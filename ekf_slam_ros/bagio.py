@@ -8,7 +8,9 @@ ROS 2 Jazzy typestore, so the importers, the replay and the tests work without a
 
 :func:`open_bag` is the one way bags are opened (the replay, :func:`read_messages` and
 ``ekf_slam_eval`` use it): a folder with ``metadata.yaml``, a folder without it, or a bare
-``.mcap`` / ``.db3`` file, and a damaged bag through :class:`SalvageReader`.
+``.mcap`` / ``.db3`` file, and a damaged bag through :class:`SalvageReader`. Messages of a bag
+recorded with ``--compression-mode message`` (each payload a zstd frame) are given decompressed
+whichever way the bag is read.
 
 Two clocks are kept apart:
 
@@ -353,7 +355,8 @@ def open_bag(path: str | Path) -> tuple[Any, str | None]:
     Returns
     -------
     reader : Reader or SalvageReader
-        The open reader.
+        The open reader (a storage file read alone: a Reader wrapped to decompress the payloads
+        of per-message compression).
     damage : str or None
         What was wrong with the bag when it had to be salvaged, else None.
 
@@ -380,13 +383,16 @@ def open_bag(path: str | Path) -> tuple[Any, str | None]:
         try:
             reader = Reader(target)
             reader.open()
-            return reader, None
         except Exception as err:  # noqa: B902 - any storage failure means "cannot open"
             error = err
+        else:
+            # rosbags decompresses compression_mode message itself when metadata.yaml says so;
+            # a storage file read alone does not say it.
+            return (reader if target.is_dir() else _DecompressingReader(reader)), None
     reason = f'{type(error).__name__}: {error}' if error is not None else 'no metadata.yaml'
     if not files:
         raise BagError(f'cannot open bag {path}: {reason}')
-    salvage = SalvageReader(files)
+    salvage = SalvageReader(files, message_compression=_message_compression(path))
     if not salvage.connections:
         raise BagError(f'cannot open bag {path}: {reason}'
                        + (f' ({"; ".join(salvage.problems)})' if salvage.problems else ''))
@@ -399,6 +405,75 @@ def open_bag(path: str | Path) -> tuple[Any, str | None]:
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'
 SQLITE_MAGIC = b'SQLite format 3\x00'
+ZSTD_MAGIC = b'\x28\xb5\x2f\xfd'
+"""First bytes of a zstd frame. A CDR payload never starts so: its encapsulation starts with 0."""
+
+
+def _zstd() -> Any:
+    """Return the zstd module rosbags itself uses (built in from Python 3.14)."""
+    try:
+        from backports import zstd
+    except ImportError:  # pragma: no cover - Python 3.14 has it built in
+        from compression import zstd
+    return zstd
+
+
+def _message_compression(path: Path) -> str | None:
+    """
+    Return the per-message compression format that a bag's ``metadata.yaml`` names.
+
+    Parameters
+    ----------
+    path : Path
+        The bag (a folder, or a storage file, which has no metadata).
+
+    Returns
+    -------
+    str or None
+        The ``compression_format`` (``'zstd'``) when ``compression_mode`` is ``message``; None
+        when the bag says another mode, has no readable ``metadata.yaml``, or is a bare file.
+
+    """
+    import yaml
+    metadata = path / 'metadata.yaml'
+    if not metadata.is_file():
+        return None
+    try:
+        info = yaml.safe_load(metadata.read_text(encoding='utf-8'))
+        info = info['rosbag2_bagfile_information']
+        if str(info.get('compression_mode') or '').lower() != 'message':
+            return None
+        return str(info.get('compression_format') or '').lower()
+    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError, AttributeError):
+        return None  # damaged metadata: the payloads then tell by their magic number
+
+
+def _decompress(raw: bytes) -> bytes:
+    """Return a payload that is a zstd frame decompressed, any other unchanged."""
+    if not raw.startswith(ZSTD_MAGIC):
+        return raw
+    zstd = _zstd()
+    try:
+        return zstd.decompress(raw)
+    except zstd.ZstdError:  # left as it is: the message is then reported unreadable
+        return raw
+
+
+class _DecompressingReader:
+    """A :class:`rosbags.rosbag2.Reader` of a storage file whose payloads may be zstd frames."""
+
+    def __init__(self, reader: Reader) -> None:
+        """Wrap the open ``reader``."""
+        self._reader = reader
+
+    def __getattr__(self, name: str) -> Any:
+        """Give the wrapped reader's attribute."""
+        return getattr(self._reader, name)
+
+    def messages(self, *args: Any, **kwargs: Any) -> Iterator[tuple[Connection, int, bytes]]:
+        """Yield the wrapped reader's messages, a zstd-compressed payload decompressed."""
+        for connection, record_ns, raw in self._reader.messages(*args, **kwargs):
+            yield connection, record_ns, _decompress(raw)
 
 
 class SalvageReader:
@@ -413,14 +488,23 @@ class SalvageReader:
     a private copy to its announced size and reading the ``messages`` table in insertion
     order until the first missing page. Messages are then given in record-time order.
 
+    A bag recorded with ``--compression-mode message`` holds each payload as a zstd frame; as
+    rosbags' reader does for an intact bag, they are decompressed (here when the bag is opened).
+    When the metadata does not say so (a bare file, a folder without ``metadata.yaml``), a
+    payload is taken as compressed when it starts with the zstd magic number.
+
     Parameters
     ----------
     files : sequence of Path
         The storage files (``.mcap`` or ``.db3``) of the bag, in file order.
+    message_compression : str or None, keyword-only
+        The bag's per-message compression format from its ``metadata.yaml`` (``'zstd'``, the
+        only one rosbag2 writes); None when unknown or none.
 
     """
 
-    def __init__(self, files: Sequence[Path]) -> None:
+    def __init__(self, files: Sequence[Path], *,
+                 message_compression: str | None = None) -> None:
         """Read every message that can be recovered from ``files``."""
         self.connections: list[Connection] = []
         self.problems: list[str] = []
@@ -448,9 +532,29 @@ class SalvageReader:
                         owner=self))
             self._messages.extend((local[key], ns, raw) for key, ns, raw in rows
                                   if key in local)
+        self._decompress_payloads(message_compression)
         self._messages.sort(key=lambda m: m[1])
         counts = Counter(m[0] for m in self._messages)
         self.connections = [c._replace(msgcount=counts.get(c.id, 0)) for c in self.connections]
+
+    def _decompress_payloads(self, message_compression: str | None) -> None:
+        """Decompress the payloads of per-message compression; note those that fail."""
+        if message_compression not in (None, 'zstd'):
+            self.problems.append(f'messages compressed one by one with {message_compression!r} '
+                                 '(metadata.yaml); only zstd can be decompressed')
+            return
+        zstd = _zstd()
+        failed: list[str] = []
+        for k, (conn_id, record_ns, raw) in enumerate(self._messages):
+            if message_compression is None and not raw.startswith(ZSTD_MAGIC):
+                continue
+            try:
+                self._messages[k] = (conn_id, record_ns, zstd.decompress(raw))
+            except zstd.ZstdError as err:  # kept as is: the message is then unreadable
+                failed.append(str(err))
+        if failed:
+            self.problems.append(f'{len(failed)} message(s) could not be decompressed (zstd: '
+                                 f'{failed[0]})')
 
     @property
     def duration(self) -> int:
@@ -531,12 +635,8 @@ def _mcap_chunk(body: memoryview, complete: bool, topics: dict, rows: list,
     records = bytes(body[at + 8:at + 8 + records_size])
     if compression == 'zstd':
         try:
-            from backports import zstd
-        except ImportError:  # pragma: no cover - Python 3.14 has it built in
-            from compression import zstd
-        try:
             # A streaming decompressor gives everything before the cut of a partial frame.
-            records = zstd.ZstdDecompressor().decompress(records)
+            records = _zstd().ZstdDecompressor().decompress(records)
         except Exception as err:  # noqa: B902 - a damaged frame ends the salvage
             return f'chunk not decompressible ({err})'
     elif compression == 'lz4':

@@ -23,7 +23,7 @@ from ekf_slam_ros.plot import plot_replay, segments_from_extents
 from ekf_slam_ros.replay import main, OUTPUT_FILES, STAGE_PREFIX
 import numpy as np
 import pytest
-from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 import yaml
 
@@ -77,11 +77,16 @@ def _sim_messages(run: sim.SimRun, *, control: str = 'joints', scan_topic: str =
 
 
 def write_bag(path: Path, messages, *, storage: str = 'sqlite3',
-              raw_override: dict[int, bytes] | None = None) -> dict[str, int]:
+              raw_override: dict[int, bytes] | None = None,
+              message_compression: bool = False) -> dict[str, int]:
     """Write (topic, msgtype, record_ns, msg) tuples; message k's bytes may be replaced."""
     plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
     counts: dict[str, int] = {}
-    with Writer(path, version=8, storage_plugin=plugin) as writer:
+    writer = Writer(path, version=8, storage_plugin=plugin)
+    if message_compression:
+        # rosbag2's --compression-mode message: each payload a zstd frame of its own.
+        writer.set_compression(CompressionMode.MESSAGE, CompressionFormat.ZSTD)
+    with writer:
         conns = {}
         for k, (topic, msgtype, record_ns, msg) in enumerate(messages):
             if topic not in conns:
@@ -572,6 +577,67 @@ def test_truncated_bag_gives_partial_result(tmp_path, sim_bag, sim_bag_mcap, sim
     assert lines == full_lines[:len(lines)]
     # The damage stops the final-map pass at the same place: that is no failure of the pass.
     assert report['trajectory'] == 'final_map'
+
+
+@pytest.mark.parametrize('given', ['folder', 'file'])
+def test_truncated_bag_of_per_message_compression(tmp_path, sim_run, sim_replay, given):
+    """Each payload a zstd frame: salvaged decompressed, from the metadata or the magic number."""
+    bag = tmp_path / 'message_compressed'
+    write_bag(bag, _sim_messages(sim_run), storage='mcap', message_compression=True)
+    info = yaml.safe_load((bag / 'metadata.yaml').read_text())['rosbag2_bagfile_information']
+    assert (info['compression_mode'], info['compression_format']) == ('message', 'zstd')
+    (storage_file,) = bag.glob('*.mcap')
+    data = storage_file.read_bytes()
+    storage_file.write_bytes(data[:int(len(data) * 0.6)])
+    out = tmp_path / 'out'
+    target = bag if given == 'folder' else storage_file
+    assert main([str(target), '--out', str(out), '--no-progress', '--no-refine',
+                 *SIM_PARAMS]) == 0
+    report = _report(out)
+    assert report['scans_skipped'] == {} and 'message_unreadable' not in report['warnings']
+    assert 0 < report['scans_processed'] < _report(sim_replay[0])['scans_processed']
+    (error,) = report['errors']
+    assert 'damaged' in error and 'recovered' in error
+    assert 'could not be decompressed' not in error
+    lines = (out / 'trajectory.tum').read_text().splitlines()
+    full_lines = (sim_replay[0] / 'trajectory_online.tum').read_text().splitlines()
+    assert len(lines) == report['scans_processed'] + 1
+    assert lines == full_lines[:len(lines)]
+
+
+def test_intact_storage_file_of_per_message_compression(tmp_path, sim_run, sim_replay):
+    """A bare .mcap says nothing of its compression: its zstd payloads are found by magic."""
+    bag = tmp_path / 'message_compressed'
+    write_bag(bag, _sim_messages(sim_run), storage='mcap', message_compression=True)
+    (storage_file,) = bag.glob('*.mcap')
+    out = tmp_path / 'out'
+    assert main([str(storage_file), '--out', str(out), '--no-progress', '--no-refine',
+                 *SIM_PARAMS]) == 0
+    report = _report(out)
+    assert report['errors'] == [] and report['scans_skipped'] == {}
+    assert ((out / 'trajectory.tum').read_bytes()
+            == (sim_replay[0] / 'trajectory_online.tum').read_bytes())
+
+
+def test_salvaged_payloads_that_do_not_decompress_are_named(tmp_path):
+    run = _simulate(1.0)
+    messages = list(_sim_messages(run, truth=False))
+    bad = next(k for k, m in enumerate(messages) if m[0] == '/scan')
+    broken = bagio.ZSTD_MAGIC + b'not a zstd frame'
+    bag = tmp_path / 'broken_frame'
+    write_bag(bag, messages, storage='mcap', raw_override={bad: broken})
+    (storage_file,) = bag.glob('*.mcap')
+    salvage = bagio.SalvageReader([storage_file])
+    assert salvage.message_count == len(messages)
+    (problem,) = salvage.problems
+    assert '1 message(s) could not be decompressed (zstd: ' in problem
+    raws = [raw for _, _, raw in salvage.messages()]
+    assert raws.count(broken) == 1
+    # Told by the metadata, every payload must be a frame: the plain CDR ones do not decompress.
+    salvage = bagio.SalvageReader([storage_file], message_compression='zstd')
+    assert f'{len(messages)} message(s) could not be decompressed' in salvage.problems[0]
+    salvage = bagio.SalvageReader([storage_file], message_compression='lz4')
+    assert "compressed one by one with 'lz4'" in salvage.problems[0]
 
 
 def test_bag_damaged_from_the_start(tmp_path, sim_bag, capsys):
