@@ -385,10 +385,6 @@ class EkfSlamNode(Node):
             return
         try:
             content = mapfile.load_map(path, frame=cfg.map_frame)
-            if not content.get('landmarks'):
-                # An empty map's 0 × 0 covariance reads back from YAML as [], which the
-                # filter's shape check refuses; with no landmarks there is nothing to restore.
-                content.pop('covariance', None)
             self.pipeline.filter.load_map_dict(content)
         except (OSError, ValueError) as err:
             raise StartupError(f'cannot load map_file {str(path)!r}: {err}') from err

@@ -530,6 +530,25 @@ def test_map_dict_round_trip_through_yaml():
     assert report.new_landmarks == [max(ekf.landmark_ids) + 1]
 
 
+def test_a_map_without_landmarks_loads_as_saved():
+    """Saved before any landmark was confirmed: the 0 × 0 covariance is written as []."""
+    empty = EkfSlam(config()).to_map_dict()
+    assert empty['landmarks'] == [] and empty['covariance'] == []
+    ekf, _, _ = mapped_filter()
+    full = ekf.to_map_dict()
+    pose, pose_cov = ekf.pose.copy(), ekf.pose_cov.copy()
+    for d in (empty, yaml.safe_load(yaml.safe_dump(empty))):
+        ekf.load_map_dict(d)
+        assert ekf.num_landmarks == 0 and ekf.P.shape == (3, 3)
+        np.testing.assert_array_equal(ekf.pose, pose)
+        np.testing.assert_array_equal(ekf.pose_cov, pose_cov)
+        ekf.load_map_dict(full)
+        assert ekf.num_landmarks == len(full['landmarks']) > 0
+    fresh = EkfSlam(config())
+    fresh.load_map_dict(empty)
+    assert fresh.num_landmarks == 0 and fresh.to_map_dict() == empty
+
+
 def _mutations():
     base = {'version': 1, 'landmarks': [
         {'id': 3, 'alpha': 0.5, 'r': 2.0, 'extent': [-1.0, 1.0],
@@ -555,6 +574,7 @@ def _mutations():
         ('positive', edit(lambda d: d['landmarks'][0].update(cov=[[1e-4, 0], [0, -1e-3]]))),
         ('symmetric', edit(lambda d: d['landmarks'][1].update(cov=[[1e-4, 0], [1e-5, 1e-3]]))),
         ('covariance', edit(lambda d: d.update(covariance=[[1.0]]))),
+        ('covariance', edit(lambda d: d.update(covariance=[]))),
         ('next_id', edit(lambda d: d.update(next_id='7'))),
     ]
 

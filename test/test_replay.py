@@ -378,6 +378,27 @@ def test_localization_on_a_saved_map(tmp_path, sim_bag, sim_replay):
     assert report['ate_m'] < 0.1
 
 
+def test_a_map_without_landmarks_as_map_file(tmp_path, sim_bag, sim_replay):
+    """Saved before any landmark was confirmed: loaded as the node loads it, in either mode."""
+    from ekf_slam_ros.core.ekf import EkfSlam
+    from ekf_slam_ros.mapfile import filter_map_dict, save_map
+    empty = save_map(tmp_path / 'empty.yaml', filter_map_dict(EkfSlam()))
+    out = tmp_path / 'loc'
+    assert main([str(sim_bag), '--out', str(out), '--no-progress', *SIM_PARAMS,
+                 '-p', 'mode:=localization', '-p', f'map_file:={empty}']) == 0
+    report = _report(out)
+    assert report['errors'] == [] and report['landmarks'] == 0
+    assert report['scans_processed'] == _report(sim_replay[0])['scans_processed']
+    assert report['associations']['new'] == report['associations']['matched'] == 0
+    # Mapping from the empty map is mapping from nothing.
+    out = tmp_path / 'mapping'
+    assert main([str(sim_bag), '--out', str(out), '--no-progress', '--no-refine', *SIM_PARAMS,
+                 '-p', f'map_file:={empty}']) == 0
+    assert _report(out)['landmarks'] == _report(sim_replay[0])['landmarks']
+    assert ((out / 'trajectory.tum').read_bytes()
+            == (sim_replay[0] / 'trajectory_online.tum').read_bytes())
+
+
 def test_map_yaml_is_in_the_map_frame(tmp_path, sim_bag, sim_run):
     """-p map_frame:=world: map.yaml and the poses say so; the map loads only into world."""
     out = tmp_path / 'world'

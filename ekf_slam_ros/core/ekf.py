@@ -1541,6 +1541,10 @@ def _parse_map_dict(d: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
             P_ll = np.array(d['covariance'], dtype=float)
         except (TypeError, ValueError) as err:
             raise ValueError('map covariance must be a numeric 2m x 2m matrix') from err
+        if m == 0 and P_ll.size == 0:
+            # The 0 × 0 block of a map without landmarks is written as [] (to_map_dict's
+            # tolist(), and so in YAML), which reads back with shape (0,).
+            P_ll = P_ll.reshape(0, 0)
         if P_ll.shape != (2 * m, 2 * m) or not np.all(np.isfinite(P_ll)):
             raise ValueError(f'map covariance must be finite with shape {(2 * m, 2 * m)}, got '
                              f'shape {P_ll.shape}')
