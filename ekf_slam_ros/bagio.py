@@ -699,8 +699,8 @@ def _storage_files(path: Path) -> list[Path]:
     return sorted(file for suffix in BAG_FILE_SUFFIXES for file in path.glob(f'*{suffix}'))
 
 
-def read_messages(path: str | Path, topics: Sequence[str] | None = None
-                  ) -> Iterator[tuple[str, int, Any]]:
+def read_messages(path: str | Path, topics: Sequence[str] | None = None, *,
+                  msgtype: str | None = None) -> Iterator[tuple[str, int, Any]]:
     """
     Yield ``(topic, record time ns, message)`` of a rosbag2 bag in record-time order.
 
@@ -714,11 +714,16 @@ def read_messages(path: str | Path, topics: Sequence[str] | None = None
         The bag (mcap or sqlite3).
     topics : sequence of str, optional
         Only these topics; all when omitted.
+    msgtype : str, optional, keyword-only
+        The message type the topics must have (``'nav_msgs/msg/Odometry'``); any when omitted.
 
     Raises
     ------
     BagError
         When nothing can be read from ``path`` (on the first iteration).
+    ValueError
+        When a topic read has another type than ``msgtype``, naming the topic and both types
+        (on the first iteration, before any message is read).
 
     """
     reader, damage = open_bag(path)
@@ -730,6 +735,10 @@ def read_messages(path: str | Path, topics: Sequence[str] | None = None
         if not connections:
             # rosbags reads every connection when given none: an unknown topic yields nothing.
             return
+        wrong = [c for c in connections if msgtype is not None and c.msgtype != msgtype]
+        if wrong:
+            raise ValueError(f'topic {wrong[0].topic} of bag {path} has message type '
+                             f'{wrong[0].msgtype}, expected {msgtype}')
         for connection, record_ns, raw in reader.messages(connections=connections):
             yield connection.topic, record_ns, store.deserialize_cdr(raw, connection.msgtype)
     finally:

@@ -51,6 +51,9 @@ DEFAULT_MAX_DT = 1e-3
 DEFAULT_ATE_MAX_DT = 0.02
 """Default tolerance (s) between an estimated and a ground-truth stamp in the ATE."""
 
+GROUND_TRUTH_TYPE = 'nav_msgs/msg/Odometry'
+"""Message type of a bag's ground-truth topic."""
+
 
 class Trajectory(NamedTuple):
     """
@@ -268,7 +271,8 @@ def read_trajectory(path: str | Path, *, topic: str = '/ground_truth') -> Trajec
         When ``path`` does not exist.
     ValueError
         When ``path`` is neither a TUM file (see :func:`read_tum`) nor a bag that can be read,
-        or the bag holds no message on ``topic``.
+        the bag holds no message on ``topic``, or ``topic`` has another message type than
+        ``nav_msgs/msg/Odometry`` (the message names the topic and both types).
 
     """
     from ekf_slam_ros import bagio
@@ -280,7 +284,7 @@ def read_trajectory(path: str | Path, *, topic: str = '/ground_truth') -> Trajec
     stamps: list[float] = []
     poses: list[np.ndarray] = []
     try:
-        for _, _, msg in bagio.read_messages(path, [topic]):
+        for _, _, msg in bagio.read_messages(path, [topic], msgtype=GROUND_TRUTH_TYPE):
             stamps.append(bagio.ns_to_sec(bagio.header_ns(msg)))
             poses.append(bagio.pose_from_odometry(msg))
     except bagio.BagError as err:

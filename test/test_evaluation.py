@@ -366,6 +366,38 @@ def test_ground_truth_neither_tum_nor_bag_is_refused(
         evaluation.read_trajectory(fake_mcap)
 
 
+def test_ground_truth_topic_of_another_type_is_refused(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from ekf_slam_ros import bagio
+    from rosbags.rosbag2 import Writer
+    stamps, gt = _random_walk(10, seed=43)
+    est = tmp_path / 'est.tum'
+    evaluation.write_tum(est, stamps, gt)
+    geometry = bagio.ScanGeometry(angle_min=-1.0, angle_increment=0.5, n_beams=5, range_min=0.1,
+                                  range_max=10.0, scan_time=0.1, time_increment=0.0)
+    bag = tmp_path / 'scan_bag'
+    with bagio.BagWriter(bag) as writer:
+        for stamp, pose in zip(stamps, gt):
+            stamp_ns = bagio.stamp_to_ns(stamp, resolution_ns=1000)
+            writer.write('/ground_truth', bagio.odometry(stamp_ns, 'map', 'base_link', pose))
+            writer.write('/scan', bagio.laser_scan(stamp_ns, 'laser', geometry, np.ones(5)))
+    assert evaluation.main(['ate', str(est), str(bag), '--gt-topic', '/scan']) == 2
+    assert capsys.readouterr().err == (
+        f'ekf_slam_eval: error: topic /scan of bag {bag} has message type '
+        'sensor_msgs/msg/LaserScan, expected nav_msgs/msg/Odometry\n')
+    assert evaluation.main(['ate', str(est), str(bag), '--json']) == 0
+    capsys.readouterr()
+    # A type the typestore does not know: named the same way, no message deserialised.
+    custom = tmp_path / 'custom_bag'
+    with Writer(custom, version=8) as writer:
+        conn = writer.add_connection('/ground_truth', 'acme_msgs/msg/Pose', msgdef='float64 x',
+                                     rihs01='RIHS01_' + '0' * 64)
+        writer.write(conn, 1_000_000_000, b'\x00\x01\x00\x00' + bytes(8))
+    with pytest.raises(ValueError, match='has message type acme_msgs/msg/Pose, expected '
+                                         'nav_msgs/msg/Odometry'):
+        evaluation.read_trajectory(custom)
+
+
 def test_intel_raw_odometry_reproduces_readme(shared_datasets: Path) -> None:
     """Raw Intel odometry: 3.53 +- 5.55 m and 41.1 +- 57.9 deg on 1030 relations (README)."""
     log = read_carmen_log(shared_datasets / 'intel_lab' / 'intel-1088s.clf')
