@@ -15,6 +15,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 import math
 from pathlib import Path
+import re
 from typing import Any
 
 from ekf_slam_ros.core.ekf import EkfConfig
@@ -25,6 +26,9 @@ import yaml
 
 NODE_NAME = 'ekf_slam'
 """Default node name: the key of the params file section."""
+
+_NAME_TOKEN = re.compile(r'[A-Za-z_][A-Za-z0-9_]*')
+"""One token of a ROS name (rmw's rules)."""
 
 MODES = ('mapping', 'localization')
 
@@ -269,13 +273,78 @@ def defaults() -> dict[str, Any]:
     return {p.name: p.default for p in PARAMETERS}
 
 
-def load_params_file(path: str | Path, *, node_name: str = NODE_NAME) -> dict[str, Any]:
+def normalize_namespace(namespace: str) -> str:
     """
-    Read a ROS 2 params file and return the flat {name: value} of one node.
+    Return a node namespace in its fully qualified form: 'robot1/' → '/robot1', '' → '/'.
 
-    Both ``<node_name>: ros__parameters:`` (also under a namespace, ``/ns/<node_name>:``) and
-    ``/**: ros__parameters:`` sections are read (the node's own section wins); nested keys are
-    joined with dots as ROS does. A file with neither is refused: its values would be lost.
+    Parameters
+    ----------
+    namespace : str
+        The namespace, absolute or not (rcl makes a relative one absolute).
+
+    Returns
+    -------
+    str
+        ``/`` for the root namespace, else ``/token[/token...]`` without a trailing slash.
+
+    Raises
+    ------
+    ParameterError
+        When a token is not a valid ROS name (letters, digits and ``_``, not starting with a
+        digit).
+
+    """
+    tokens = namespace.strip().strip('/').split('/')
+    if tokens == ['']:
+        return '/'
+    if not all(_NAME_TOKEN.fullmatch(token) for token in tokens):
+        raise ParameterError(f'namespace {namespace!r} is not a ROS namespace: expected '
+                             '/name[/name...], each name of letters, digits and _, not '
+                             'starting with a digit')
+    return '/' + '/'.join(tokens)
+
+
+def fully_qualified_name(namespace: str, node_name: str = NODE_NAME) -> str:
+    """Return the node's fully qualified name in ``namespace``: '/robot1/ekf_slam'."""
+    return f'{normalize_namespace(namespace).rstrip("/")}/{node_name.strip("/")}'
+
+
+def _section_pattern(key: str) -> re.Pattern:
+    """
+    Return the pattern of node names a params file section applies to, as rcl builds it.
+
+    A leading slash is implied; ``/*`` stands for one name token and ``/**`` for any number
+    of them (``/**`` alone: every node; ``/**/ekf_slam``: ``ekf_slam`` in any namespace).
+    """
+    key = key if key.startswith('/') else '/' + key
+    parts = re.split(r'(/\*\*|/\*)', key)
+    return re.compile(''.join(r'(/\w+)*' if part == '/**' else r'(/\w+)' if part == '/*'
+                              else re.escape(part) for part in parts))
+
+
+def _section_rank(key: str) -> int:
+    """Return when a section is read: '/**' first, other wildcards next, the node's own last."""
+    return 0 if key == '/**' else 1 if '*' in key else 2
+
+
+def _read_sections(path: Path) -> dict:
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as err:
+        raise ParameterError(f'cannot read params file {str(path)!r}: {err}') from err
+    if not isinstance(data, dict):
+        raise ParameterError(f'params file {str(path)!r} holds no node sections')
+    return data
+
+
+def params_file_namespaces(path: str | Path, *,
+                           node_name: str = NODE_NAME) -> dict[str, list[str]]:
+    """
+    Return the namespaces the sections of a params file name for a node, with those sections.
+
+    A section without wildcards whose last name is the node's names the namespace before it:
+    ``ekf_slam:`` and ``/ekf_slam:`` the root namespace ``/``, ``/robot1/ekf_slam:``
+    ``/robot1``. ``/**:`` and ``/**/ekf_slam:`` name none: they apply in every namespace.
 
     Parameters
     ----------
@@ -287,27 +356,104 @@ def load_params_file(path: str | Path, *, node_name: str = NODE_NAME) -> dict[st
     Returns
     -------
     dict
+        {namespace: [section keys]}, in the order of the file.
+
+    """
+    name = node_name.strip('/')
+    out: dict[str, list[str]] = {}
+    for key in _read_sections(Path(path)):
+        if not isinstance(key, str) or '*' in key:
+            continue
+        namespace, _, last = ('/' + key.strip('/')).rpartition('/')
+        if last == name:
+            out.setdefault(namespace or '/', []).append(key)
+    return out
+
+
+def default_namespace(path: str | Path, *, node_name: str = NODE_NAME) -> str:
+    """
+    Return the namespace a params file is written for: the only one it names, else the root.
+
+    Parameters
+    ----------
+    path : str or Path
+        The YAML file.
+    node_name : str
+        The node's name.
+
+    Returns
+    -------
+    str
+        The namespace (see :func:`params_file_namespaces`); ``/`` when the file names none.
+
+    Raises
+    ------
+    ParameterError
+        When the file has sections for the node in several namespaces; the message names
+        them.
+
+    """
+    named = params_file_namespaces(path, node_name=node_name)
+    if len(named) > 1:
+        listed = '; '.join(f'{ns}: {", ".join(keys)}' for ns, keys in sorted(named.items()))
+        raise ParameterError(f'params file {str(path)!r} has sections for node '
+                             f'{node_name.strip("/")!r} in several namespaces ({listed}): the '
+                             'namespace the node runs in must be given')
+    return next(iter(named), '/')
+
+
+def load_params_file(path: str | Path, *, node_name: str = NODE_NAME,
+                     namespace: str | None = None) -> dict[str, Any]:
+    """
+    Read a ROS 2 params file and return the flat {name: value} of one node.
+
+    The sections read are those rcl applies to the node's fully qualified name (``/ekf_slam``,
+    in a namespace ``/robot1/ekf_slam``): ``/**:``, the node's name under exactly that
+    namespace (``ekf_slam:`` in the root namespace only, ``/robot1/ekf_slam:`` in
+    ``/robot1``) and wildcard sections matching it (``/**/ekf_slam:``, ``/robot1/*:``).
+    ``/**`` is read first, then the other wildcard sections, then the node's own, so that the
+    node's own section wins wherever it is in the file (rcl takes them in the file's order);
+    nested keys are joined with dots as ROS does. A file with no section that applies is
+    refused: its values would be lost.
+
+    Parameters
+    ----------
+    path : str or Path
+        The YAML file.
+    node_name : str
+        The node's name (a leading slash is ignored).
+    namespace : str, optional
+        The node's namespace; default: :func:`default_namespace`.
+
+    Returns
+    -------
+    dict
         Parameter values by name.
+
+    Raises
+    ------
+    ParameterError
+        When the file cannot be read, no section applies, a section that applies has no
+        ``ros__parameters`` mapping, or (without ``namespace``) the file is written for
+        several namespaces.
 
     """
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as err:
-        raise ParameterError(f'cannot read params file {str(path)!r}: {err}') from err
-    if not isinstance(data, dict):
-        raise ParameterError(f'params file {str(path)!r} holds no node sections')
-    out: dict[str, Any] = {}
+    data = _read_sections(path)
+    if namespace is None:
+        namespace = default_namespace(path, node_name=node_name)
     name = node_name.strip('/')
-    # '/**' first, then the node's own section, with or without a namespace ('/robot1/ekf_slam'
-    # is how a namespaced launch addresses it).
-    keys = [k for k in data if k == '/**'] + [
-        k for k in data if isinstance(k, str) and k != '/**'
-        and (k.strip('/') == name or k.strip('/').endswith('/' + name))]
+    namespace = normalize_namespace(namespace)
+    fqn = fully_qualified_name(namespace, name)
+    keys = sorted((k for k in data if isinstance(k, str) and _section_pattern(k).fullmatch(fqn)),
+                  key=_section_rank)
     if not keys:
-        raise ParameterError(f'params file {str(path)!r} has no section for node {name!r} '
-                             f'(sections: {sorted(map(str, data))}); expected {name}: or /**: '
-                             'with ros__parameters under it')
+        where = '' if namespace == '/' else f' in namespace {namespace!r}'
+        own = name if namespace == '/' else fqn
+        raise ParameterError(f'params file {str(path)!r} has no section for node {name!r}'
+                             f'{where} (sections: {sorted(map(str, data))}); expected {own}: '
+                             'or /**: with ros__parameters under it')
+    out: dict[str, Any] = {}
     for key in keys:
         section = data.get(key)
         if not isinstance(section, dict) or not isinstance(

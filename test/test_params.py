@@ -114,6 +114,120 @@ def test_params_file_sections_and_overrides(tmp_path):
         params.load_params_file(path)
 
 
+# Which namespaces each section applies in, as rclpy 7.1 (Jazzy) gives it to the node's fully
+# qualified name: a plain name is the root namespace's only; '/*' is one name, '/**' any.
+SECTIONS_APPLY_IN = [
+    ('/**', ['/', '/robot1', '/a/b']),
+    ('ekf_slam', ['/']),
+    ('/ekf_slam', ['/']),
+    ('/robot1/ekf_slam', ['/robot1']),
+    ('robot1/ekf_slam', ['/robot1']),
+    ('/a/b/ekf_slam', ['/a/b']),
+    ('/robot2/ekf_slam', []),
+    ('/**/ekf_slam', ['/', '/robot1', '/a/b']),
+    ('/*/ekf_slam', ['/robot1']),
+    ('/robot1/*', ['/robot1']),
+    ('/robot1/**', ['/robot1']),
+    ('/**/b/ekf_slam', ['/a/b']),
+    ('other_node', []),
+]
+NAMESPACES = ('/', '/robot1', '/a/b')
+
+
+@pytest.mark.parametrize('key, applies_in', SECTIONS_APPLY_IN)
+def test_sections_apply_in_the_namespaces_rcl_gives_them(tmp_path, key, applies_in):
+    """A section is read in a namespace exactly when it names the node's full name there."""
+    path = tmp_path / 'p.yaml'
+    path.write_text(yaml.safe_dump({key: {'ros__parameters': {'wheel_radius': 0.05}}}))
+    for namespace in NAMESPACES:
+        if namespace in applies_in:
+            assert params.load_params_file(path, namespace=namespace) == {'wheel_radius': 0.05}
+        else:
+            with pytest.raises(params.ParameterError, match="no section for node 'ekf_slam'"):
+                params.load_params_file(path, namespace=namespace)
+
+
+@pytest.mark.ros
+def test_sections_apply_as_rclpy_applies_them(tmp_path):
+    """The table above is what rclpy itself reads from the same file for the node."""
+    rclpy = pytest.importorskip('rclpy')
+    from rclpy.context import Context
+    path = tmp_path / 'p.yaml'
+    for key, applies_in in SECTIONS_APPLY_IN:
+        path.write_text(yaml.safe_dump({key: {'ros__parameters': {'wheel_radius': 0.05}}}))
+        for namespace in NAMESPACES:
+            context = Context()
+            rclpy.init(context=context, args=['--ros-args', '--params-file', str(path)])
+            try:
+                node = rclpy.create_node(params.NODE_NAME, namespace=namespace, context=context,
+                                         automatically_declare_parameters_from_overrides=True)
+                got = (node.get_parameter('wheel_radius').value
+                       if node.has_parameter('wheel_radius') else None)
+                node.destroy_node()
+            finally:
+                rclpy.try_shutdown(context=context)
+            assert got == (0.05 if namespace in applies_in else None), (key, namespace)
+
+
+def test_sections_read_in_a_namespace_and_their_order(tmp_path):
+    """'/**' is read first, wildcard sections next, the node's own last; other robots' never."""
+    path = tmp_path / 'p.yaml'
+    path.write_text(yaml.safe_dump({
+        '/robot1/ekf_slam': {'ros__parameters': {'wheel_radius': 0.07}},
+        '/**/ekf_slam': {'ros__parameters': {'wheel_radius': 0.06, 'mode': 'localization'}},
+        '/**': {'ros__parameters': {'wheel_radius': 0.05, 'laser_x': 0.1, 'mode': 'mapping'}},
+        '/robot2/ekf_slam': {'ros__parameters': {'wheel_radius': 0.08, 'laser_y': 0.2}},
+    }, sort_keys=False))
+    assert params.load_params_file(path, namespace='/robot1') == {
+        'wheel_radius': 0.07, 'mode': 'localization', 'laser_x': 0.1}
+    assert params.load_params_file(path, namespace='robot2/') == {
+        'wheel_radius': 0.08, 'mode': 'localization', 'laser_x': 0.1, 'laser_y': 0.2}
+    assert params.load_params_file(path, namespace='/') == {
+        'wheel_radius': 0.06, 'mode': 'localization', 'laser_x': 0.1}
+    # Written for two namespaces: which one must be said.
+    assert params.params_file_namespaces(path) == {'/robot1': ['/robot1/ekf_slam'],
+                                                   '/robot2': ['/robot2/ekf_slam']}
+    with pytest.raises(params.ParameterError,
+                       match=r'several namespaces \(/robot1: /robot1/ekf_slam; /robot2: '):
+        params.load_params_file(path)
+    # Without the shared sections, another namespace has none: the message says what would.
+    path.write_text(yaml.safe_dump({'/robot1/ekf_slam': {'ros__parameters': {}}}))
+    with pytest.raises(params.ParameterError, match="no section for node 'ekf_slam' in "
+                       r"namespace '/robot3'.*expected /robot3/ekf_slam: or /\*\*:"):
+        params.load_params_file(path, namespace='/robot3')
+
+
+def test_default_namespace_of_a_params_file(tmp_path):
+    """The only namespace a file's own sections name; the root when they name none."""
+    path = tmp_path / 'p.yaml'
+    cases = [({'/**': {}, '/robot1/ekf_slam': {}}, '/robot1'),
+             ({'/**': {}, '/**/ekf_slam': {}, 'other_node': {}}, '/'),
+             ({'ekf_slam': {}}, '/'),
+             ({'/a/b/ekf_slam': {}, 'a/b/ekf_slam': {}}, '/a/b')]
+    for sections, namespace in cases:
+        path.write_text(yaml.safe_dump(sections))
+        assert params.default_namespace(path) == namespace, sections
+    # A plain section is the root namespace's: with a namespaced one, that is two.
+    path.write_text(yaml.safe_dump({'ekf_slam': {}, '/robot1/ekf_slam': {}}))
+    with pytest.raises(params.ParameterError,
+                       match=r'\(/: ekf_slam; /robot1: /robot1/ekf_slam\)'):
+        params.default_namespace(path)
+
+
+@pytest.mark.parametrize('text, namespace', [
+    ('', '/'), ('/', '/'), ('robot1', '/robot1'), ('/robot1/', '/robot1'), ('/a/b', '/a/b'),
+    ('/1robot', None), ('/ro bot', None), ('/a//b', None), ('~', None), ('/robot-1', None),
+])
+def test_namespaces_are_normalised_or_refused(text, namespace):
+    """A namespace is made absolute without a trailing slash; an invalid one is refused."""
+    if namespace is None:
+        with pytest.raises(params.ParameterError, match='is not a ROS namespace'):
+            params.normalize_namespace(text)
+    else:
+        assert params.normalize_namespace(text) == namespace
+        assert params.fully_qualified_name(text) == namespace.rstrip('/') + '/ekf_slam'
+
+
 def test_unknown_names_and_ros_own_parameters():
     """use_sim_time and qos_overrides.* are ROS's own; other unknown names refused or ignored."""
     values = {'use_sim_time': True, 'qos_overrides./scan.subscription.reliability': 'best_effort',
