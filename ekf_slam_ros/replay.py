@@ -3,7 +3,8 @@
 """
 Offline replay of a rosbag2 recording through the node's own code path.
 
-``ekf_slam_replay BAG --out DIR [--params FILE] [-p NAME:=VALUE ...] [--over-dds [--rate R]]``
+``ekf_slam_replay BAG --out DIR [--params FILE] [--namespace NS] [-p NAME:=VALUE ...]
+[--over-dds [--rate R]]``
 
 By default the bag is replayed in this process, deterministically and as fast as possible: the
 scan, control and ground-truth messages are read in record-time order, converted by
@@ -14,6 +15,14 @@ trajectories.
 With ``--over-dds`` the real node (``ekf_slam_node``, same parameters, ``use_sim_time``) is
 started as a subprocess; the bag's messages and a ``/clock`` are published to it over DDS at
 ``--rate`` times real time, and the outputs are written from what the node publishes.
+
+``--namespace /robot1`` replays the node as started in that namespace (``-r __ns:=/robot1``):
+its relative topic names resolve there (``scan`` is ``/robot1/scan``), its outputs are under
+``/robot1/ekf_slam/``, and the params file sections read are those rcl applies to
+``/robot1/ekf_slam`` (in-process only for now). Without it, the namespace is the root,
+unless the params file's sections for the node name one namespace (``/robot1/ekf_slam:``),
+which is then used; a file with sections for several is refused (exit 2) until
+``--namespace`` chooses.
 
 Outputs in ``DIR``:
 
@@ -81,7 +90,8 @@ JOINT_STATE_TYPE = 'sensor_msgs/msg/JointState'
 ODOMETRY_TYPE = 'nav_msgs/msg/Odometry'
 
 NODE_NAME = params.NODE_NAME
-"""Name of the node; its published topics are ``/<NODE_NAME>/<name>``."""
+"""Name of the node; its published topics are ``/<NODE_NAME>/<name>`` (in a namespace
+``/robot1/<NODE_NAME>/<name>``)."""
 
 OUTPUT_BUDGET = {'state': 10, 'landmarks': 50}
 """Most messages of each periodic topic written to ``output.mcap`` over a whole bag."""
@@ -130,7 +140,59 @@ class OutputError(RuntimeError):
 # ---------------------------------------------------------------------------------------------
 # Parameters
 
-def load_values(params_file: Path | None, overrides: Mapping[str, object]) -> dict[str, object]:
+def choose_namespace(params_file: Path | None, namespace: str | None) -> str:
+    """
+    Return the namespace the node is replayed in: ``--namespace``, else the params file's.
+
+    Without ``namespace`` it is the root namespace, unless the params file's sections for the
+    node name exactly one other (``/robot1/ekf_slam:``), which is then used and said at INFO
+    level (see :func:`ekf_slam_ros.params.default_namespace`). With ``namespace``, the
+    sections the file has for other namespaces are said at INFO level: they are not read, as
+    the node in that namespace does not read them.
+
+    Parameters
+    ----------
+    params_file : Path or None
+        The params YAML.
+    namespace : str or None
+        The ``--namespace`` value.
+
+    Returns
+    -------
+    str
+        The fully qualified namespace (``/`` or ``/robot1``).
+
+    Raises
+    ------
+    ekf_slam_ros.params.ParameterError
+        When ``namespace`` is no ROS namespace, or without it the params file has sections for
+        the node in several namespaces (the message names them and ``--namespace``).
+
+    """
+    if namespace is not None:
+        namespace = params.normalize_namespace(namespace)
+        if params_file is not None:
+            named = params.params_file_namespaces(params_file, node_name=NODE_NAME)
+            others = [key for ns, keys in named.items() if ns != namespace for key in keys]
+            if others:
+                LOG.info('params file %s: namespace %s: sections %s are for other namespaces, '
+                         'not read', params_file, namespace, ', '.join(others))
+        return namespace
+    if params_file is None:
+        return '/'
+    try:
+        namespace = params.default_namespace(params_file, node_name=NODE_NAME)
+    except params.ParameterError as err:
+        raise params.ParameterError(f'{err} with --namespace NS') from err
+    if namespace != '/':
+        LOG.info('params file %s is written for namespace %s: replaying the node as %s '
+                 '(--namespace chooses another)', params_file, namespace,
+                 params.fully_qualified_name(namespace, NODE_NAME))
+    return namespace
+
+
+def load_values(params_file: Path | None, overrides: Mapping[str, object], *,
+                namespace: str | None = None) -> dict[str, object]:
     """
     Return the parameter values: defaults, then the params file, then the overrides.
 
@@ -144,9 +206,14 @@ def load_values(params_file: Path | None, overrides: Mapping[str, object]) -> di
     Parameters
     ----------
     params_file : Path or None
-        A ROS params YAML (``ekf_slam: ros__parameters:`` or ``/**: ros__parameters:``).
+        A ROS params YAML (``ekf_slam: ros__parameters:``, ``/robot1/ekf_slam:`` or
+        ``/**: ros__parameters:``); the sections read are those the node reads in
+        ``namespace`` (see :func:`ekf_slam_ros.params.load_params_file`).
     overrides : mapping
         ``-p NAME:=VALUE`` values, applied last.
+    namespace : str, optional
+        The node's namespace; default: the one the params file is written for. Give
+        :func:`replay` the same (:func:`choose_namespace` returns it).
 
     Returns
     -------
@@ -156,7 +223,8 @@ def load_values(params_file: Path | None, overrides: Mapping[str, object]) -> di
     """
     values = dict(params.defaults())
     if params_file is not None:
-        from_file = params.load_params_file(params_file, node_name=NODE_NAME)
+        from_file = params.load_params_file(params_file, node_name=NODE_NAME,
+                                            namespace=namespace)
         _report_unknown(from_file, f'params file {params_file}')
         values.update(from_file)
     _report_unknown(overrides, '-p', refuse=True)
@@ -245,6 +313,8 @@ class ReplayRun:
         The reading was stopped by the user (Ctrl-C); the outputs hold what was processed.
     scan_time_offset : float
         ``scan_time_offset`` (s) of the run: its pose stamps are the scans' stamps plus it.
+    namespace : str
+        The namespace the node was replayed in (``/`` or ``/robot1``).
 
     """
 
@@ -283,6 +353,7 @@ class ReplayRun:
     control_problem: str = ''
     interrupted: bool = False
     scan_time_offset: float = 0.0
+    namespace: str = '/'
 
     def primary(self) -> tuple[np.ndarray, np.ndarray]:
         """Return (stamps (n,), poses (n, 3)) of ``trajectory.tum``: final-map, else online."""
@@ -352,17 +423,38 @@ def open_bag(path: Path) -> tuple[Any, str | None]:
         raise ReplayError(str(err)) from err
 
 
-def resolve_topic(topic: str) -> str:
-    """Return a topic name as the node (in the root namespace) resolves it: 'scan' → '/scan'."""
+def resolve_topic(topic: str, *, namespace: str = '/') -> str:
+    """
+    Return a topic name as the node in ``namespace`` resolves it.
+
+    Absolute names stay as they are; relative ones are put in the namespace
+    (``scan`` → ``/scan``, in ``/robot1`` → ``/robot1/scan``), private ones under the node
+    (``~/pose`` → ``/robot1/ekf_slam/pose``).
+
+    Parameters
+    ----------
+    topic : str
+        The name as given (a parameter value).
+    namespace : str
+        The node's namespace (``/`` or ``/robot1``).
+
+    Returns
+    -------
+    str
+        The absolute topic name.
+
+    """
+    if topic.startswith('/'):
+        return topic
     if topic.startswith('~'):
-        return f'/{NODE_NAME}{topic[1:]}'
-    return topic if topic.startswith('/') else '/' + topic
+        return params.fully_qualified_name(namespace, NODE_NAME) + topic[1:]
+    return f'{params.normalize_namespace(namespace).rstrip("/")}/{topic}'
 
 
 def _connections(reader: Reader, topic: str, msgtype: str, what: str, *,
-                 required: bool) -> list[Connection]:
-    """Return the connections of ``topic``, checking their message type."""
-    topic = resolve_topic(topic)
+                 required: bool, namespace: str = '/') -> list[Connection]:
+    """Return the connections of ``topic`` (resolved in ``namespace``), checking their type."""
+    topic = resolve_topic(topic, namespace=namespace)
     found = [c for c in reader.connections if c.topic == topic]
     if not found:
         available = ', '.join(sorted({f'{c.topic} ({c.msgtype})' for c in reader.connections}))
@@ -388,8 +480,9 @@ def _connections(reader: Reader, topic: str, msgtype: str, what: str, *,
 # ---------------------------------------------------------------------------------------------
 # output.mcap
 
-def _node_topic(name: str) -> str:
-    return f'/{NODE_NAME}/{name}'
+def _node_topic(name: str, namespace: str = '/') -> str:
+    """Return the name of the node's topic ``~/<name>`` in ``namespace``."""
+    return resolve_topic(f'~/{name}', namespace=namespace)
 
 
 def _state_bytes(filt: Any) -> int:
@@ -420,7 +513,7 @@ class OutputBag:
     def __init__(self, path: Path, *, map_frame: str, base_frame: str,
                  state_period: float, landmarks_period: float,
                  path_max_length: int = 10000, wheel_separation: float = 0.16,
-                 motion_noise_k: float = 0.001) -> None:
+                 motion_noise_k: float = 0.001, namespace: str = '/') -> None:
         """
         Open the writer on a temporary folder next to ``path``.
 
@@ -437,6 +530,8 @@ class OutputBag:
             Longest path written (the newest poses), as the node's ``path_max_length``.
         wheel_separation, motion_noise_k : float
             b (m) and k (m) of the motion model, for the ~/odometry twist covariance.
+        namespace : str
+            The node's namespace: the topics are ``<namespace>/ekf_slam/<name>``.
 
         """
         from rclpy.serialization import serialize_message
@@ -452,7 +547,7 @@ class OutputBag:
         self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self._writer.open()
         store = get_typestore(Stores.ROS2_JAZZY)
-        self._conn = {name: self._writer.add_connection(_node_topic(name), msgtype,
+        self._conn = {name: self._writer.add_connection(_node_topic(name, namespace), msgtype,
                                                         typestore=store)
                       for name, msgtype in self.TOPICS.items()}
         self.counts: Counter = Counter()
@@ -669,24 +764,26 @@ class _Plan:
     control_problem: str = ''
 
 
-def _plan(reader: Reader, config: Any) -> _Plan:
-    """Choose the scan, control and ground-truth connections for ``config``."""
-    scans = _connections(reader, config.scan_topic, SCAN_TYPE, 'scan', required=True)
+def _plan(reader: Reader, config: Any, *, namespace: str = '/') -> _Plan:
+    """Choose the scan, control and ground-truth connections for ``config`` in ``namespace``."""
+    scans = _connections(reader, config.scan_topic, SCAN_TYPE, 'scan', required=True,
+                         namespace=namespace)
     if config.control_source == 'odom':
         control = _connections(reader, config.odom_topic, ODOMETRY_TYPE, 'odometry',
-                               required=False)
-        control_topic, control_kind = resolve_topic(config.odom_topic), 'odom'
-        control_type = ODOMETRY_TYPE
+                               required=False, namespace=namespace)
+        control_topic = resolve_topic(config.odom_topic, namespace=namespace)
+        control_kind, control_type = 'odom', ODOMETRY_TYPE
     else:
         control = _connections(reader, config.joint_states_topic, JOINT_STATE_TYPE,
-                               'joint states', required=False)
-        control_topic, control_kind = resolve_topic(config.joint_states_topic), 'joints'
-        control_type = JOINT_STATE_TYPE
+                               'joint states', required=False, namespace=namespace)
+        control_topic = resolve_topic(config.joint_states_topic, namespace=namespace)
+        control_kind, control_type = 'joints', JOINT_STATE_TYPE
     # The topic is there but of another type: the run's error must say so, not "no topic".
     recorded = sorted({c.msgtype for c in reader.connections if c.topic == control_topic})
     control_problem = (f'{control_topic} has message type {", ".join(recorded)}, expected '
                        f'{control_type}' if recorded and not control else '')
-    truth_topic = resolve_topic(config.ground_truth_topic) if config.ground_truth_topic else ''
+    truth_topic = (resolve_topic(config.ground_truth_topic, namespace=namespace)
+                   if config.ground_truth_topic else '')
     truth = [c for c in reader.connections
              if truth_topic and c.topic == truth_topic and c.msgtype == ODOMETRY_TYPE]
     other = sorted({c.msgtype for c in reader.connections
@@ -701,7 +798,7 @@ def _plan(reader: Reader, config: Any) -> _Plan:
     kind.update({c.id: 'truth' for c in truth})
     connections = [*scans, *control, *truth]
     return _Plan(connections=connections, kind=kind,
-                 topics={'scan': resolve_topic(config.scan_topic),
+                 topics={'scan': resolve_topic(config.scan_topic, namespace=namespace),
                          'control': control_topic if control else None,
                          'ground_truth': truth_topic if truth else None},
                  total=sum(c.msgcount for c in connections), control_problem=control_problem)
@@ -756,7 +853,8 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
                       on_result: Callable[[Any], None] | None = None,
                       map_dict: Mapping[str, Any] | None = None,
                       start_pose_cov: np.ndarray | None = None,
-                      loud: bool = True, record_time: bool = False) -> tuple[ReplayRun, Any]:
+                      loud: bool = True, record_time: bool = False,
+                      namespace: str = '/') -> tuple[ReplayRun, Any]:
     """
     Replay ``bag`` through the pipeline in this process.
 
@@ -781,6 +879,9 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
     record_time : bool
         Use each message's record time as its header stamp (recordings of drivers that leave
         the stamps at zero).
+    namespace : str
+        The node's namespace, in which the relative topic names resolve (``/robot1``: ``scan``
+        is ``/robot1/scan``).
 
     Returns
     -------
@@ -796,7 +897,7 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
 
     """
     run = ReplayRun(bag=Path(bag), storage=_storage_name(Path(bag)),
-                    scan_time_offset=config.slam.scan_time_offset)
+                    scan_time_offset=config.slam.scan_time_offset, namespace=namespace)
     run.associations.update(dict.fromkeys(ASSOCIATION_KEYS, 0))
     pipeline = SlamPipeline(config.slam)
     if map_dict is not None:
@@ -809,7 +910,7 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
     if damage:
         run.error(damage)
     try:
-        plan = _plan(reader, config)
+        plan = _plan(reader, config, namespace=namespace)
         run.topics = plan.topics
         run.control_problem = plan.control_problem
         if plan.total == 0:
@@ -837,7 +938,8 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
 
 
 def refine_in_process(bag: Path, config: Any, map_dict: Mapping[str, Any], *,
-                      progress: bool | None = None, record_time: bool = False) -> ReplayRun:
+                      progress: bool | None = None, record_time: bool = False,
+                      namespace: str = '/') -> ReplayRun:
     """
     Replay ``bag`` in localization mode against a final map; return that run.
 
@@ -859,6 +961,8 @@ def refine_in_process(bag: Path, config: Any, map_dict: Mapping[str, Any], *,
         Force the progress bar on or off.
     record_time : bool
         As for :func:`replay_in_process`.
+    namespace : str
+        As for :func:`replay_in_process`.
 
     Returns
     -------
@@ -870,7 +974,7 @@ def refine_in_process(bag: Path, config: Any, map_dict: Mapping[str, Any], *,
     loc = replace(config, mode='localization', slam=slam)
     run, _ = replay_in_process(Path(bag), loc, progress=progress, map_dict=map_dict,
                                start_pose_cov=np.diag(REFINE_START_STD) ** 2, loud=False,
-                               record_time=record_time)
+                               record_time=record_time, namespace=namespace)
     return run
 
 
@@ -1524,6 +1628,7 @@ def build_report(run: ReplayRun, scores: Mapping[str, Any], *,
     report: dict[str, Any] = {
         'bag': str(run.bag),
         'mode': run.mode,
+        'namespace': run.namespace,
         'storage': run.storage,
         'topics': dict(run.topics),
         'messages': dict(sorted(run.message_counts.items())),
@@ -1558,7 +1663,7 @@ def build_report(run: ReplayRun, scores: Mapping[str, Any], *,
         report['node_diagnostics'] = dict(run.node_diagnostics)
     report.update(scores)
     if output_counts is not None:
-        report['output_messages'] = {_node_topic(k): int(v)
+        report['output_messages'] = {_node_topic(k, run.namespace): int(v)
                                      for k, v in sorted(output_counts.items())}
     return report
 
@@ -1725,7 +1830,7 @@ def summary_text(report: Mapping[str, Any]) -> str:
 def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
            relations_path: Path | None = None, over_dds: bool = False, rate: float = 1.0,
            progress: bool | None = None, refine: bool = True,
-           record_time: bool = False) -> dict[str, Any]:
+           record_time: bool = False, namespace: str = '/') -> dict[str, Any]:
     """
     Replay ``bag`` and write every output into ``out_dir``.
 
@@ -1751,6 +1856,9 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
         that trajectory as ``trajectory.tum`` (see :func:`refine_in_process`).
     record_time : bool
         In-process: take each message's record time as its header stamp.
+    namespace : str
+        The namespace the node runs in (see :func:`choose_namespace`): relative topic names
+        resolve in it and the outputs are under ``<namespace>/ekf_slam/``.
 
     Returns
     -------
@@ -1760,13 +1868,14 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
     Raises
     ------
     ekf_slam_ros.params.ParameterError
-        When a parameter value is invalid.
+        When a parameter value or the namespace is invalid.
     OutputError
         When ``out_dir`` cannot be created or written into (before the bag is read).
 
     """
     started = time.perf_counter()
     config = params.build_config(values, strict=False)
+    namespace = params.normalize_namespace(namespace)
     out_dir = Path(out_dir)
     # Every output is written into a staging folder and moved in at the end: a run that
     # processes nothing (a mistyped bag path) leaves the outputs of an earlier run as they were
@@ -1783,7 +1892,8 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
     try:
         report = _replay_into(stage, bag, config, values=values, relations_path=relations_path,
                               over_dds=over_dds, rate=rate, progress=progress, refine=refine,
-                              started=started, record_time=record_time, earlier=earlier)
+                              started=started, record_time=record_time, earlier=earlier,
+                              namespace=namespace)
         if report['outputs_written']:
             for name in (*OUTPUT_FILES, 'node.log'):
                 # An output this run did not make (node.log of an earlier --over-dds run).
@@ -1806,7 +1916,8 @@ def replay(bag: Path, out_dir: Path, *, values: Mapping[str, object],
 def _replay_into(out_dir: Path, bag: Path, config: Any, *, values: Mapping[str, object],
                  relations_path: Path | None, over_dds: bool, rate: float,
                  progress: bool | None, refine: bool, started: float,
-                 record_time: bool = False, earlier: bool = False) -> dict[str, Any]:
+                 record_time: bool = False, earlier: bool = False,
+                 namespace: str = '/') -> dict[str, Any]:
     """Run the body of :func:`replay`, writing into ``out_dir`` (the staging folder)."""
     if relations_path is None:
         relations_path = relations_file_for(Path(bag))
@@ -1819,7 +1930,7 @@ def _replay_into(out_dir: Path, bag: Path, config: Any, *, values: Mapping[str, 
                            base_frame=config.base_frame,
                            state_period=config.state_publish_period,
                            landmarks_period=config.landmarks_publish_period,
-                           path_max_length=config.path_max_length)
+                           path_max_length=config.path_max_length, namespace=namespace)
     except Exception as err:  # noqa: B902 - replay without output.mcap rather than not at all
         LOG.error('output.mcap cannot be written: %s: %s', type(err).__name__, err)
     try:
@@ -1828,7 +1939,8 @@ def _replay_into(out_dir: Path, bag: Path, config: Any, *, values: Mapping[str, 
                                   output=output, progress=progress)
         else:
             run, pipeline = replay_in_process(Path(bag), config, output=output,
-                                              progress=progress, record_time=record_time)
+                                              progress=progress, record_time=record_time,
+                                              namespace=namespace)
             filt = pipeline.filter
             if run.stamps and not run.control_used:
                 _no_control(run, config)
@@ -1837,7 +1949,7 @@ def _replay_into(out_dir: Path, bag: Path, config: Any, *, values: Mapping[str, 
                 _refine(run, Path(bag), config, filt, progress, record_time)
     except ReplayError as err:
         run = ReplayRun(bag=Path(bag), mode='over_dds' if over_dds else 'in_process',
-                        storage=_storage_name(Path(bag)))
+                        storage=_storage_name(Path(bag)), namespace=namespace)
         run.error(str(err))
     return write_outputs(run, out_dir, relations_path=relations_path, output=output,
                          filt=filt, started=started, earlier=earlier,
@@ -1847,7 +1959,8 @@ def _replay_into(out_dir: Path, bag: Path, config: Any, *, values: Mapping[str, 
 def _no_control(run: ReplayRun, config: Any) -> None:
     """Say, as an error of the run, that scans were processed without any control input."""
     source = config.control_source
-    topic = resolve_topic(config.odom_topic if source == 'odom' else config.joint_states_topic)
+    topic = resolve_topic(config.odom_topic if source == 'odom' else config.joint_states_topic,
+                          namespace=run.namespace)
     found = run.topics.get('control')
     if found:
         why = f'every message on {found} was refused (see the warnings)'
@@ -1869,7 +1982,8 @@ def _refine(run: ReplayRun, bag: Path, config: Any, filt: EkfSlam,
         return
     try:
         second = refine_in_process(bag, config, filt.to_map_dict(full_covariance=True),
-                                   progress=progress, record_time=record_time)
+                                   progress=progress, record_time=record_time,
+                                   namespace=run.namespace)
     except Exception as err:  # noqa: B902 - the SLAM pass's outputs must not be lost
         run.error(f'final-map pass failed ({type(err).__name__}: {err}); trajectory.tum is '
                   'the online trajectory')
@@ -1905,6 +2019,11 @@ def _build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--out', type=Path, required=True, help='output folder (created)')
     parser.add_argument('--params', type=Path, default=None,
                         help='ROS params YAML, as given to the node')
+    parser.add_argument('--namespace', default=None, metavar='NS',
+                        help='namespace the node runs in (e.g. /robot1): its relative topic '
+                             'names resolve in it and the params file sections for it are '
+                             "read (default: the root namespace, or the params file's only "
+                             'namespace)')
     parser.add_argument('-p', dest='overrides', action='append', default=[],
                         metavar='NAME:=VALUE', help='parameter override (repeatable)')
     parser.add_argument('--relations', type=Path, default=None,
@@ -1944,11 +2063,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error('--record-time works in-process only (the DDS playback sends the '
                      'messages as recorded)')
     try:
-        values = load_values(args.params, parse_overrides(args.overrides))
+        namespace = choose_namespace(args.params, args.namespace)
+        values = load_values(args.params, parse_overrides(args.overrides), namespace=namespace)
         params.build_config(values, strict=False)
     except (OSError, ValueError) as err:
         print(f'ekf_slam_replay: error: {err}', file=sys.stderr)
         return EXIT_USAGE
+    if args.over_dds and namespace != '/':
+        parser.error(f'--over-dds starts the node in the root namespace only, not in '
+                     f'{namespace}')
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -1957,7 +2080,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         report = replay(args.bag, args.out, values=values, relations_path=args.relations,
                         over_dds=args.over_dds, rate=args.rate, progress=args.progress,
-                        refine=args.refine, record_time=args.record_time)
+                        refine=args.refine, record_time=args.record_time,
+                        namespace=namespace)
     except OutputError as err:
         print(f'ekf_slam_replay: error: --out: {err}', file=sys.stderr)
         return EXIT_USAGE

@@ -19,8 +19,9 @@ from ekf_slam_ros import bagio
 from ekf_slam_ros.core import sim
 from ekf_slam_ros.core.motion import relative_pose
 from ekf_slam_ros.evaluation import read_tum
+from ekf_slam_ros.params import ParameterError
 from ekf_slam_ros.plot import plot_replay, segments_from_extents
-from ekf_slam_ros.replay import main, OUTPUT_FILES, STAGE_PREFIX
+from ekf_slam_ros.replay import main, OUTPUT_FILES, resolve_topic, STAGE_PREFIX
 import numpy as np
 import pytest
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
@@ -55,24 +56,24 @@ def _geometry(run: sim.SimRun) -> bagio.ScanGeometry:
 
 
 def _sim_messages(run: sim.SimRun, *, control: str = 'joints', scan_topic: str = '/scan',
-                  truth: bool = True, scans: bool = True):
+                  truth: bool = True, scans: bool = True, namespace: str = ''):
     """Yield (topic, msgtype, record_ns, rosbags message) of a simulated run in time order."""
     geometry = _geometry(run)
     scan_at = {int(i): j for j, i in enumerate(run.scan_index)}
     for i, stamp in enumerate(run.control_stamps):
         ns = bagio.stamp_to_ns(float(stamp))
         if control == 'joints':
-            yield ('/joint_states', 'sensor_msgs/msg/JointState', ns,
+            yield (f'{namespace}/joint_states', 'sensor_msgs/msg/JointState', ns,
                    bagio.joint_state(ns, JOINTS, run.wheel_angles[i]))
         elif control == 'odom':
-            yield ('/odom', 'nav_msgs/msg/Odometry', ns + 1,
+            yield (f'{namespace}/odom', 'nav_msgs/msg/Odometry', ns + 1,
                    bagio.odometry(ns, 'odom', 'base_link', run.true_poses[i]))
         if truth:
-            yield ('/ground_truth', 'nav_msgs/msg/Odometry', ns + 2,
+            yield (f'{namespace}/ground_truth', 'nav_msgs/msg/Odometry', ns + 2,
                    bagio.odometry(ns, 'map', 'base_link', run.true_poses[i]))
         j = scan_at.get(i)
         if j is not None and scans:
-            yield (scan_topic, 'sensor_msgs/msg/LaserScan', ns + 3,
+            yield (namespace + scan_topic, 'sensor_msgs/msg/LaserScan', ns + 3,
                    bagio.laser_scan(ns, 'laser', geometry, run.ranges[j]))
 
 
@@ -358,6 +359,113 @@ def test_params_file_and_topic_names(tmp_path, sim_run):
     (out / 'node.log').write_text('old')
     assert main([str(bag), '--out', str(out), '--no-progress', '--params', str(params)]) == 0
     assert not (out / 'node.log').exists()
+
+
+def test_relative_topic_names_resolve_in_the_namespace():
+    """Relative and private names go into the node's namespace; absolute ones stay."""
+    assert resolve_topic('scan') == '/scan'
+    assert resolve_topic('scan', namespace='/robot1') == '/robot1/scan'
+    assert resolve_topic('front/scan', namespace='/a/b') == '/a/b/front/scan'
+    assert resolve_topic('scan', namespace='robot1/') == '/robot1/scan'
+    assert resolve_topic('/scan', namespace='/robot1') == '/scan'
+    assert resolve_topic('~/pose') == '/ekf_slam/pose'
+    assert resolve_topic('~/pose', namespace='/robot1') == '/robot1/ekf_slam/pose'
+    with pytest.raises(ParameterError, match="'/robot 1' is not a ROS namespace"):
+        resolve_topic('scan', namespace='/robot 1')
+
+
+def _robot_params(path: Path, sections: dict) -> Path:
+    """Write a params file: the simulated robot's wheels under /**, then ``sections``."""
+    robot = {'wheel_separation': sim.RobotConfig().wheel_separation,
+             'wheel_radius': sim.RobotConfig().wheel_radius}
+    path.write_text(yaml.safe_dump({'/**': {'ros__parameters': robot}, **{
+        key: {'ros__parameters': values} for key, values in sections.items()}},
+        sort_keys=False))
+    return path
+
+
+def _output_topics(out: Path) -> set[str]:
+    with Reader(out / 'output.mcap') as reader:
+        return {c.topic for c in reader.connections}
+
+
+def test_bag_of_a_namespaced_robot(tmp_path, caplog, capsys):
+    """/robot1/scan and /robot1/joint_states with a /robot1/ekf_slam: file, as the node reads."""
+    caplog.set_level(logging.INFO, logger='ekf_slam_replay')
+    bag = tmp_path / 'robot1_bag'
+    write_bag(bag, _sim_messages(_simulate(3.0), namespace='/robot1'))
+    path = _robot_params(tmp_path / 'robot1.yaml', {'/robot1/ekf_slam': {
+        'scan_topic': 'scan', 'map_frame': 'world'}})
+    # The file's only namespace is taken, and said.
+    out = tmp_path / 'implicit'
+    assert main([str(bag), '--out', str(out), '--no-progress', '--params', str(path)]) == 0
+    assert any('written for namespace /robot1: replaying the node as /robot1/ekf_slam'
+               in r.getMessage() for r in caplog.records if r.levelno == logging.INFO)
+    report = _report(out)
+    assert report['namespace'] == '/robot1'
+    assert report['topics'] == {'scan': '/robot1/scan', 'control': '/robot1/joint_states',
+                                'ground_truth': '/robot1/ground_truth'}
+    assert report['scans_processed'] > 0 and report['errors'] == []
+    assert report['ate_m'] < 0.1
+    assert yaml.safe_load((out / 'map.yaml').read_text())['map']['frame'] == 'world'
+    # The outputs are the node's topics in that namespace.
+    assert '/robot1/ekf_slam/pose' in _output_topics(out)
+    assert report['output_messages']['/robot1/ekf_slam/pose'] == report['scans_processed']
+    # Given with --namespace, the same run.
+    given = tmp_path / 'given'
+    assert main([str(bag), '--out', str(given), '--no-progress', '--params', str(path),
+                 '--namespace', 'robot1']) == 0
+    assert ((given / 'trajectory.tum').read_bytes()
+            == (out / 'trajectory.tum').read_bytes())
+    # In the root namespace only /** applies (rcl gives /robot1/ekf_slam to that node only),
+    # and the relative names are the root's, as before --namespace existed.
+    capsys.readouterr()
+    assert main([str(bag), '--out', str(tmp_path / 'root'), '--params', str(path),
+                 '--namespace', '/']) == 1
+    assert "no scan topic '/scan'" in capsys.readouterr().err
+    assert any('sections /robot1/ekf_slam are for other namespaces, not read' in r.getMessage()
+               for r in caplog.records)
+    assert _report(tmp_path / 'root')['namespace'] == '/'
+
+
+def test_params_file_for_two_robots(tmp_path, caplog, capsys):
+    """Sections for /robot1 and /robot2: refused without --namespace, each robot's with it."""
+    run = _simulate(3.0)
+    messages = [*_sim_messages(run, namespace='/robot1'),
+                *_sim_messages(run, namespace='/robot2', scan_topic='/front/scan')]
+    bag = tmp_path / 'two_robots'
+    write_bag(bag, sorted(messages, key=lambda m: m[2]))
+    path = _robot_params(tmp_path / 'robots.yaml', {
+        '/robot1/ekf_slam': {'map_frame': 'world1'},
+        '/robot2/ekf_slam': {'map_frame': 'world2', 'scan_topic': 'front/scan'}})
+    out = tmp_path / 'out'
+    assert main([str(bag), '--out', str(out), '--params', str(path)]) == 2
+    err = capsys.readouterr().err
+    assert ('several namespaces (/robot1: /robot1/ekf_slam; /robot2: /robot2/ekf_slam)' in err
+            and 'the namespace the node runs in must be given with --namespace NS' in err)
+    assert not out.exists()
+    caplog.set_level(logging.INFO, logger='ekf_slam_replay')
+    for robot, scan in (('robot1', 'scan'), ('robot2', 'front/scan')):
+        out = tmp_path / robot
+        assert main([str(bag), '--out', str(out), '--no-progress', '--params', str(path),
+                     '--namespace', f'/{robot}']) == 0
+        report = _report(out)
+        assert report['topics'] == {'scan': f'/{robot}/{scan}',
+                                    'control': f'/{robot}/joint_states',
+                                    'ground_truth': f'/{robot}/ground_truth'}
+        assert set(report['messages']) == set(report['topics'].values())
+        assert report['scans_processed'] > 0 and report['ate_m'] < 0.1
+        frame = yaml.safe_load((out / 'map.yaml').read_text())['map']['frame']
+        assert frame == f'world{robot[-1]}'
+        other = 'robot2' if robot == 'robot1' else 'robot1'
+        assert any(f'/{other}/ekf_slam are for other namespaces, not read' in r.getMessage()
+                   for r in caplog.records)
+    # A namespace the file has no section for: the node there would get only /**'s values.
+    assert main([str(bag), '--out', str(tmp_path / 'o3'), '--params', str(path),
+                 '--namespace', '/robot3']) == 1
+    assert "no scan topic '/robot3/scan'" in capsys.readouterr().err
+    assert main([str(bag), '--out', str(tmp_path / 'o4'), '--namespace', '/robot-1']) == 2
+    assert "'/robot-1' is not a ROS namespace" in capsys.readouterr().err
 
 
 def test_localization_on_a_saved_map(tmp_path, sim_bag, sim_replay):
