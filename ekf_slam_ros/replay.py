@@ -19,10 +19,9 @@ started as a subprocess; the bag's messages and a ``/clock`` are published to it
 ``--namespace /robot1`` replays the node as started in that namespace (``-r __ns:=/robot1``):
 its relative topic names resolve there (``scan`` is ``/robot1/scan``), its outputs are under
 ``/robot1/ekf_slam/``, and the params file sections read are those rcl applies to
-``/robot1/ekf_slam`` (in-process only for now). Without it, the namespace is the root,
-unless the params file's sections for the node name one namespace (``/robot1/ekf_slam:``),
-which is then used; a file with sections for several is refused (exit 2) until
-``--namespace`` chooses.
+``/robot1/ekf_slam``. Without it, the namespace is the root, unless the params file's sections
+for the node name one namespace (``/robot1/ekf_slam:``), which is then used; a file with
+sections for several is refused (exit 2) until ``--namespace`` chooses.
 
 Outputs in ``DIR``:
 
@@ -1127,8 +1126,9 @@ def _node_command() -> list[str]:
     return [sys.executable, '-m', 'ekf_slam_ros.node']
 
 
-def _node_params_file(path: Path, values: Mapping[str, object], out_dir: Path) -> None:
-    """Write the params file of the node: the replay's values, sim time, map file in DIR."""
+def _node_params_file(path: Path, values: Mapping[str, object], out_dir: Path, *,
+                      namespace: str = '/') -> None:
+    """Write the params file of the node in ``namespace``: values, sim time, map file in DIR."""
     node_values = dict(values)
     node_values['use_sim_time'] = True
     target = out_dir / 'map.yaml'
@@ -1141,7 +1141,9 @@ def _node_params_file(path: Path, values: Mapping[str, object], out_dir: Path) -
     elif target.exists():
         target.unlink()  # a stale map of an earlier run must not be loaded
     node_values['map_file'] = str(target)
-    path.write_text(yaml.safe_dump({f'/{NODE_NAME}': {'ros__parameters': node_values}},
+    # The node's fully qualified name: rcl reads a plain 'ekf_slam:' in the root namespace only.
+    section = params.fully_qualified_name(namespace, NODE_NAME)
+    path.write_text(yaml.safe_dump({section: {'ros__parameters': node_values}},
                                    sort_keys=True), encoding='utf-8')
 
 
@@ -1176,13 +1178,14 @@ def _dead_reckoning(config: Any) -> tuple[Any, Callable[[Any], dict[float, np.nd
 
 def replay_over_dds(bag: Path, out_dir: Path, *, values: Mapping[str, object], config: Any,
                     rate: float, output: OutputBag | None = None,
-                    progress: bool | None = None) -> ReplayRun:
+                    progress: bool | None = None, namespace: str = '/') -> ReplayRun:
     """
     Play ``bag`` to the real node over DDS and record what it publishes.
 
     The node (``ekf_slam_node``) runs as a subprocess with the same parameters and
-    ``use_sim_time``; ``/clock`` follows the bag's record times. ROS_DOMAIN_ID and
-    ROS_AUTOMATIC_DISCOVERY_RANGE are the caller's, passed through unchanged.
+    ``use_sim_time``, in ``namespace`` (``-r __ns:=/robot1``); ``/clock`` follows the bag's
+    record times. ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE are the caller's, passed
+    through unchanged.
 
     Parameters
     ----------
@@ -1201,6 +1204,9 @@ def replay_over_dds(bag: Path, out_dir: Path, *, values: Mapping[str, object], c
         Receives the node's messages (pose, odometry, landmarks, state, final path).
     progress : bool, optional
         Force the progress bar on or off.
+    namespace : str
+        The node's namespace: it reads the bag's topics resolved there and publishes under
+        ``<namespace>/ekf_slam/``.
 
     Returns
     -------
@@ -1231,21 +1237,24 @@ def replay_over_dds(bag: Path, out_dir: Path, *, values: Mapping[str, object], c
     from visualization_msgs.msg import MarkerArray
 
     run = ReplayRun(bag=Path(bag), mode='over_dds', storage=_storage_name(Path(bag)),
-                    scan_time_offset=config.slam.scan_time_offset)
+                    scan_time_offset=config.slam.scan_time_offset, namespace=namespace)
     reader, damage = open_bag(Path(bag))
     if damage:
         run.error(damage)
     try:
-        plan = _plan(reader, config)
+        plan = _plan(reader, config, namespace=namespace)
     except ReplayError:
         reader.close()
         raise
     run.topics = plan.topics
     store = get_typestore(Stores.ROS2_JAZZY)
     params_path = out_dir / '.node_params.yaml'
-    _node_params_file(params_path, values, out_dir)
+    _node_params_file(params_path, values, out_dir, namespace=namespace)
     log_path = out_dir / 'node.log'
     command = [*_node_command(), '--ros-args', '--params-file', str(params_path)]
+    if namespace != '/':
+        command += ['-r', f'__ns:={namespace}']
+    fqn = params.fully_qualified_name(namespace, NODE_NAME)
     LOG.info('starting the node: %s', ' '.join(command))
     log_file = log_path.open('w', encoding='utf-8')
     proc = subprocess.Popen(command, stdout=log_file, stderr=subprocess.STDOUT,
@@ -1286,12 +1295,14 @@ def replay_over_dds(bag: Path, out_dir: Path, *, values: Mapping[str, object], c
 
         def on_diagnostics(msg: Any) -> None:
             for status in msg.status:
-                if status.hardware_id.rstrip('/').endswith(NODE_NAME) or 'EKF SLAM' in status.name:
+                # /diagnostics is shared: only this node's status (another robot's node has
+                # another fully qualified name).
+                if status.hardware_id == fqn:
                     with lock:
                         latest['diagnostics'] = {kv.key: kv.value for kv in status.values}
 
         def topic(name: str) -> str:
-            return f'/{NODE_NAME}/{name}'
+            return _node_topic(name, namespace)
 
         node.create_subscription(PoseWithCovarianceStamped, topic('pose'), on_pose, 1000,
                                  raw=True)
@@ -1305,15 +1316,17 @@ def replay_over_dds(bag: Path, out_dir: Path, *, values: Mapping[str, object], c
         node.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, 10)
         clock_pub = node.create_publisher(Clock, '/clock', 10)
         types = {'scan': LaserScan, 'joints': JointState, 'odom': Odometry}
-        topics_by_kind = {'scan': config.scan_topic, 'joints': config.joint_states_topic,
-                          'odom': config.odom_topic}
+        # This player runs in the root namespace: it publishes on the names the node resolves.
+        topics_by_kind = {kind: resolve_topic(name, namespace=namespace) for kind, name in (
+            ('scan', config.scan_topic), ('joints', config.joint_states_topic),
+            ('odom', config.odom_topic))}
         pubs = {kind: node.create_publisher(types[kind], topics_by_kind[kind], 1000)
                 for kind in set(plan.kind.values()) if kind in types}
         save_client = node.create_client(Trigger, topic('save_map'))
         spinner.start()
         dead_reckoning, odom_at = _dead_reckoning(config)
         odom_by_stamp: dict[float, np.ndarray] = {}
-        _wait_for_node(proc, pubs, node, log_path)
+        _wait_for_node(proc, pubs, node, log_path, topic('pose'))
         bar = _progress(plan.total, progress)
         start = time.perf_counter()
         wall0 = time.monotonic()
@@ -1407,10 +1420,10 @@ def replay_over_dds(bag: Path, out_dir: Path, *, values: Mapping[str, object], c
     return run
 
 
-def _wait_for_node(proc: Any, pubs: Mapping[str, Any], node: Any, log_path: Path) -> None:
+def _wait_for_node(proc: Any, pubs: Mapping[str, Any], node: Any, log_path: Path,
+                   pose_topic: str) -> None:
     """Wait until the node subscribes to every input and publishes its pose."""
     deadline = time.monotonic() + DDS_DISCOVERY_TIMEOUT
-    pose_topic = f'/{NODE_NAME}/pose'
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             tail = log_path.read_text(encoding='utf-8', errors='replace')[-2000:]
@@ -1936,7 +1949,7 @@ def _replay_into(out_dir: Path, bag: Path, config: Any, *, values: Mapping[str, 
     try:
         if over_dds:
             run = replay_over_dds(Path(bag), out_dir, values=values, config=config, rate=rate,
-                                  output=output, progress=progress)
+                                  output=output, progress=progress, namespace=namespace)
         else:
             run, pipeline = replay_in_process(Path(bag), config, output=output,
                                               progress=progress, record_time=record_time,
@@ -2069,9 +2082,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (OSError, ValueError) as err:
         print(f'ekf_slam_replay: error: {err}', file=sys.stderr)
         return EXIT_USAGE
-    if args.over_dds and namespace != '/':
-        parser.error(f'--over-dds starts the node in the root namespace only, not in '
-                     f'{namespace}')
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as err:

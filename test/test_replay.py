@@ -926,6 +926,32 @@ def test_over_dds(tmp_path):
     assert (out / 'map.yaml').is_file() and report['landmarks'] > 0
 
 
+@pytest.mark.ros
+def test_over_dds_in_a_namespace(tmp_path):
+    """The node is started in the params file's namespace; the player talks to it there."""
+    run = _simulate(4.0)
+    bag = tmp_path / 'robot1_bag'
+    write_bag(bag, _sim_messages(run, namespace='/robot1'))
+    path = _robot_params(tmp_path / 'robot1.yaml', {'/robot1/ekf_slam': {'map_frame': 'world'}})
+    out = tmp_path / 'out'
+    proc = subprocess.run(
+        [sys.executable, '-m', 'ekf_slam_ros.replay', str(bag), '--out', str(out),
+         '--over-dds', '--rate', '5', '--no-progress', '--params', str(path)],
+        env=dict(os.environ), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert '--ros-args --params-file' in proc.stderr and '-r __ns:=/robot1' in proc.stderr
+    report = _report(out)
+    assert report['mode'] == 'over_dds' and report['namespace'] == '/robot1'
+    assert report['topics']['scan'] == '/robot1/scan'
+    assert report['scans_processed'] >= len(run.scan_index) - 2
+    assert report['ate_m'] < 0.05
+    # The node read its section (map_frame), answered /robot1/ekf_slam/save_map and its
+    # diagnostics were told from any other node's by its full name.
+    assert yaml.safe_load((out / 'map.yaml').read_text())['map']['frame'] == 'world'
+    assert report['node_diagnostics'] and report['landmarks'] > 0
+    assert '/robot1/ekf_slam/pose' in _output_topics(out)
+
+
 def test_demo_replays_present_bags_and_skips_missing(tmp_path, sim_bag, capsys):
     from ekf_slam_ros import demo
     bags = tmp_path / 'bags'
