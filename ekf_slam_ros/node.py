@@ -181,7 +181,7 @@ class EkfSlamNode(Node):
         super().__init__(params.NODE_NAME, **node_kwargs)
         # Arguments of the process (ros2 run, launch) and of this node alone.
         for path in params.params_file_paths([*sys.argv, *node_kwargs.get('cli_args', [])]):
-            problem = params.foreign_params_file(path)
+            problem = params.foreign_params_file(path, full_name=self.get_fully_qualified_name())
             if problem is not None:
                 self.get_logger().warning(problem)
         try:

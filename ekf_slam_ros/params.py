@@ -478,20 +478,20 @@ def params_file_paths(args: Sequence[str]) -> list[Path]:
     return paths
 
 
-def foreign_params_file(path: str | Path, *, node_name: str = NODE_NAME) -> str | None:
+def foreign_params_file(path: str | Path, *, full_name: str) -> str | None:
     """
-    Say why a params file gives this node nothing, or return None when a section may apply.
+    Say why a params file gives this node nothing, or return None when a section applies.
 
     rcl applies a file's sections silently by name: one written for another node name
-    (``ekf_slam_node:``) leaves every value at its default. A section named like the node (with
-    or without a namespace), ``/**`` or any key with a wildcard may apply.
+    (``ekf_slam_node:``) or another namespace leaves every value at its default. Sections are
+    matched as rcl matches them (:func:`_section_pattern`).
 
     Parameters
     ----------
     path : str or Path
         The YAML file (rcl has already parsed it).
-    node_name : str
-        The node's name.
+    full_name : str
+        The node's fully qualified name, e.g. '/robot1/ekf_slam'.
 
     Returns
     -------
@@ -505,14 +505,11 @@ def foreign_params_file(path: str | Path, *, node_name: str = NODE_NAME) -> str 
         return None                         # rcl read it; nothing more to say here
     if not isinstance(data, dict):
         return None
-    name = node_name.strip('/')
-    for key in data:
-        key = str(key)
-        if '*' in key or key.strip('/') == name or key.strip('/').endswith('/' + name):
-            return None
-    return (f'params file {str(path)!r} has no section for this node (sections: '
-            f'{sorted(map(str, data))}; expected {name}:, /<namespace>/{name}: or /**:): '
-            'none of its values apply')
+    if any(_section_pattern(str(key)).fullmatch(full_name) for key in data):
+        return None
+    return (f'params file {str(path)!r} has no section for this node, {full_name} (sections: '
+            f'{sorted(map(str, data))}; expected {full_name}: or /**:): none of its values '
+            'apply')
 
 
 def _flatten(tree: Mapping, prefix: str = '') -> dict[str, Any]:

@@ -310,14 +310,17 @@ def test_params_file_for_another_node_name_is_warned_about(harness, tmp_path, ca
     wrong.write_text('ekf_slam_node:\n  ros__parameters:\n    wheel_radius: 0.1\n')
     right = tmp_path / 'right.yaml'
     right.write_text('/**:\n  ros__parameters:\n    wheel_separation: 0.3\n')
-    for path, warned in ((wrong, True), (right, False)):
-        node = EkfSlamNode(context=harness.context,
+    elsewhere = tmp_path / 'robot2.yaml'
+    elsewhere.write_text('/robot2/ekf_slam:\n  ros__parameters:\n    wheel_radius: 0.1\n')
+    for path, namespace, warned in ((wrong, '/', True), (right, '/', False),
+                                    (elsewhere, '/robot1', True), (elsewhere, '/robot2', False)):
+        node = EkfSlamNode(context=harness.context, namespace=namespace,
                            cli_args=['--ros-args', '--params-file', str(path)])
         node.destroy_node()
         err = capfd.readouterr().err
         assert ('has no section for this node' in err) == warned, err
         if warned:
-            assert "'ekf_slam_node'" in err and str(wrong) in err
+            assert str(path) in err and f'{namespace.rstrip("/")}/ekf_slam' in err
 
 
 def test_drives_forward_with_odometry(harness, run):
