@@ -32,6 +32,8 @@ ekf_slam:
     motion_noise_k: 0.001
     # Fastest plausible wheel speed; faster jumps are encoder resets or teleports and are ignored. [m/s] (default: 5.0)
     max_wheel_speed: 5.0
+    # Fastest plausible turn of odometry input; a faster heading change (an odometry snapping its yaw) is a jump and is ignored. [rad/s] (default: 6.283185307179586)
+    max_turn_rate: 6.283185307179586
     # A stamp at most this much older than the newest is processed at the newest time; older resets the filter (clock jumped back), unless the newest was an isolated far-future outlier. [s] (default: 1.0)
     max_stamp_regression: 1.0
     # When a scan was taken relative to its header stamp (negative: before). Scans are processed and their poses stamped at stamp + offset; for drivers that stamp a scan when it is read out. [s] (default: 0.0)

@@ -197,6 +197,9 @@ PARAMETERS: tuple[Param, ...] = (
     _p('max_wheel_speed', float, SlamConfig.max_wheel_speed, 'm/s', 'Fastest plausible wheel '
        'speed; faster jumps are encoder resets or teleports and are ignored.',
        'slam.max_wheel_speed', minimum=1e-3),
+    _p('max_turn_rate', float, SlamConfig.max_turn_rate, 'rad/s', 'Fastest plausible turn '
+       'of odometry input; a faster heading change (an odometry snapping its yaw) is a jump '
+       'and is ignored.', 'slam.max_turn_rate', minimum=1e-3),
     _p('max_stamp_regression', float, SlamConfig.max_stamp_regression, 's', 'A stamp at most '
        'this much older than the newest is processed at the newest time; older resets the '
        'filter (clock jumped back), unless the newest was an isolated far-future outlier.',

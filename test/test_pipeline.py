@@ -230,6 +230,27 @@ def test_odometry_teleport_is_ignored_with_a_warning():
     assert SlamPipeline(_config()).process_scan(_scan(1.0)).input_odom_pose is None
 
 
+def test_odometry_yaw_snap_is_a_jump_even_on_a_narrow_base():
+    """A 90° heading snap in place is 0.13 m of wheel travel on a 0.16 m base: a jump too."""
+    narrow = SlamConfig(ekf=EkfConfig(wheel_separation=0.16, motion_noise_k=1e-4),
+                        wheel_radius=WHEEL_RADIUS, control_source='odom')
+    pipe = SlamPipeline(narrow)
+    pipe.process_scan(_scan(1.0))
+    for k in range(6):
+        pipe.add_odometry(1.0 + 0.02 * k, np.array([0.002 * k, 0.0, 0.0]))
+    pipe.add_odometry(1.12, np.array([0.012, 0.0, 0.5 * math.pi]))     # the snap
+    pipe.add_odometry(1.14, np.array([0.012, 0.002, 0.5 * math.pi]))
+    result = pipe.process_scan(_scan(1.14))
+    assert pipe.warning_counts['odom_jump'] == 1
+    assert result.odom_pose == pytest.approx([0.012, 0.0, 0.0], abs=1e-9)
+    # A real turn of 1 rad/s passes.
+    pipe = SlamPipeline(narrow)
+    for k in range(20):
+        pipe.add_odometry(1.0 + 0.02 * k, np.array([0.0, 0.0, 0.02 * k]))
+    assert pipe.process_scan(_scan(1.38)).odom_pose[2] == pytest.approx(0.38, abs=1e-9)
+    assert not pipe.warning_counts
+
+
 @pytest.mark.parametrize('change, kind', [
     ({'angle_increment': 0.0}, 'scan_malformed'),
     ({'angle_increment': float('nan')}, 'scan_malformed'),

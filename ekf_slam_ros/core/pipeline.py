@@ -61,6 +61,10 @@ class SlamConfig:
     max_wheel_speed : float
         Largest plausible wheel rim speed (m/s); a faster jump is an encoder reset, a wrap or
         a teleport and is skipped with a warning instead of moving the robot.
+    max_turn_rate : float
+        Largest plausible rotation rate (rad/s) of odometry input: a faster heading change
+        (an IMU-fused odometry snapping its yaw) is a jump, skipped with a warning. On a narrow
+        base a 90° snap is less wheel travel than ``max_wheel_speed`` lets through.
     max_stamp_regression : float
         A scan or control stamp at most this far (s) before the newest one is accepted with a
         warning and processed at the newest time; an older one means the clock jumped back (a
@@ -92,6 +96,7 @@ class SlamConfig:
     control_source: str = 'joint_states'
     wheel_radius: float = 0.033
     max_wheel_speed: float = 5.0
+    max_turn_rate: float = 2.0 * math.pi
     max_stamp_regression: float = 1.0
     laser_frame: str = ''
     scan_time_offset: float = 0.0
@@ -107,7 +112,7 @@ class SlamConfig:
                 and abs(self.scan_time_offset) <= MAX_SCAN_TIME_OFFSET):
             raise ValueError(f'scan_time_offset must be a finite number within '
                              f'±{MAX_SCAN_TIME_OFFSET} s, got {self.scan_time_offset!r}')
-        for name in ('wheel_radius', 'max_wheel_speed', 'max_stamp_regression'):
+        for name in ('wheel_radius', 'max_wheel_speed', 'max_turn_rate', 'max_stamp_regression'):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f'{name} must be a finite number > 0, got {value!r}')
@@ -619,12 +624,14 @@ class SlamPipeline:
             delta = relative_pose(last[1], pose)
             step = max(math.hypot(delta[0], delta[1]),
                        abs(delta[2]) * 0.5 * self.config.ekf.wheel_separation)
-            if step > self.config.max_wheel_speed * dt + 0.05:
+            cfg = self.config
+            if step > cfg.max_wheel_speed * dt + 0.05 \
+                    or abs(delta[2]) > cfg.max_turn_rate * dt + 0.1:
                 self._warn('odom_jump',
                            f'odometry moved {math.hypot(delta[0], delta[1]):.3f} m / '
                            f'{math.degrees(delta[2]):.1f} deg in {dt:.3f} s (faster than '
-                           f'max_wheel_speed = {self.config.max_wheel_speed} m/s): teleport; '
-                           'the jump is ignored')
+                           f'max_wheel_speed = {cfg.max_wheel_speed} m/s or max_turn_rate = '
+                           f'{cfg.max_turn_rate:.3g} rad/s): teleport; the jump is ignored')
                 # Continue from the last pose: offset ⊕ new raw pose = last pose.
                 self._odom_offset = compose_pose(last[1], relative_pose(pose, self._odom_offset))
                 pose = last[1].copy()
