@@ -469,8 +469,9 @@ def odometry_msg(result: Any, frame: str, child: str, *,
 
 # CDR (little-endian XCDR1) of the two messages the replay writes at every scan. Building the
 # rclpy message and serialising it costs about 0.15 ms per scan pair, a tenth of a scan's
-# processing; packing the bytes directly costs a few µs. The bytes are the same as
-# ``serialize_message(pose_msg(...))`` and ``serialize_message(odometry_msg(...))``.
+# processing; packing the bytes directly costs a few µs. They decode to the same messages as
+# ``serialize_message(pose_msg(...))`` and ``serialize_message(odometry_msg(...))`` (the same
+# length; Fast CDR leaves its padding bytes unset, these are zeros).
 _CDR_HEADER = b'\x00\x01\x00\x00'
 _STAMP = struct.Struct('<iI')
 
@@ -512,8 +513,8 @@ def pose_cdr(result: Any, frame: str) -> bytes:
     Returns
     -------
     bytes
-        CDR of ``geometry_msgs/PoseWithCovarianceStamped``, equal to
-        ``rclpy.serialization.serialize_message(pose_msg(result, frame))``.
+        CDR of ``geometry_msgs/PoseWithCovarianceStamped``, decoding to
+        :func:`pose_msg` ``(result, frame)``.
 
     """
     data = bytearray(_CDR_HEADER)
@@ -543,8 +544,8 @@ def odometry_cdr(result: Any, frame: str, child: str, *,
     Returns
     -------
     bytes
-        CDR of ``nav_msgs/Odometry``, equal to ``rclpy.serialization.serialize_message`` of
-        :func:`odometry_msg` with the same arguments.
+        CDR of ``nav_msgs/Odometry``, decoding to :func:`odometry_msg` with the same
+        arguments.
 
     """
     data = bytearray(_CDR_HEADER)

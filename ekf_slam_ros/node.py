@@ -179,8 +179,11 @@ class EkfSlamNode(Node):
 
         """
         super().__init__(params.NODE_NAME, **node_kwargs)
-        # Arguments of the process (ros2 run, launch) and of this node alone.
-        for path in params.params_file_paths([*sys.argv, *node_kwargs.get('cli_args', [])]):
+        # Arguments of the process (ros2 run, launch), when they apply, and of this node alone.
+        args = list(node_kwargs.get('cli_args') or [])
+        if node_kwargs.get('use_global_arguments', True):
+            args = [*sys.argv, *args]
+        for path in params.params_file_paths(args):
             problem = params.foreign_params_file(path, full_name=self.get_fully_qualified_name())
             if problem is not None:
                 self.get_logger().warning(problem)

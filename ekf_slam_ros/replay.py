@@ -588,8 +588,8 @@ class OutputBag:
         self._last_ns = max(self._last_ns, int(record_ns))
         record_ns = self._last_ns
         a = adapters
-        # The two per-scan messages are packed directly (the same bytes as the node's messages
-        # serialised): building rclpy messages would cost a tenth of the scan's processing.
+        # The two per-scan messages are packed directly (they decode to the messages the node
+        # publishes): building rclpy messages would cost a tenth of the scan's processing.
         self._write_raw('pose', a.pose_cdr(result, self._map_frame), record_ns)
         # ~/odometry carries the twist between consecutive scans, as the node computes it.
         twist, twist_cov = a.scan_twist(self._previous, result, *self._motion)

@@ -321,6 +321,8 @@ def test_params_file_for_another_node_name_is_warned_about(harness, tmp_path, ca
         assert ('has no section for this node' in err) == warned, err
         if warned:
             assert str(path) in err and f'{namespace.rstrip("/")}/ekf_slam' in err
+    # rclpy's own default for cli_args is None.
+    EkfSlamNode(context=harness.context, cli_args=None).destroy_node()
 
 
 def test_drives_forward_with_odometry(harness, run):
