@@ -350,6 +350,11 @@ def test_deskew_takes_every_beam_from_the_pose_at_its_time():
         assert pipe.scans_deskewed == int(deskew)
     assert errors[False].max() > np.radians(5.0), np.degrees(errors[False])
     assert errors[True].max() < 1e-3, errors[True]
+    # Standing still there is nothing to correct (and no cost for it).
+    pipe = SlamPipeline(_config())
+    _straight_wheels(pipe, 1.0, 2.5)
+    assert pipe.process_scan(_turning_scan(2.0, 1.0, 0.0)) is not None
+    assert pipe.scans_deskewed == 0
 
 
 def test_deskew_waits_for_control_to_the_end_of_the_sweep():

@@ -819,8 +819,8 @@ class SlamPipeline:
             values.append(value)
             if t >= end:
                 break                       # all control is after the sweep: none known
-        if len(times) < 2:
-            return None
+        if len(times) < 2 or all(np.array_equal(v, values[0]) for v in values[1:]):
+            return None                     # nothing known of the sweep, or standing still
         b = self.config.ekf.wheel_separation
         if odom:
             steps = [relative_pose(v0, v1) for v0, v1 in zip(values[:-1], values[1:])]
