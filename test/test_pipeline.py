@@ -230,6 +230,24 @@ def test_odometry_teleport_is_ignored_with_a_warning():
     assert SlamPipeline(_config()).process_scan(_scan(1.0)).input_odom_pose is None
 
 
+def test_input_odometry_pose_of_a_scan_held_over_an_odometry_reset():
+    """A scan waiting for control when the driver resets its odometry: its own time's frame."""
+    pipe = SlamPipeline(_config(control_source='odom'))
+    t = 1.0
+    for _ in range(30):
+        pipe.add_odometry(t, np.array([10.0 + 0.5 * (t - 1.0), 0.0, 0.0]))   # 0.5 m/s from x 10
+        t += 0.02
+    assert pipe.process_scan(_scan(t + 0.005, ranges=np.full(360, np.inf))) is None   # held
+    pipe.add_odometry(t + 0.02, np.zeros(3))        # the reset releases it
+    (held,) = pipe.take_results()
+    assert pipe.warning_counts['odom_jump'] == 1
+    # The odometry read about 10.3 m then (the jump's own motion is not taken), not 0.
+    assert held.input_odom_pose[0] == pytest.approx(10.0 + 0.5 * (t - 0.02 - 1.0), abs=1e-9)
+    pipe.add_odometry(t + 0.04, np.array([0.01, 0.0, 0.0]))
+    after = pipe.process_scan(_scan(t + 0.04, ranges=np.full(360, np.inf)))
+    assert after.input_odom_pose == pytest.approx([0.01, 0.0, 0.0], abs=1e-9)
+
+
 def test_odometry_yaw_snap_is_a_jump_even_on_a_narrow_base():
     """A 90° heading snap in place is 0.13 m of wheel travel on a 0.16 m base: a jump too."""
     narrow = SlamConfig(ekf=EkfConfig(wheel_separation=0.16, motion_noise_k=1e-4),

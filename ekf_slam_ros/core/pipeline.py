@@ -337,6 +337,9 @@ class SlamPipeline:
         self._wheel_offset = (0.0, 0.0)
         self._last_wheel_angles: tuple[float, float] | None = None
         self._odom_offset = np.zeros(3)
+        # (stamp, offset) of each change of the offset, the offset in effect from that sample on:
+        # a scan processed after a later jump takes the offset of its own time.
+        self._odom_offsets: deque[tuple[float, np.ndarray]] = deque([(-math.inf, np.zeros(3))])
         self._last_scan_stamp: float | None = None
         self._last_control_stamp: float | None = None
         self._last_raw_control_stamp = 0.0
@@ -354,6 +357,7 @@ class SlamPipeline:
         self._wheel_offset = (0.0, 0.0)
         self._last_wheel_angles = None
         self._odom_offset = np.zeros(3)
+        self._odom_offsets = deque([(-math.inf, np.zeros(3))])
         self._last_scan_stamp = None
         self._last_control_stamp = None
         self._forward.clear()
@@ -634,6 +638,7 @@ class SlamPipeline:
                            f'{cfg.max_turn_rate:.3g} rad/s): teleport; the jump is ignored')
                 # Continue from the last pose: offset ⊕ new raw pose = last pose.
                 self._odom_offset = compose_pose(last[1], relative_pose(pose, self._odom_offset))
+                self._odom_offsets.append((used, self._odom_offset.copy()))
                 pose = last[1].copy()
         self._track.append(used, pose)
         self._release_held()
@@ -845,8 +850,13 @@ class SlamPipeline:
         """Return the dead reckoning in the odometry input's own frame (odom control), or None."""
         if self.config.control_source != 'odom':
             return None
-        # The samples are offset ⊕ raw (the offset keeps the dead reckoning going over jumps).
-        return relative_pose(self._odom_offset, self._odom_pose)
+        # The samples are offset ⊕ raw (the offset keeps the dead reckoning going over jumps),
+        # with the offset in effect at the scan's time: a jump after it changed the offset
+        # of the samples after it only.
+        offsets = self._odom_offsets
+        while len(offsets) >= 2 and offsets[1][0] <= self._last_scan_stamp:
+            offsets.popleft()               # no older scan is processed any more
+        return relative_pose(offsets[0][1], self._odom_pose)
 
     def map_to_odom(self) -> np.ndarray:
         """
