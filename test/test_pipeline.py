@@ -190,8 +190,9 @@ def test_wheel_steps_between_scans_predict_as_one_step_at_a_time():
 
 
 @pytest.mark.parametrize('turn_rate', [0.0, 0.8])
-def test_wheel_angles_reported_modulo_one_turn_are_unwrapped(turn_rate):
-    """A driver giving each wheel's angle in (−π, π]: the wraps are turns, not jumps back."""
+@pytest.mark.parametrize('low', [-math.pi, 0.0])
+def test_wheel_angles_reported_modulo_one_turn_are_unwrapped(turn_rate, low):
+    """A driver giving each wheel's angle in (−π, π] or [0, 2π): wraps are turns, not jumps."""
     results = {}
     for wrapped in (False, True):
         pipe = SlamPipeline(_config())
@@ -201,7 +202,8 @@ def test_wheel_angles_reported_modulo_one_turn_are_unwrapped(turn_rate):
             half = 0.5 * SEPARATION * turn_rate * (t - 1.0)
             left, right = (centre - half) / WHEEL_RADIUS, (centre + half) / WHEEL_RADIUS
             if wrapped:
-                left, right = wrap_angle(left), wrap_angle(right)
+                left = low + (left - low) % (2.0 * math.pi)
+                right = low + (right - low) % (2.0 * math.pi)
             pipe.add_wheel_positions(float(t), left, right)
         results[wrapped] = pipe.process_scan(_scan(3.0, ranges=np.full(360, np.inf)))
         assert not pipe.warning_counts, pipe.warning_counts

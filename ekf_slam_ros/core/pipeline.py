@@ -274,8 +274,9 @@ CONTROL_FLOWING = 0.5
 """A scan is held only if the newest control sample is at most this much (s) older."""
 
 _TWO_PI = 2.0 * math.pi
-_WRAP_LIMIT = math.pi + 1e-6
-"""Largest |wheel angle| (rad) of a driver reporting angles modulo one turn."""
+_WRAP_SLACK = 1e-6
+_WRAP_LIMIT = math.pi + _WRAP_SLACK
+"""Largest |wheel angle| (rad) of a driver reporting angles modulo one turn in (−π, π]."""
 
 MIN_ANGLE_INCREMENT = 1e-5
 """Smallest plausible |angle_increment| (rad) of a scan: 628 000 beams per turn."""
@@ -565,10 +566,10 @@ class SlamPipeline:
         """
         Take a wheel angle that went once round (±2π) as the turn it is, not a jump back.
 
-        Some drivers report each wheel's angle modulo one turn, in (−π, π]. Between two such
-        readings a change of more than π (half a turn in one sample, 10 cm for a 3.3 cm wheel)
-        is the wrap: the wheel's offset takes the 2π so its travel goes on. Angles outside
-        [−π, π] are cumulative and never unwrapped.
+        Some drivers report each wheel's angle modulo one turn, in (−π, π] or in [0, 2π).
+        Between two readings of one of those ranges a change of more than π (half a turn in one
+        sample, 10 cm for a 3.3 cm wheel) is the wrap: the wheel's offset takes the 2π so its
+        travel goes on. Other angles are cumulative and never unwrapped.
         """
         previous = self._last_wheel_angles
         self._last_wheel_angles = (left, right)
@@ -577,7 +578,9 @@ class SlamPipeline:
         offsets = list(self._wheel_offset)
         for side, (before, now) in enumerate(zip(previous, (left, right))):
             change = now - before
-            if abs(before) <= _WRAP_LIMIT and abs(now) <= _WRAP_LIMIT and abs(change) > math.pi:
+            wrapping = (abs(before) <= _WRAP_LIMIT and abs(now) <= _WRAP_LIMIT) or (
+                -_WRAP_SLACK <= min(before, now) and max(before, now) <= _TWO_PI + _WRAP_SLACK)
+            if wrapping and abs(change) > math.pi:
                 offsets[side] -= math.copysign(_TWO_PI, change) * self.config.wheel_radius
         self._wheel_offset = (offsets[0], offsets[1])
 
@@ -607,6 +610,9 @@ class SlamPipeline:
             travel = last[1] + 0.5 * (used - t0) * (v0 + speed)
         self._velocity = (used, speed)
         self._track.append(used, travel)
+        # The wheels turned since the last angles: a change across the velocity samples is
+        # not a wrap to undo.
+        self._last_wheel_angles = None
         self._release_held()
 
     def add_odometry(self, stamp: float, pose: np.ndarray) -> None:
