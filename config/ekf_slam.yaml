@@ -1,6 +1,6 @@
 # ekf_slam_ros default parameters: every parameter of the node, with its unit and default.
 # Regenerate with: python -m ekf_slam_ros.params yaml  (test/test_params.py checks they agree)
-ekf_slam:
+/**/ekf_slam:
   ros__parameters:
     # Fixed world frame of the estimate and the map. (default: 'map')
     map_frame: 'map'

@@ -1,6 +1,6 @@
 # Mines ParisTech corridor runs (Hokuyo URG-04LX, real wheel encoders), as imported by
 # `ekf_slam_import mines`.
-ekf_slam:
+/**/ekf_slam:               # the node in any namespace (a plain ekf_slam: is the root one only)
   ros__parameters:
     control_source: 'joint_states'
     left_wheel_joint: 'wheel_left_joint'

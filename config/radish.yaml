@@ -1,7 +1,7 @@
 # Radish CARMEN logs (180-degree SICK-class laser at the robot origin, odometry input), as
 # imported by `ekf_slam_import carmen`. One file for every Radish log: it holds physical
 # quantities (noise, gates, line thresholds), nothing tuned per place or per stamp.
-ekf_slam:
+/**/ekf_slam:               # the node in any namespace (a plain ekf_slam: is the root one only)
   ros__parameters:
     control_source: 'odom'      # CARMEN logs carry odometry poses, not wheel encoders
     wheel_separation: 0.33      # m, Pioneer-class base: sets how turns map to wheel travel

@@ -325,11 +325,6 @@ def _section_pattern(key: str) -> re.Pattern:
                               else re.escape(part) for part in parts))
 
 
-def _section_rank(key: str) -> int:
-    """Return when a section is read: '/**' first, other wildcards next, the node's own last."""
-    return 0 if key == '/**' else 1 if '*' in key else 2
-
-
 def _read_sections(path: Path) -> dict:
     try:
         data = yaml.safe_load(path.read_text())
@@ -414,9 +409,8 @@ def load_params_file(path: str | Path, *, node_name: str = NODE_NAME,
     in a namespace ``/robot1/ekf_slam``): ``/**:``, the node's name under exactly that
     namespace (``ekf_slam:`` in the root namespace only, ``/robot1/ekf_slam:`` in
     ``/robot1``) and wildcard sections matching it (``/**/ekf_slam:``, ``/robot1/*:``).
-    ``/**`` is read first, then the other wildcard sections, then the node's own, so that the
-    node's own section wins wherever it is in the file (rcl takes them in the file's order);
-    nested keys are joined with dots as ROS does. A file with no section that applies is
+    They are read in the file's order, a later one winning, as rcl applies them; nested keys
+    are joined with dots as ROS does. A file with no section that applies is
     refused: its values would be lost.
 
     Parameters
@@ -448,8 +442,8 @@ def load_params_file(path: str | Path, *, node_name: str = NODE_NAME,
     name = node_name.strip('/')
     namespace = normalize_namespace(namespace)
     fqn = fully_qualified_name(namespace, name)
-    keys = sorted((k for k in data if isinstance(k, str) and _section_pattern(k).fullmatch(fqn)),
-                  key=_section_rank)
+    # In the file's order, the later winning, as rcl applies them.
+    keys = [k for k in data if isinstance(k, str) and _section_pattern(k).fullmatch(fqn)]
     if not keys:
         where = '' if namespace == '/' else f' in namespace {namespace!r}'
         own = name if namespace == '/' else fqn
@@ -635,14 +629,16 @@ def _yaml_value(value: Any) -> str:
     return yaml.safe_dump(value, default_flow_style=True).strip().removesuffix('...').strip()
 
 
-def render_yaml(*, node_name: str = NODE_NAME, values: Mapping[str, Any] | None = None) -> str:
+def render_yaml(*, section: str = f'/**/{NODE_NAME}',
+                values: Mapping[str, Any] | None = None) -> str:
     """
     Render a params file with every parameter, each with a comment (unit, default, meaning).
 
     Parameters
     ----------
-    node_name : str
-        Section name.
+    section : str
+        Section name; the default applies to the node in any namespace (rcl gives a plain
+        ``ekf_slam:`` section to the node in the root namespace only).
     values : Mapping, optional
         Values to write instead of the defaults.
 
@@ -653,7 +649,7 @@ def render_yaml(*, node_name: str = NODE_NAME, values: Mapping[str, Any] | None 
 
     """
     values = dict(values or {})
-    lines = [f'{node_name}:', '  ros__parameters:']
+    lines = [f'{section}:', '  ros__parameters:']
     for param in PARAMETERS:
         value = values.get(param.name, param.default)
         unit = f' [{param.unit}]' if param.unit else ''

@@ -56,6 +56,9 @@ def test_dataset_configs_load_and_build(project_root):
     for path in sorted((project_root / 'config').glob('*.yaml')):
         values = params.load_params_file(path)
         params.build_config(values)
+        # Under a namespace (a robot's launch in /robot1) the node gets the same values.
+        assert params.load_params_file(path, namespace='/robot1') == values, path
+        assert params.foreign_params_file(path, full_name='/robot1/ekf_slam') is None
 
 
 @pytest.mark.parametrize('name, value, words', [
@@ -170,7 +173,7 @@ def test_sections_apply_as_rclpy_applies_them(tmp_path):
 
 
 def test_sections_read_in_a_namespace_and_their_order(tmp_path):
-    """'/**' is read first, wildcard sections next, the node's own last; other robots' never."""
+    """The sections that apply, in the file's order, the later winning (as rcl); others never."""
     path = tmp_path / 'p.yaml'
     path.write_text(yaml.safe_dump({
         '/robot1/ekf_slam': {'ros__parameters': {'wheel_radius': 0.07}},
@@ -179,11 +182,11 @@ def test_sections_read_in_a_namespace_and_their_order(tmp_path):
         '/robot2/ekf_slam': {'ros__parameters': {'wheel_radius': 0.08, 'laser_y': 0.2}},
     }, sort_keys=False))
     assert params.load_params_file(path, namespace='/robot1') == {
-        'wheel_radius': 0.07, 'mode': 'localization', 'laser_x': 0.1}
+        'wheel_radius': 0.05, 'mode': 'mapping', 'laser_x': 0.1}
     assert params.load_params_file(path, namespace='robot2/') == {
-        'wheel_radius': 0.08, 'mode': 'localization', 'laser_x': 0.1, 'laser_y': 0.2}
+        'wheel_radius': 0.08, 'mode': 'mapping', 'laser_x': 0.1, 'laser_y': 0.2}
     assert params.load_params_file(path, namespace='/') == {
-        'wheel_radius': 0.06, 'mode': 'localization', 'laser_x': 0.1}
+        'wheel_radius': 0.05, 'mode': 'mapping', 'laser_x': 0.1}
     # Written for two namespaces: which one must be said.
     assert params.params_file_namespaces(path) == {'/robot1': ['/robot1/ekf_slam'],
                                                    '/robot2': ['/robot2/ekf_slam']}
@@ -195,6 +198,29 @@ def test_sections_read_in_a_namespace_and_their_order(tmp_path):
     with pytest.raises(params.ParameterError, match="no section for node 'ekf_slam' in "
                        r"namespace '/robot3'.*expected /robot3/ekf_slam: or /\*\*:"):
         params.load_params_file(path, namespace='/robot3')
+
+
+@pytest.mark.ros
+def test_section_order_is_the_order_rclpy_applies(tmp_path):
+    """Either order of a node's own section and '/**': the replay takes what rclpy takes."""
+    rclpy = pytest.importorskip('rclpy')
+    from rclpy.context import Context
+    own = ('ekf_slam', {'ros__parameters': {'wheel_radius': 0.07}})
+    shared = ('/**', {'ros__parameters': {'wheel_radius': 0.05}})
+    path = tmp_path / 'p.yaml'
+    for sections in ((own, shared), (shared, own)):
+        path.write_text(yaml.safe_dump(dict(sections), sort_keys=False))
+        context = Context()
+        rclpy.init(context=context, args=['--ros-args', '--params-file', str(path)])
+        try:
+            node = rclpy.create_node(params.NODE_NAME, context=context,
+                                     automatically_declare_parameters_from_overrides=True)
+            got = node.get_parameter('wheel_radius').value
+            node.destroy_node()
+        finally:
+            rclpy.try_shutdown(context=context)
+        last = sections[-1][1]['ros__parameters']['wheel_radius']
+        assert params.load_params_file(path)['wheel_radius'] == got == last
 
 
 def test_default_namespace_of_a_params_file(tmp_path):
