@@ -5,7 +5,8 @@ Line maps on disk: a versioned YAML file, written atomically.
 
 The file holds ``version`` (:data:`MAP_FORMAT_VERSION`), ``format`` (:data:`MAP_FORMAT`) and
 ``map``, the dict of the filter's ``to_map_dict()``, which ``load_map_dict()`` takes back. The
-map's ``frame`` is the ``map_frame`` it was built in; a map is loaded only into that frame. A save
+map's ``frame`` is the ``map_frame`` it was built in; a map is loaded only into that frame
+(version 1 files wrote ``map`` whatever the frame, so theirs is not checked). A save
 writes a temporary file in the target's folder and renames it over the target, so a reader (or a
 crash) never sees half a map.
 """
@@ -32,8 +33,11 @@ block (1000 landmarks would be 4 million numbers)."""
 MAP_FORMAT = 'ekf_slam_ros line map'
 """Value of the ``format`` key."""
 
-MAP_FORMAT_VERSION = 1
-"""Version written by :func:`save_map` and the only one :func:`load_map` accepts."""
+MAP_FORMAT_VERSION = 2
+"""Version written by :func:`save_map`: 2 records the real map frame."""
+
+READABLE_VERSIONS = (1, 2)
+"""Versions :func:`load_map` reads (1: the same content, its ``frame`` always 'map')."""
 
 
 def _plain(value: Any) -> Any:
@@ -124,7 +128,7 @@ def load_map(path: str | os.PathLike, *, frame: str | None = None) -> dict[str, 
         The file.
     frame : str, optional
         The map frame it is loaded into (``map_frame``): a map of another frame is refused. A
-        map without a ``frame`` key fits any frame. None: not checked.
+        map without a ``frame`` key, or of version 1, fits any frame. None: not checked.
 
     Returns
     -------
@@ -150,9 +154,9 @@ def load_map(path: str | os.PathLike, *, frame: str | None = None) -> dict[str, 
         raise ValueError(f'map file {str(source)!r} is not an ekf_slam_ros map (expected a '
                          f'mapping with a version key, version {MAP_FORMAT_VERSION})')
     version = document['version']
-    if version != MAP_FORMAT_VERSION:
+    if version not in READABLE_VERSIONS:
         raise ValueError(f'map file {str(source)!r} has format version {version!r}; this '
-                         f'ekf_slam_ros reads version {MAP_FORMAT_VERSION} only')
+                         f'ekf_slam_ros reads versions {", ".join(map(str, READABLE_VERSIONS))}')
     if document.get('format', MAP_FORMAT) != MAP_FORMAT:
         raise ValueError(f'map file {str(source)!r} has format {document.get("format")!r}, '
                          f'expected {MAP_FORMAT!r}')
@@ -161,6 +165,8 @@ def load_map(path: str | os.PathLike, *, frame: str | None = None) -> dict[str, 
         raise ValueError(f'map file {str(source)!r} has no map mapping (got '
                          f'{type(content).__name__})')
     found = content.get('frame')
+    if version == 1:
+        found = None                        # written as 'map' whatever the map frame was
     if frame is not None and found is not None and found != frame:
         raise ValueError(f'map file {str(source)!r} is a map in frame {found!r}, expected '
                          f'{frame!r} (the map_frame it is loaded into)')

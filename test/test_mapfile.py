@@ -64,7 +64,7 @@ def test_saved_file_is_world_readable_per_umask(tmp_path):
     ('version: 1\nmap: [unclosed\n', 'not valid YAML'),
     ('- just\n- a list\n', 'not an ekf_slam_ros map'),
     ('landmarks: []\n', 'version key'),
-    ('version: 2\nformat: ekf_slam_ros line map\nmap: {}\n', 'format version 2'),
+    ('version: 9\nformat: ekf_slam_ros line map\nmap: {}\n', 'format version 9'),
     ('version: 1\nformat: something else\nmap: {}\n', "expected 'ekf_slam_ros line map'"),
     ('version: 1\nformat: ekf_slam_ros line map\nmap: 3\n', 'no map mapping'),
 ])
@@ -97,6 +97,15 @@ def test_the_map_frame_is_written_and_checked_on_loading(tmp_path):
     # A map without a frame key (written by hand) fits any frame.
     mapfile.save_map(path, {'version': 1, 'landmarks': []})
     assert mapfile.load_map(path, frame='map') == {'version': 1, 'landmarks': []}
+    # Version 1 files said frame 'map' whatever the map_frame: theirs is not held against them.
+    document = yaml.safe_load(path.read_text())
+    document.update(version=1, map={'version': 1, 'frame': 'map', 'landmarks': []})
+    path.write_text(yaml.safe_dump(document))
+    assert mapfile.load_map(path, frame='world')['frame'] == 'map'
+    document['version'] = 3
+    path.write_text(yaml.safe_dump(document))
+    with pytest.raises(ValueError, match='format version 3; this ekf_slam_ros reads versions 1'):
+        mapfile.load_map(path)
 
 
 def test_filter_map_round_trip(tmp_path):
