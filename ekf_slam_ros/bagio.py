@@ -723,7 +723,8 @@ def read_messages(path: str | Path, topics: Sequence[str] | None = None, *,
         When nothing can be read from ``path`` (on the first iteration).
     ValueError
         When a topic read has another type than ``msgtype``, naming the topic and both types
-        (on the first iteration, before any message is read).
+        (on the first iteration, before any message is read), or a message cannot be
+        deserialised (naming its topic and record time).
 
     """
     reader, damage = open_bag(path)
@@ -740,7 +741,13 @@ def read_messages(path: str | Path, topics: Sequence[str] | None = None, *,
             raise ValueError(f'topic {wrong[0].topic} of bag {path} has message type '
                              f'{wrong[0].msgtype}, expected {msgtype}')
         for connection, record_ns, raw in reader.messages(connections=connections):
-            yield connection.topic, record_ns, store.deserialize_cdr(raw, connection.msgtype)
+            try:
+                msg = store.deserialize_cdr(raw, connection.msgtype)
+            except Exception as err:  # noqa: B902 - rosbags' SerdeError and struct errors
+                raise ValueError(f'message on {connection.topic} of bag {path} at record time '
+                                 f'{record_ns * 1e-9:.6f} s cannot be read '
+                                 f'({type(err).__name__}: {err})') from err
+            yield connection.topic, record_ns, msg
     finally:
         reader.close()
 

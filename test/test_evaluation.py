@@ -396,6 +396,16 @@ def test_ground_truth_topic_of_another_type_is_refused(
     with pytest.raises(ValueError, match='has message type acme_msgs/msg/Pose, expected '
                                          'nav_msgs/msg/Odometry'):
         evaluation.read_trajectory(custom)
+    # A ground-truth message that cannot be deserialised: exit 2 naming it, no traceback.
+    broken = tmp_path / 'broken_bag'
+    with Writer(broken, version=8) as writer:
+        conn = writer.add_connection('/ground_truth', 'nav_msgs/msg/Odometry',
+                                     typestore=bagio.typestore())
+        writer.write(conn, 2_000_000_000, b'\x00\x01\x00\x00' + bytes(8))
+    assert evaluation.main(['ate', str(est), str(broken)]) == 2
+    err = capsys.readouterr().err
+    assert 'message on /ground_truth' in err and 'at record time 2.000000 s cannot be read' in err
+    assert 'Traceback' not in err
 
 
 def test_intel_raw_odometry_reproduces_readme(shared_datasets: Path) -> None:
