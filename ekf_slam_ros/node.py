@@ -299,10 +299,9 @@ class EkfSlamNode(Node):
 
     def _coerce_runtime_types(self, changes: list[Parameter]) -> list[Parameter]:
         """Take an integer for a floating-point parameter as its value, as at start-up."""
-        by_name = {p.name: p for p in params.PARAMETERS}
         out = []
         for change in changes:
-            param = by_name.get(change.name)
+            param = params.BY_NAME.get(change.name)
             if param is not None and param.value_type is float \
                     and change.type_ == Parameter.Type.INTEGER:
                 change = Parameter(change.name, Parameter.Type.DOUBLE, float(change.value))
@@ -310,9 +309,8 @@ class EkfSlamNode(Node):
         return out
 
     def _check_runtime_parameters(self, changes: list[Parameter]) -> SetParametersResult:
-        by_name = {p.name: p for p in params.PARAMETERS}
         for change in changes:
-            param = by_name.get(change.name)
+            param = params.BY_NAME.get(change.name)
             if param is None or change.name not in _RUNTIME:
                 continue
             try:

@@ -268,7 +268,8 @@ PARAMETERS = PARAMETERS + tuple(
     _dataclass_params('ekf', 'ekf', _EKF, {'skip': _FLAT_EKF})
     + _dataclass_params('lines', 'lines', _LINES, {}))
 
-_BY_NAME = {p.name: p for p in PARAMETERS}
+BY_NAME = {p.name: p for p in PARAMETERS}
+"""The entries of :data:`PARAMETERS` by name."""
 
 
 def defaults() -> dict[str, Any]:
@@ -539,7 +540,7 @@ def unknown_names(names: Iterable[str]) -> list[str]:
         The names that are neither in :data:`PARAMETERS` nor ROS's own.
 
     """
-    return sorted(n for n in set(names) if n not in _BY_NAME and n not in ROS_PARAMETERS
+    return sorted(n for n in set(names) if n not in BY_NAME and n not in ROS_PARAMETERS
                   and not n.startswith(QOS_OVERRIDES_PREFIX))
 
 

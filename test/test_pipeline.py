@@ -354,14 +354,19 @@ def _line_errors(result: ScanResult, truth: np.ndarray) -> np.ndarray:
                      for a, r in zip(result.lines.alpha, result.lines.r)])
 
 
-def test_deskew_takes_every_beam_from_the_pose_at_its_time():
+@pytest.mark.parametrize('source', ['joint_states', 'odom'])
+def test_deskew_takes_every_beam_from_the_pose_at_its_time(source):
     """Turning in place at 1.5 rad/s, a 0.2 s sweep ends 17° further: corrected, no error."""
     rate = 1.5
     truth = default_world().lines()
     errors = {}
     for deskew in (True, False):
-        pipe = SlamPipeline(_config(deskew=deskew))
-        _straight_wheels(pipe, 1.0, 2.5, turn_rate=rate)
+        pipe = SlamPipeline(_config(deskew=deskew, control_source=source))
+        if source == 'odom':
+            for t in np.arange(1.0, 2.5 + 1e-9, 0.01):
+                pipe.add_odometry(float(t), np.array([0.0, 0.0, wrap_angle(rate * (t - 1.0))]))
+        else:
+            _straight_wheels(pipe, 1.0, 2.5, turn_rate=rate)
         result = pipe.process_scan(_turning_scan(2.0, 1.0, rate))
         assert result is not None and len(result.lines) >= 3
         # The scan's own time is its first beam's: the pose is there.

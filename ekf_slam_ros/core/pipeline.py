@@ -22,6 +22,7 @@ node logs through rclpy, the replay through :mod:`logging`).
 from __future__ import annotations
 
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 import math
 import time
@@ -252,6 +253,27 @@ class _ControlTrack:
             weight = (stamp - t0) / (t1 - t0)
             out.append((stamp, interpolate(v0, v1, weight)))
         self.samples.appendleft(out[-1])
+        return out
+
+    def peek_until(self, stamp: float, interpolate) -> list[tuple[float, np.ndarray]]:
+        """
+        Return, without popping, the samples before ``stamp`` and one interpolated at it.
+
+        Samples of one stamp count once (the newest value). Without a sample at or after
+        ``stamp`` the list ends with the newest sample.
+        """
+        out: list[tuple[float, np.ndarray]] = []
+        for t, value in self.samples:
+            if out and t <= out[-1][0]:
+                out[-1] = (out[-1][0], value)       # the same stamp again: the newer value
+                continue
+            if out and t >= stamp:
+                t0, v0 = out[-1]
+                out.append((stamp, interpolate(v0, value, (stamp - t0) / (t - t0))))
+                break
+            out.append((t, value))
+            if t >= stamp:
+                break
         return out
 
 
@@ -651,20 +673,26 @@ class SlamPipeline:
 
     # -- scans -------------------------------------------------------------------------------
 
+    def _wheel_steps(self, values: list[np.ndarray]) -> list[tuple[float, float]]:
+        """(Δs_l, Δs_r) (m) between consecutive control values, odometry poses included."""
+        if self.config.control_source == 'odom':
+            b = self.config.ekf.wheel_separation
+            return [wheel_travel_from_pose_delta(relative_pose(v0, v1), b)
+                    for v0, v1 in zip(values[:-1], values[1:])]
+        return [(float(v1[0] - v0[0]), float(v1[1] - v0[1]))
+                for v0, v1 in zip(values[:-1], values[1:])]
+
+    def _interpolate(self) -> Callable[[np.ndarray, np.ndarray, float], np.ndarray]:
+        """Return how control values are interpolated: poses on SE(2), wheel travels linearly."""
+        return _lerp_pose if self.config.control_source == 'odom' else _lerp
+
     def _integrate_to(self, stamp: float) -> None:
         """Predict the filter through the buffered control up to ``stamp``."""
         odom = self.config.control_source == 'odom'
-        samples = self._track.take_until(stamp, _lerp_pose if odom else _lerp)
+        samples = self._track.take_until(stamp, self._interpolate())
         b = self.config.ekf.wheel_separation
-        steps = []
-        for (_, v0), (_, v1) in zip(samples[:-1], samples[1:]):
-            if odom:
-                ds_l, ds_r = wheel_travel_from_pose_delta(relative_pose(v0, v1), b)
-            else:
-                ds_l, ds_r = float(v1[0] - v0[0]), float(v1[1] - v0[1])
-            if ds_l == 0.0 and ds_r == 0.0:
-                continue
-            steps.append((ds_l, ds_r))
+        steps = [step for step in self._wheel_steps([v for _, v in samples])
+                 if step[0] != 0.0 or step[1] != 0.0]
         if steps:
             self.filter.predict_travels(steps)
             if not odom:
@@ -812,45 +840,22 @@ class SlamPipeline:
         if not (self.config.deskew and dt > 0.0):
             return None
         n = int(np.size(scan.ranges))
-        end = start + (n - 1) * dt
-        odom = self.config.control_source == 'odom'
-        interpolate = _lerp_pose if odom else _lerp
-        times: list[float] = []
-        values: list[np.ndarray] = []
-        for t, value in self._track.samples:
-            if times and t <= times[-1]:
-                values[-1] = value          # the same stamp again: the newer value
-                continue
-            if times and t >= end:
-                values.append(interpolate(values[-1], value,
-                                          (end - times[-1]) / (t - times[-1])))
-                times.append(end)
-                break
-            times.append(t)
-            values.append(value)
-            if t >= end:
-                break                       # all control is after the sweep: none known
-        if len(times) < 2 or all(np.array_equal(v, values[0]) for v in values[1:]):
-            return None                     # nothing known of the sweep, or standing still
-        b = self.config.ekf.wheel_separation
-        if odom:
-            steps = [relative_pose(v0, v1) for v0, v1 in zip(values[:-1], values[1:])]
-            travel = np.abs([wheel_travel_from_pose_delta(d, b) for d in steps])
-        else:
-            travel = np.abs(np.diff(np.array(values), axis=0))
-        speed = travel.max(axis=1) / np.diff(times)
-        if not (speed <= self.config.max_wheel_speed).all():
+        knots = self._track.peek_until(start + (n - 1) * dt, self._interpolate())
+        if len(knots) < 2:
+            return None                     # no control after the scan's time
+        steps = np.array(self._wheel_steps([v for _, v in knots]))
+        if not steps.any():
+            return None                     # standing still: nothing to correct
+        times = np.array([t for t, _ in knots])
+        if not (np.abs(steps).max(axis=1) <= self.config.max_wheel_speed * np.diff(times)).all():
             # Control samples bunched in time (stamps clamped after going backwards) carry the
             # motion of a longer interval: faster than the wheels go, it is not the sweep's.
             self.scans_not_deskewed += 1
             return None
-        if odom:
-            poses = np.array([relative_pose(values[0], v) for v in values])
-            poses[:, 2] = np.unwrap(poses[:, 2])
-        else:
-            poses = dead_reckon(np.diff(np.array(values), axis=0), b)
+        # The motion the filter itself takes from these samples, step by step.
+        poses = dead_reckon(steps, self.config.ekf.wheel_separation)
         beams = start + dt * np.arange(n)
-        return sweep_motion(np.array(times), poses, beams, np.asarray(self.config.ekf.laser_mount))
+        return sweep_motion(times, poses, beams, np.asarray(self.config.ekf.laser_mount))
 
     def _input_odom_pose(self) -> np.ndarray | None:
         """Return the dead reckoning in the odometry input's own frame (odom control), or None."""
