@@ -137,6 +137,38 @@ def test_small_stamp_regression_is_processed_at_the_newest_time():
     assert pipe.drain_warnings() == []
 
 
+@pytest.mark.parametrize('source', ['odom', 'joint_states'])
+@pytest.mark.parametrize('offset', [-0.001, -0.01])
+def test_stamps_going_back_with_a_scan_time_offset_keep_the_dead_reckoning_going(source,
+                                                                                offset):
+    """
+    Control whose stamps were clamped belongs to the scan after it, even one taken earlier.
+
+    As in the Intel log: each step is a control sample then a scan of the same stamp, and for
+    ten steps the stamps lag behind the newest one. With a negative scan_time_offset the scans
+    of that stretch are at the clamped time + offset, before the clamped control samples;
+    they took none of them, and the dead reckoning stood still for the whole stretch.
+    """
+    pipe = SlamPipeline(_config(control_source=source, scan_time_offset=offset))
+    speed = 0.2                                                   # m/s, 10 Hz steps
+    for k in range(40):
+        stamp = 1.0 + 0.1 * k
+        if 20 <= k < 30:
+            stamp = 1.0 + 0.1 * 19 - 0.01 * (k - 19)              # behind the newest stamp
+        x = speed * 0.1 * k
+        if source == 'odom':
+            pipe.add_odometry(stamp, np.array([x, 0.0, 0.0]))
+        else:
+            pipe.add_wheel_positions(stamp, x / WHEEL_RADIUS, x / WHEEL_RADIUS)
+        result = pipe.process_scan(_scan(stamp, pose=(x, 0.0, 0.0)))
+        assert result is not None
+        # Taken |offset| before its control sample: at most that much motion short of it.
+        assert x - speed * abs(offset) - 1e-9 <= result.odom_pose[0] <= x + 1e-9, k
+        assert abs(result.pose[0] - x) < 0.05, k
+    assert pipe.warning_counts['scan_stamp_backwards'] == 10
+    assert not pipe.skipped
+
+
 def test_clock_jump_back_resets_instead_of_corrupting():
     """A bag played in a loop: the clock jumps back far, the filter restarts cleanly."""
     pipe = SlamPipeline(_config())

@@ -219,34 +219,56 @@ class _ControlTrack:
     The value is the pair of cumulative wheel travels (m) for wheel inputs, or the odometry pose
     (x m, y m, θ rad) for odometry input. Stamps are kept non-decreasing (a small regression is
     clamped by the caller), so interpolation is well defined.
+
+    A clamped stamp says only that the sample came after the newest one, not when: such a
+    sample, and every sample that arrived before it, belongs to the next scan whatever the
+    scan's time (``take_until(..., consume_unordered=True)``). Otherwise a scan taken earlier
+    than its stamp (a negative ``scan_time_offset``) would leave them after itself, and the
+    dead reckoning would stand still for as long as the stamps stay behind.
     """
 
     def __init__(self) -> None:
         self.samples: deque[tuple[float, np.ndarray]] = deque()
+        self.unordered = 0
+        """How many leading samples the next scan consumes whatever their stamps."""
 
     def clear(self) -> None:
         self.samples.clear()
+        self.unordered = 0
 
     @property
     def last(self) -> tuple[float, np.ndarray] | None:
         return self.samples[-1] if self.samples else None
 
-    def append(self, stamp: float, value: np.ndarray) -> None:
+    def append(self, stamp: float, value: np.ndarray, *, clamped: bool = False) -> None:
+        """Buffer a sample; ``clamped``: its stamp went back and was raised to the newest."""
         self.samples.append((stamp, value))
+        if clamped:
+            self.unordered = len(self.samples)
 
-    def take_until(self, stamp: float, interpolate) -> list[tuple[float, np.ndarray]]:
+    def take_until(self, stamp: float, interpolate, *,
+                   consume_unordered: bool = False) -> list[tuple[float, np.ndarray]]:
         """
         Pop the samples up to ``stamp`` and return them with a final sample at ``stamp``.
 
         The first retained sample is the state consumed by the previous scan; the return value
         starts with it. Samples after ``stamp`` stay buffered, and the interpolated sample at
-        ``stamp`` becomes the new head.
+        ``stamp`` becomes the new head. ``consume_unordered`` (a scan's integration): the
+        samples up to the last clamped one are taken too, at ``stamp`` if they were later.
         """
         if not self.samples:
             return []
+        if consume_unordered:
+            for i in range(min(self.unordered, len(self.samples))):
+                t, value = self.samples[i]
+                if t > stamp:
+                    self.samples[i] = (stamp, value)
         out = [self.samples.popleft()]
         while self.samples and self.samples[0][0] <= stamp:
             out.append(self.samples.popleft())
+        # The samples still waiting moved forward by the popped ones (the head is pushed back).
+        self.unordered = max(0, self.unordered - len(out) + 1) if self.unordered > len(out) \
+            else 0
         if self.samples and out[-1][0] < stamp:
             t0, v0 = out[-1]
             t1, v1 = self.samples[0]
@@ -515,6 +537,7 @@ class SlamPipeline:
             samples.pop()
         if samples and samples[-1][0] > stamp:
             samples[-1] = (stamp, samples[-1][1])
+        self._track.unordered = min(self._track.unordered, len(samples))
         # Integrate wheel velocities on from the newest kept sample (a scan may have
         # interpolated one after the jump), at the speed last measured before the outlier.
         if jump.velocity is not None and samples:
@@ -578,7 +601,8 @@ class SlamPipeline:
                            'reset or wrap; the jump is ignored')
                 offset_l, offset_r = last_l - travel_l, last_r - travel_r
                 self._wheel_offset = (offset_l, offset_r)
-        self._track.append(used, np.array([travel_l + offset_l, travel_r + offset_r]))
+        self._track.append(used, np.array([travel_l + offset_l, travel_r + offset_r]),
+                           clamped=used > stamp)
         # A later velocity sample (a message whose positions are NaN) integrates from here,
         # not from a velocity sample before these positions.
         self._velocity = None
@@ -631,7 +655,7 @@ class SlamPipeline:
             t0, v0 = self._velocity
             travel = last[1] + 0.5 * (used - t0) * (v0 + speed)
         self._velocity = (used, speed)
-        self._track.append(used, travel)
+        self._track.append(used, travel, clamped=used > stamp)
         # The wheels turned since the last angles: a change across the velocity samples is
         # not a wrap to undo.
         self._last_wheel_angles = None
@@ -668,7 +692,7 @@ class SlamPipeline:
                 self._odom_offset = compose_pose(last[1], relative_pose(pose, self._odom_offset))
                 self._odom_offsets.append((used, self._odom_offset.copy()))
                 pose = last[1].copy()
-        self._track.append(used, pose)
+        self._track.append(used, pose, clamped=used > stamp)
         self._release_held()
 
     # -- scans -------------------------------------------------------------------------------
@@ -686,10 +710,15 @@ class SlamPipeline:
         """Return how control values are interpolated: poses on SE(2), wheel travels linearly."""
         return _lerp_pose if self.config.control_source == 'odom' else _lerp
 
-    def _integrate_to(self, stamp: float) -> None:
-        """Predict the filter through the buffered control up to ``stamp``."""
+    def _integrate_to(self, stamp: float, *, scan: bool = False) -> None:
+        """
+        Predict the filter through the buffered control up to ``stamp``.
+
+        ``scan``: for a scan at ``stamp``, which also takes the samples that came before it with
+        clamped stamps (see :class:`_ControlTrack`).
+        """
         odom = self.config.control_source == 'odom'
-        samples = self._track.take_until(stamp, self._interpolate())
+        samples = self._track.take_until(stamp, self._interpolate(), consume_unordered=scan)
         b = self.config.ekf.wheel_separation
         steps = [step for step in self._wheel_steps([v for _, v in samples])
                  if step[0] != 0.0 or step[1] != 0.0]
@@ -795,7 +824,7 @@ class SlamPipeline:
         if used is None:
             used = stamp
         self._last_scan_stamp = used
-        self._integrate_to(used)
+        self._integrate_to(used, scan=True)
         if self._track.samples and self._track.samples[0][0] - used > \
                 self.config.max_stamp_regression:
             # Nothing at or before the scan: control and scans run on different clocks.
