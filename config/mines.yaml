@@ -9,11 +9,13 @@
     wheel_separation: 0.33      # m
     motion_noise_k: 0.001       # m, wheel travel variance per metre travelled
     lines.range_std_per_m: 0.01 # m/m, URG-04LX datasheet: ±1 % of the range beyond 1 m
-    # Error of a wall's line fit that repeats from scan to scan (see config/radish.yaml): with
-    # it the map of exp2 has 10 doubled-wall pairs (near-parallel, 5-30 cm apart, overlapping)
-    # instead of 199.
-    ekf.line_noise_alpha: 0.01  # rad, added to every observed line's angle
-    ekf.line_noise_r: 0.03      # m, added to every observed line's distance
+    # Error of a wall's line fit that repeats from scan to scan (see config/radish.yaml). These
+    # rooms are full of furniture: most lines are under 1 m, and where a wall is seen from
+    # changes its fitted line by degrees. Set so that the updates are consistent, their NIS
+    # averaging its degrees of freedom: 0.98 (exp2) and 0.97 (exp1) with these values, 1.71
+    # and 1.63 with the 0.01 rad / 0.03 m of the Radish file (Intel: 0.93).
+    ekf.line_noise_alpha: 0.06  # rad, added to every observed line's angle
+    ekf.line_noise_r: 0.1       # m, added to every observed line's distance
     # The logs stamp a scan after it was taken: at offset 0 the matched lines' angle
     # innovations follow the rotation rate (+1.6° on average above 0.6 rad/s on exp2, as if
     # taken 38 ms before the stamp). -0.067 s, the 240° sweep of the 10 Hz URG, halves that
@@ -21,6 +23,6 @@
     scan_time_offset: -0.067    # s
     laser_frame: 'laser'
     # One encoder reading a scan: the motion during a sweep is not observed. Measured with it on
-    # (six neighbouring settings): exp1 7.7 doubled-wall pairs either way, exp2 3.3 against 5.0
-    # but with less straight corridors (axis share 0.27 against 0.44).
+    # (six neighbouring settings): exp2 0 doubled-wall pairs either way, axis share 0.58
+    # against 0.49, but exp1 1.3 pairs against 0.67 and axis share 0.43 against 0.52.
     deskew: false

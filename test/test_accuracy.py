@@ -190,12 +190,29 @@ def test_mines_exp2_map_and_final_map_pass(bags_dir: Path, mines_exp2_run):
     extents = np.asarray(filt.extents).reshape(-1, 2)
     pairs = doubled_wall_pairs(lines, extents)
     share = axis_aligned_share(lines, extents)
-    # Achieved: 113 landmarks, 5 pairs, final-map ratio 1.17, and 0.46 of the length of walls
-    # over 1 m within 3° of the building's axes (0.37 before the scan time offset, 0.21-0.27 in
-    # runs whose corridors came out turned); bounds × 1.25 and / 1.2.
-    assert len(lines) <= 141, len(lines)
-    assert pairs <= 6, pairs
-    assert share >= 0.38, share
+    # Achieved: 63 landmarks, 0 pairs, final-map ratio 1.14, and 0.55 of the length of walls
+    # over 1 m within 3° of the building's axes (with the Radish file's line-noise floor: 113
+    # landmarks, 5 pairs, 0.46; 0.21-0.27 in runs whose corridors came out turned); bounds
+    # × 1.25 and / 1.2, and at most one pair.
+    assert len(lines) <= 79, len(lines)
+    assert pairs <= 1, pairs
+    assert share >= 0.45, share
+
+
+def test_mines_exp2_updates_are_consistent(mines_exp2_run):
+    """
+    config/mines.yaml's line-noise floor makes the updates' NIS average its degrees of freedom.
+
+    The NIS of a consistent filter averages its dof (χ² mean); an observation noise too small
+    for the lines of these furnished rooms shows as a larger mean, the filter trusting each
+    line too much.
+    """
+    _, _, _, results = mines_exp2_run
+    nis = sum(result.report.nis for result in results)
+    dof = sum(result.report.dof for result in results)
+    assert dof > 2000, dof
+    # Achieved: 0.98 (1.71 with the 0.01 rad / 0.03 m floor of config/radish.yaml).
+    assert 0.8 <= nis / dof <= 1.2, nis / dof
 
 
 def turn_angle_bias(config, pipeline, results, min_rate: float = 0.6) -> float:
@@ -241,6 +258,6 @@ def test_mines_scan_time_offset_removes_most_of_the_turn_bias(project_root: Path
     config0, _, pipeline0, results0 = _mines_exp2(project_root, bags_dir, scan_time_offset=0.0)
     biased = turn_angle_bias(config0, pipeline0, results0)
     corrected = turn_angle_bias(config, pipeline, results)
-    # Achieved: 1.39° at offset 0, 0.63° with mines.yaml's -0.067 s (ratio 0.45).
+    # Achieved: 6.1° at offset 0, 0.36° with mines.yaml's -0.067 s (ratio 0.06).
     assert biased > np.radians(1.0), np.degrees(biased)
     assert abs(corrected) < 0.6 * biased, (np.degrees(corrected), np.degrees(biased))
