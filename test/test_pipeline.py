@@ -139,8 +139,8 @@ def test_small_stamp_regression_is_processed_at_the_newest_time():
 
 @pytest.mark.parametrize('source', ['odom', 'joint_states'])
 @pytest.mark.parametrize('offset', [-0.001, -0.01])
-def test_stamps_going_back_with_a_scan_time_offset_keep_the_dead_reckoning_going(source,
-                                                                                offset):
+def test_stamps_going_back_with_a_scan_time_offset_keep_the_dead_reckoning_going(
+        source, offset):
     """
     Control whose stamps were clamped belongs to the scan after it, even one taken earlier.
 
