@@ -122,6 +122,41 @@ def doubled_wall_pairs(lines: np.ndarray, extents: np.ndarray) -> int:
     return count
 
 
+def walls_mapped_twice(lines: np.ndarray, extents: np.ndarray, ids: np.ndarray,
+                       seen_in: dict[int, set[int]], *, max_angle_deg: float = 15.0,
+                       min_together: int = 3) -> int:
+    """
+    Count landmark pairs that are one wall mapped twice, not two surfaces seen together.
+
+    Pairs facing the same way within max_angle_deg whose segments overlap by more than 0.2 m
+    and come within 0.5 m of each other there, apart by more than 5 cm somewhere or crossing
+    (a fan of one wall drawn at several headings), and that fewer than min_together scans
+    matched together: two lines one scan sees at once are two surfaces (a wall and a cabinet
+    in front of it). ``ids`` (m,) are the landmark ids of the (m, 2) lines and extents, and
+    ``seen_in`` maps a landmark id to the scans that matched it.
+    """
+    normal = np.column_stack([np.cos(lines[:, 0]), np.sin(lines[:, 0])])
+    along = np.column_stack([-normal[:, 1], normal[:, 0]])
+    ends = (lines[:, 1, None, None] * normal[:, None, :]
+            + extents[:, :, None] * along[:, None, :])            # (m, 2 ends, 2) map frame
+    count = 0
+    for a in range(len(lines)):
+        for b in range(a + 1, len(lines)):
+            if abs(wrap_angle(lines[b, 0] - lines[a, 0])) >= np.radians(max_angle_deg):
+                continue
+            t = ends[b] @ along[a]
+            lo, hi = max(extents[a, 0], t.min()), min(extents[a, 1], t.max())
+            if hi - lo <= 0.2:
+                continue
+            dist = ends[b] @ normal[a] - lines[a, 1]
+            at = np.interp([lo, hi], np.sort(t), dist[np.argsort(t)])
+            crossing = np.sign(at[0]) != np.sign(at[1])
+            if crossing or (np.abs(at).min() < 0.5 and np.abs(at).max() > 0.05):
+                together = seen_in.get(int(ids[a]), set()) & seen_in.get(int(ids[b]), set())
+                count += len(together) < min_together
+    return count
+
+
 def axis_aligned_share(lines: np.ndarray, extents: np.ndarray, *, min_length: float = 1.0,
                        tolerance_deg: float = 3.0) -> float:
     """
@@ -180,7 +215,7 @@ def test_mines_exp2_map_and_final_map_pass(bags_dir: Path, mines_exp2_run):
     dropped below REFINE_MIN_MATCHED_RATIO), the map size, the doubled-wall count and how much
     of the walls lie along the building's two right-angled axes.
     """
-    config, run, pipeline, _ = mines_exp2_run
+    config, run, pipeline, results = mines_exp2_run
     final = replay.refine_in_process(bags_dir / 'mines_exp2', config,
                                      pipeline.filter.to_map_dict())
     ratio = final.associations['matched'] / run.associations['matched']
@@ -197,6 +232,14 @@ def test_mines_exp2_map_and_final_map_pass(bags_dir: Path, mines_exp2_run):
     assert len(lines) <= 79, len(lines)
     assert pairs <= 1, pairs
     assert share >= 0.45, share
+    # Near-parallel pairs never matched together (a fan of one wall counts too): achieved 2,
+    # against 32 with the Radish file's line-noise floor.
+    seen_in: dict[int, set[int]] = {}
+    for result in results:
+        for _, landmark in result.report.matched:
+            seen_in.setdefault(landmark, set()).add(result.report.scan_index)
+    twice = walls_mapped_twice(lines, extents, np.asarray(filt.landmark_ids), seen_in)
+    assert twice <= 3, twice
 
 
 def test_mines_exp2_updates_are_consistent(mines_exp2_run):
