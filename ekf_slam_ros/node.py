@@ -207,6 +207,7 @@ class EkfSlamNode(Node):
         self._step_ms: deque[float] = deque(maxlen=50)
         self._step_window: deque[float] = deque(maxlen=STEP_PERCENTILE_WINDOW)
         self._totals: Counter[str] = Counter()
+        self._nis_sum = 0.0                 # joint NIS of the updates, summed
         self._warned_tf = False
         self._control_used_seen = 0
         self._last_control_wall: float | None = None
@@ -492,6 +493,8 @@ class EkfSlamNode(Node):
         self._totals['dropped_ambiguous'] += len(report.dropped_ambiguous)
         self._totals['rejected_extent'] += int(report.rejected_extent)
         self._totals['candidates_expired'] += int(report.candidates_expired)
+        self._nis_sum += float(report.nis)
+        self._totals['nis_dof'] += int(report.dof)
 
     # -- outputs -----------------------------------------------------------------------------
 
@@ -610,6 +613,10 @@ class EkfSlamNode(Node):
             'dropped ambiguous (total)': self._totals['dropped_ambiguous'],
             'rejected by extent (total)': self._totals['rejected_extent'],
             'candidates expired (total)': self._totals['candidates_expired'],
+            # A consistent filter's NIS averages its degrees of freedom: well above 1, the
+            # filter trusts its lines (or its odometry) more than they deserve.
+            'NIS per dof (total)': (self._nis_sum / self._totals['nis_dof']
+                                    if self._totals['nis_dof'] else 0.0),
             'input problems (total)': sum(problems.values()),
             'control samples used': self.pipeline.control_samples_used,
             'scans deskewed': self.pipeline.scans_deskewed,

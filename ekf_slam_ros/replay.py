@@ -334,6 +334,8 @@ class ReplayRun:
     scans_skipped: Counter = field(default_factory=Counter)
     warnings: Counter = field(default_factory=Counter)
     associations: Counter = field(default_factory=Counter)
+    nis_sum: float = 0.0
+    nis_dof: int = 0
     errors: list[str] = field(default_factory=list)
     first_record_ns: int | None = None
     last_record_ns: int | None = None
@@ -1091,6 +1093,8 @@ def _record(run: ReplayRun, result: Any, pipeline: Any, output: OutputBag | None
     run.step_ms.append(float(result.step_ms))
     run.extract_ms.append(float(result.extract_ms))
     run.associations.update(_association_counts(result.report))
+    run.nis_sum += float(result.report.nis)
+    run.nis_dof += int(result.report.dof)
     if output is not None and not output.broken:
         try:
             output.add_scan(result, pipeline.filter, record_ns)
@@ -1489,6 +1493,13 @@ def _finish_dds_run(run: ReplayRun, latest: Mapping[str, Any],
         'rejected_extent': number('rejected by extent (total)'),
         'candidates_expired': number('candidates expired (total)')})
     run.candidates_expired = number('candidates expired (total)')
+    try:
+        nis_per_dof = float(diagnostics.get('NIS per dof (total)', 'nan'))
+    except ValueError:
+        nis_per_dof = math.nan
+    if math.isfinite(nis_per_dof) and run.associations['matched']:
+        # Over DDS only the ratio is known: it is carried as a sum over one degree of freedom.
+        run.nis_sum, run.nis_dof = nis_per_dof, 1
     for key in diagnostics:
         if key.startswith('skipped: '):
             run.scans_skipped[key[len('skipped: '):]] += number(key)
@@ -1665,6 +1676,8 @@ def build_report(run: ReplayRun, scores: Mapping[str, Any], *,
         # Over DDS only what the node's diagnostics tell is known; the rest is null.
         'associations': {key: (int(run.associations[key]) if key in run.associations else None)
                          for key in ASSOCIATION_KEYS},
+        # The updates' joint NIS over their degrees of freedom: 1 for a consistent filter.
+        'nis_per_dof': round(run.nis_sum / run.nis_dof, 4) if run.nis_dof else None,
         'control_samples_used': run.control_used if run.mode == 'in_process' else None,
         'scans_deskewed': run.deskewed[0] if run.mode == 'in_process' else None,
         'scans_not_deskewed': run.deskewed[1] if run.mode == 'in_process' else None,
@@ -1812,6 +1825,8 @@ def summary_text(report: Mapping[str, Any]) -> str:
     step = report.get('step_ms', {})
     if step.get('p50') is not None:
         parts.append(f'step {step["p50"]:.2f} ms median, {step["p99"]:.2f} ms p99')
+    if report.get('nis_per_dof') is not None:
+        parts.append(f'NIS per dof {report["nis_per_dof"]:.2f}')
     final = 'final-map ' if report.get('trajectory') == 'final_map' else ''
     if report.get('ate_m') is not None:
         odo = report.get('ate_odometry_m')

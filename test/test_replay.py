@@ -37,7 +37,7 @@ SIM_PARAMS = ['-p', f'wheel_separation:={sim.RobotConfig().wheel_separation}',
 JOINTS = ('wheel_left_joint', 'wheel_right_joint')
 REPORT_KEYS = {'scans_processed', 'scans_skipped', 'data_duration_s', 'wall_s',
                'realtime_factor', 'step_ms', 'extract_ms', 'landmarks', 'candidates_expired',
-               'associations', 'warnings', 'errors'}
+               'associations', 'nis_per_dof', 'warnings', 'errors'}
 PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
 
 
@@ -128,6 +128,24 @@ def sim_replay(tmp_path_factory, sim_bag) -> tuple[Path, int]:
 
 def _report(out: Path) -> dict:
     return json.loads((out / 'report.json').read_text())
+
+
+def test_report_gives_the_updates_nis_per_dof(sim_bag, sim_replay):
+    """report.json's nis_per_dof is the SLAM pass's joint NIS over its degrees of freedom."""
+    from ekf_slam_ros import params, replay
+    out, code = sim_replay
+    assert code == 0
+    values = replay.load_values(None, {'wheel_separation': sim.RobotConfig().wheel_separation,
+                                       'wheel_radius': sim.RobotConfig().wheel_radius})
+    reports = []
+    replay.replay_in_process(sim_bag, params.build_config(values), progress=False, loud=False,
+                             on_result=lambda result: reports.append(result.report))
+    dof = sum(report.dof for report in reports)
+    assert dof > 100
+    expected = sum(report.nis for report in reports) / dof
+    assert _report(out)['nis_per_dof'] == pytest.approx(expected, abs=1e-4)
+    # The simulated noise is what the filter assumes: the ratio is near 1.
+    assert 0.5 < expected < 1.5, expected
 
 
 def _tum_rows(path: Path) -> list[list[str]]:
@@ -1011,6 +1029,8 @@ def test_over_dds(tmp_path):
     np.testing.assert_allclose(read_tum(out / 'odometry.tum').poses[i],
                                read_tum(ref / 'odometry.tum').poses[j], atol=1e-9)
     assert (out / 'map.yaml').is_file() and report['landmarks'] > 0
+    # The node's diagnostics carry the same consistency figure.
+    assert report['nis_per_dof'] == pytest.approx(_report(ref)['nis_per_dof'], rel=0.1)
 
 
 @pytest.mark.ros
