@@ -267,8 +267,7 @@ class _ControlTrack:
         while self.samples and self.samples[0][0] <= stamp:
             out.append(self.samples.popleft())
         # The samples still waiting moved forward by the popped ones (the head is pushed back).
-        self.unordered = max(0, self.unordered - len(out) + 1) if self.unordered > len(out) \
-            else 0
+        self.unordered = self.unordered - len(out) + 1 if self.unordered > len(out) else 0
         if self.samples and out[-1][0] < stamp:
             t0, v0 = out[-1]
             t1, v1 = self.samples[0]
