@@ -93,6 +93,15 @@ def test_intel_cut_local_and_loop_closing_relations_within_bounds(
     assert score.rotation_errors_deg[long].mean() <= long_bounds[1]
 
 
+def _segment_frames(lines: np.ndarray, extents: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return unit normals (m, 2), directions (−sin α, cos α) (m, 2) and ends (m, 2, 2) m."""
+    normal = np.column_stack([np.cos(lines[:, 0]), np.sin(lines[:, 0])])
+    along = np.column_stack([-normal[:, 1], normal[:, 0]])
+    ends = lines[:, 1, None, None] * normal[:, None, :] + extents[:, :, None] * along[:, None, :]
+    return normal, along, ends
+
+
 def doubled_wall_pairs(lines: np.ndarray, extents: np.ndarray) -> int:
     """
     Count landmark pairs that look like one wall mapped twice.
@@ -101,10 +110,7 @@ def doubled_wall_pairs(lines: np.ndarray, extents: np.ndarray) -> int:
     5-30 cm apart there (measured where the segments are: the map-frame ends of b projected on
     a), from (m, 2) lines [α rad, r m] and (m, 2) extents along (−sin α, cos α).
     """
-    normal = np.column_stack([np.cos(lines[:, 0]), np.sin(lines[:, 0])])
-    along = np.column_stack([-normal[:, 1], normal[:, 0]])
-    ends = (lines[:, 1, None, None] * normal[:, None, :]
-            + extents[:, :, None] * along[:, None, :])            # (m, 2 ends, 2) map frame
+    normal, along, ends = _segment_frames(lines, extents)
     count = 0
     for a in range(len(lines)):
         for b in range(len(lines)):
@@ -135,10 +141,7 @@ def walls_mapped_twice(lines: np.ndarray, extents: np.ndarray, ids: np.ndarray,
     in front of it). ``ids`` (m,) are the landmark ids of the (m, 2) lines and extents, and
     ``seen_in`` maps a landmark id to the scans that matched it.
     """
-    normal = np.column_stack([np.cos(lines[:, 0]), np.sin(lines[:, 0])])
-    along = np.column_stack([-normal[:, 1], normal[:, 0]])
-    ends = (lines[:, 1, None, None] * normal[:, None, :]
-            + extents[:, :, None] * along[:, None, :])            # (m, 2 ends, 2) map frame
+    normal, along, ends = _segment_frames(lines, extents)
     count = 0
     for a in range(len(lines)):
         for b in range(a + 1, len(lines)):
