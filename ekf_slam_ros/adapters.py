@@ -29,6 +29,7 @@ from __future__ import annotations
 import array
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 import math
 import struct
 from typing import Any
@@ -485,18 +486,40 @@ def _cdr_string(data: bytearray, text: str) -> None:
     data.append(0)
 
 
-def _cdr_doubles(data: bytearray, values: np.ndarray) -> None:
-    """Append float64 values, 8-aligned (offsets count from after the encapsulation header)."""
+@lru_cache(maxsize=64)
+def _frames_block(*frames: str) -> bytes:
+    """
+    Return the CDR bytes after the stamp: frame strings, then padding to the 8-aligned doubles.
+
+    They depend only on the strings (the stamp has a fixed size), so they are built once.
+    """
+    data = bytearray(_CDR_HEADER + bytes(_STAMP.size))
+    for frame in frames:
+        _cdr_string(data, frame)
     data.extend(b'\x00' * (-(len(data) - 4) % 8))
-    data.extend(np.ascontiguousarray(values, dtype='<f8').tobytes())
+    return bytes(data[len(_CDR_HEADER) + _STAMP.size:])
 
 
-def _pose_doubles(pose: Any, cov3: Any) -> np.ndarray:
+_POSE_DOUBLES = struct.Struct('<43d')
+_ODOMETRY_DOUBLES = struct.Struct('<85d')
+_NO_TWIST = [0.0] * 42
+
+
+def _cov6_list(cov3: Any) -> list[float]:
+    """(36,) row-major 6 × 6 of geometry_msgs with a (3, 3) [x, y, θ] covariance embedded."""
+    c = np.asarray(cov3, dtype=float).reshape(9).tolist()
+    zero6 = [0.0] * 6
+    return [c[0], c[1], 0.0, 0.0, 0.0, c[2],
+            c[3], c[4], 0.0, 0.0, 0.0, c[5],
+            *zero6, *zero6, *zero6,
+            c[6], c[7], 0.0, 0.0, 0.0, c[8]]
+
+
+def _pose_values(pose: Any, cov3: Any) -> list[float]:
     """(43,) geometry_msgs PoseWithCovariance: position, quaternion, 6 × 6 covariance."""
-    pose = np.asarray(pose, dtype=float)
-    half = 0.5 * float(pose[2])
-    head = np.array([pose[0], pose[1], 0.0, 0.0, 0.0, math.sin(half), math.cos(half)])
-    return np.concatenate([head, _cov6(cov3)])
+    x, y, yaw = np.asarray(pose, dtype=float).reshape(3).tolist()
+    half = 0.5 * yaw
+    return [x, y, 0.0, 0.0, 0.0, math.sin(half), math.cos(half), *_cov6_list(cov3)]
 
 
 def pose_cdr(result: Any, frame: str) -> bytes:
@@ -517,11 +540,8 @@ def pose_cdr(result: Any, frame: str) -> bytes:
         :func:`pose_msg` ``(result, frame)``.
 
     """
-    data = bytearray(_CDR_HEADER)
-    data.extend(_STAMP.pack(*sec_to_stamp(result.stamp)))
-    _cdr_string(data, frame)
-    _cdr_doubles(data, _pose_doubles(result.pose, result.pose_cov))
-    return bytes(data)
+    return b''.join((_CDR_HEADER, _STAMP.pack(*sec_to_stamp(result.stamp)), _frames_block(frame),
+                     _POSE_DOUBLES.pack(*_pose_values(result.pose, result.pose_cov))))
 
 
 def odometry_cdr(result: Any, frame: str, child: str, *,
@@ -548,18 +568,15 @@ def odometry_cdr(result: Any, frame: str, child: str, *,
         arguments.
 
     """
-    data = bytearray(_CDR_HEADER)
-    data.extend(_STAMP.pack(*sec_to_stamp(result.stamp)))
-    _cdr_string(data, frame)
-    _cdr_string(data, child)
-    moving = np.zeros(42)
+    moving = _NO_TWIST
     if twist is not None:
-        twist = np.asarray(twist, dtype=float).reshape(3)
-        moving[[0, 1, 5]] = twist
-        if twist_cov is not None:
-            moving[6:] = _cov6(twist_cov)
-    _cdr_doubles(data, np.concatenate([_pose_doubles(result.pose, result.pose_cov), moving]))
-    return bytes(data)
+        vx, vy, wz = np.asarray(twist, dtype=float).reshape(3).tolist()
+        moving = [vx, vy, 0.0, 0.0, 0.0, wz, *(_NO_TWIST[6:] if twist_cov is None
+                                               else _cov6_list(twist_cov))]
+    return b''.join((_CDR_HEADER, _STAMP.pack(*sec_to_stamp(result.stamp)),
+                     _frames_block(frame, child),
+                     _ODOMETRY_DOUBLES.pack(*_pose_values(result.pose, result.pose_cov),
+                                            *moving)))
 
 
 def scan_twist(previous: Any, result: Any, wheel_separation: float, k: float

@@ -382,6 +382,8 @@ def _finite_or_raise(name: str, arr: np.ndarray) -> None:
         raise ValueError(f'{name}[{index}] must be finite, got {arr[tuple(bad)]!r}')
 
 
+_TWO_PI = 2.0 * math.pi
+
 FULL_DUPLICATE_CHECK_PERIOD = 50
 """Every this many scans the duplicate test runs over the whole map, not only the matched."""
 
@@ -392,28 +394,13 @@ MAX_LINE_DISTANCE = 1e6
 """Largest accepted |r| and segment-end coordinate (m) of an observed line: no laser sees
 farther, and the squares of larger values overflow in the gate."""
 
+_FAST_BOUND = min(MAX_LINE_VARIANCE, MAX_LINE_DISTANCE)
+"""Lines whose every entry is within this bound pass the magnitude checks without detail."""
 
-def _validate_lines(lines: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """
-    Check one scan's lines and return (z (k,2), R (k,2,2), endpoints (k,2,2), n_points (k,)).
 
-    A line given with r < 0 is normalised to (α + π, −r) with its α/r covariance negated.
-    """
-    try:
-        alpha = np.array(lines.alpha, dtype=float).reshape(-1)
-        r = np.array(lines.r, dtype=float).reshape(-1)
-        cov = np.array(lines.cov, dtype=float)
-        endpoints = np.array(lines.endpoints, dtype=float)
-        n_points = getattr(lines, 'n_points', None)
-        n_points = np.full(alpha.shape, np.inf) if n_points is None else np.array(
-            n_points, dtype=float).reshape(-1)
-    except (AttributeError, TypeError, ValueError) as err:
-        raise ValueError(f'lines must provide numeric alpha, r, cov, endpoints: {err}') from err
-    k = alpha.shape[0]
-    for name, arr, shape in (('r', r, (k,)), ('cov', cov, (k, 2, 2)),
-                             ('endpoints', endpoints, (k, 2, 2)), ('n_points', n_points, (k,))):
-        if arr.shape != shape:
-            raise ValueError(f'lines.{name} must have shape {shape}, got {arr.shape}')
+def _check_lines(alpha: np.ndarray, r: np.ndarray, cov: np.ndarray, endpoints: np.ndarray,
+                 n_points: np.ndarray) -> None:
+    """Raise ValueError naming the first bad entry of one scan's lines (see _validate_lines)."""
     if not np.isfinite(np.concatenate((alpha, r, cov.reshape(-1), endpoints.reshape(-1)))).all():
         for name, arr in (('alpha', alpha), ('r', r), ('cov', cov), ('endpoints', endpoints)):
             _finite_or_raise(f'lines.{name}', arr)
@@ -447,13 +434,49 @@ def _validate_lines(lines: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
         i = int(np.flatnonzero(bad)[0])
         raise ValueError(f'lines.cov[{i}] must be symmetric positive definite, got '
                          f'{cov[i].tolist()!r}')
+
+
+def _validate_lines(lines: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """
+    Check one scan's lines and return (z (k,2), R (k,2,2), endpoints (k,2,2), n_points (k,)).
+
+    A line given with r < 0 is normalised to (α + π, −r) with its α/r covariance negated.
+    """
+    try:
+        alpha = np.array(lines.alpha, dtype=float).reshape(-1)
+        r = np.array(lines.r, dtype=float).reshape(-1)
+        cov = np.array(lines.cov, dtype=float)
+        endpoints = np.array(lines.endpoints, dtype=float)
+        n_points = getattr(lines, 'n_points', None)
+        n_points = np.full(alpha.shape, np.inf) if n_points is None else np.array(
+            n_points, dtype=float).reshape(-1)
+    except (AttributeError, TypeError, ValueError) as err:
+        raise ValueError(f'lines must provide numeric alpha, r, cov, endpoints: {err}') from err
+    k = alpha.shape[0]
+    for name, arr, shape in (('r', r, (k,)), ('cov', cov, (k, 2, 2)),
+                             ('endpoints', endpoints, (k, 2, 2)), ('n_points', n_points, (k,))):
+        if arr.shape != shape:
+            raise ValueError(f'lines.{name} must have shape {shape}, got {arr.shape}')
+    c00 = cov[:, 0, 0]
+    c11 = cov[:, 1, 1]
+    asym = np.abs(cov[:, 0, 1] - cov[:, 1, 0])
+    # One pass for what every good line passes (finite and within both bounds, n_points ≥ 0,
+    # symmetric positive definite covariance); the checks one by one, which say what is
+    # wrong, only when it fails.
+    if not (k and np.abs(np.concatenate((alpha, r, cov.reshape(-1), endpoints.reshape(-1)))
+                         ).max() <= _FAST_BOUND
+            and np.concatenate((c00, c11, c00 * c11 - cov[:, 0, 1] * cov[:, 1, 0])).min() > 0.0
+            and np.concatenate((n_points, 1e-9 * np.sqrt(c00 * c11) + 1e-300 - asym)
+                               ).min() >= 0.0):
+        _check_lines(alpha, r, cov, endpoints, n_points)
     flip = r < 0.0
     if flip.any():
         alpha = np.where(flip, alpha + np.pi, alpha)
         r = np.abs(r)
         cov[flip, 0, 1] *= -1.0
         cov[flip, 1, 0] *= -1.0
-    cov = 0.5 * (cov + cov.transpose(0, 2, 1))
+    if asym.any():
+        cov = 0.5 * (cov + cov.transpose(0, 2, 1))
     z = np.empty((k, 2))
     if k:
         z[:, 0] = wrap_angle(alpha)
@@ -508,15 +531,21 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
     if k < 2:
         return z, R, endpoints, n_points, groups
     alive = np.ones(k, dtype=bool)
+    idx = np.arange(k)
     copied = False
+    slack = gate * (1.0 + 1e-9)
     while True:
-        idx = np.flatnonzero(alive)
-        d = z[idx, None, :] - z[None, idx, :]
-        d[..., 0] = wrap_angle(d[..., 0])
-        # Necessary for the χ² gate (d² ≥ d_α² / S_αα for a positive definite S): checked
-        # first, it usually leaves no pair and the geometry is not needed.
+        z_a = z[idx, 0]
+        z_r = z[idx, 1]
+        d_a = wrap_angle(z_a[:, None] - z_a[None, :])
+        d_r = z_r[:, None] - z_r[None, :]
+        # Necessary for the χ² gate (d² ≥ d_α² / S_αα and d² ≥ d_r² / S_rr for a positive
+        # definite S, with a relative slack for the rounding): checked first, they usually
+        # leave no pair and the geometry is not needed.
         r_aa = R[idx, 0, 0]
-        near = (d[..., 0] ** 2 <= gate * (r_aa[:, None] + r_aa[None, :]))
+        r_rr = R[idx, 1, 1]
+        near = ((d_a * d_a <= slack * (r_aa[:, None] + r_aa[None, :]))
+                & (d_r * d_r <= slack * (r_rr[:, None] + r_rr[None, :])))
         np.fill_diagonal(near, False)
         uu, vv = np.nonzero(near)
         if uu.size == 0:
@@ -528,7 +557,7 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
         t_v = np.einsum('pek,pk->pe', endpoints[idx[vv]], direction)
         t_u = np.einsum('pek,pk->pe', endpoints[idx[uu]], direction)
         apart = np.maximum(t_v.min(axis=1) - t_u.max(axis=1), t_u.min(axis=1) - t_v.max(axis=1))
-        d_near = d[uu, vv]
+        d_near = np.column_stack((d_a[uu, vv], d_r[uu, vv]))
         keep = (np.abs(d_near[:, 0]) < 0.5 * np.pi) & (apart <= gap)
         if not keep.any():
             break
@@ -566,6 +595,7 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
         n_points[i] = n_points[i] + n_points[j]
         groups[i] = groups[i] + groups[j]
         alive[j] = False
+        idx = np.flatnonzero(alive)
     if not copied:
         return z, R, endpoints, n_points, groups
     keep = np.flatnonzero(alive)
@@ -945,11 +975,11 @@ class EkfSlam:
         matched = [(o, int(self._ids[j])) for i, j in matches for o in groups[i]]
         merged: list[tuple[int, int]] = []
         if mapping:
-            touched = [j for _, j in matched]
+            touched = matches[:, 1].tolist()
             if self._scan % FULL_DUPLICATE_CHECK_PERIOD == FULL_DUPLICATE_CHECK_PERIOD - 1:
                 # Now and then every landmark: two walls a later loop closure brought together
                 # are not necessarily seen again.
-                touched = self._ids[:self._m].tolist()
+                touched = list(range(self._m))
             merged = self._merge_duplicates(touched)
 
         counts = {'added': 0, 'confirmed': 0, 'expired': 0, 'reobserved': 0}
@@ -1115,10 +1145,11 @@ class EkfSlam:
         self._ext[lm, 0] = np.minimum(self._ext[lm, 0], t.min(axis=1))
         self._ext[lm, 1] = np.maximum(self._ext[lm, 1], t.max(axis=1))
 
-    def _merge_duplicates(self, touched_ids: list[int]) -> list[tuple[int, int]]:
+    def _merge_duplicates(self, touched: list[int]) -> list[tuple[int, int]]:
         """
         Fuse landmarks that turned out to be one line; returns (kept id, removed id) pairs.
 
+        ``touched``: the state indices (0..m−1) of the landmarks to compare with all others.
         Two landmarks are one line when their difference m_a − m_b is inside the χ²₂ gate
         (with the full covariance, cross terms included) and their extents overlap or lie
         within ``extent_gap``. That happens when two parts of a wall were first seen apart
@@ -1133,31 +1164,42 @@ class EkfSlam:
         cfg = self._config
         gate = chi2_threshold(self._config.gate_confidence, 2)
         gap = self._config.extent_gap
+        physical_test = cfg.duplicate_alpha > 0.0 and cfg.duplicate_r > 0.0
         p = POSE_DIM
-        pending = set(touched_ids)
+        pending = set(touched)
         while pending and self._m >= 2:
             m = self._m
             ids = self._ids[:m]
-            wanted = np.fromiter(pending, dtype=np.int64, count=len(pending))
-            rows = np.flatnonzero((ids[:, None] == wanted[None, :]).any(axis=1))
-            if rows.size == 0:
-                break
+            rows = np.array(sorted(pending), dtype=np.intp)
             lines = self._xbuf[p:p + 2 * m].reshape(m, 2)
             ext = self._ext[:m]
-            # Cheap vectorised screen: extents within the gap, and each of α, r within the gate
-            # of var(d) ≤ (σ_a + σ_b)², a bound for any correlation. The extent test first:
-            # it leaves few pairs, and the bound is evaluated on those alone.
-            near = ((ext[None, :, 1] >= ext[rows, None, 0] - gap)
-                    & (ext[None, :, 0] <= ext[rows, None, 1] + gap))
+            sd = np.sqrt(np.maximum(np.diagonal(self._P)[p:p + 2 * m], 0.0)).reshape(m, 2)
+            # Cheap vectorised screen on the angle alone, |Δα| within the gate of
+            # var(d_α) ≤ (σ_a + σ_b)² (a bound for any correlation) or within duplicate_alpha,
+            # with a relative slack for the rounding: it leaves few pairs, on which the tests
+            # below are made exactly.
+            d_alpha = np.abs(lines[None, :, 0] - lines[rows, None, 0])             # (w, m)
+            np.minimum(d_alpha, _TWO_PI - d_alpha, out=d_alpha)                    # |wrapped|
+            limit = sd[None, :, 0] + sd[rows, None, 0]
+            limit *= limit
+            limit *= gate * (1.0 + 1e-9)
+            near = d_alpha * d_alpha <= limit
+            if physical_test:
+                near |= d_alpha <= cfg.duplicate_alpha * (1.0 + 1e-9)
             near[np.arange(rows.size), rows] = False
             pair_i, pair_b = np.nonzero(near)
+            if pair_i.size == 0:
+                break
             pair_a = rows[pair_i]
+            # The extents within the gap, then the tests the screen approximated.
+            near = ((ext[pair_b, 1] >= ext[pair_a, 0] - gap)
+                    & (ext[pair_b, 0] <= ext[pair_a, 1] + gap))
+            pair_a, pair_b = pair_a[near], pair_b[near]
             d_alpha = wrap_angle(lines[pair_b, 0] - lines[pair_a, 0])
             d_r = lines[pair_b, 1] - lines[pair_a, 1]
-            sd = np.sqrt(np.maximum(np.diagonal(self._P)[p:p + 2 * m], 0.0)).reshape(m, 2)
             bound = (sd[pair_b] + sd[pair_a]) ** 2 * gate
             inside = (d_alpha ** 2 <= bound[:, 0]) & (d_r ** 2 <= bound[:, 1])
-            if cfg.duplicate_alpha > 0.0 and cfg.duplicate_r > 0.0:
+            if physical_test:
                 overlap = (np.minimum(ext[pair_a, 1], ext[pair_b, 1])
                            - np.maximum(ext[pair_a, 0], ext[pair_b, 0]))
                 physical = ((np.abs(d_alpha) <= cfg.duplicate_alpha)
@@ -1187,9 +1229,10 @@ class EkfSlam:
                 if not self._fuse(keep, drop):
                     continue
                 merged.append((keep_id, drop_id))
-                pending.discard(drop_id)
-                # The kept landmark moved and grew: compare it with the others again.
-                pending.add(keep_id)
+                # Landmark ``drop`` is gone and the ones after it moved up by one; the kept
+                # landmark moved and grew: compare it with the others again.
+                pending = {i - (i > drop) for i in pending if i != drop}
+                pending.add(keep - (keep > drop))
                 fused = True
                 break           # indices changed: screen again
             if not fused:

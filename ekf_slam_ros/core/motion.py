@@ -224,9 +224,22 @@ def twist_between(pose_a: np.ndarray, pose_b: np.ndarray, dt: float, wheel_separ
     """
     delta = relative_pose(pose_a, pose_b)
     ds_l, ds_r = wheel_travel_from_pose_delta(delta, wheel_separation)
-    _, F_u = motion_jacobians(np.zeros(3), ds_l, ds_r, wheel_separation)
-    cov = F_u @ motion_noise(ds_l, ds_r, k) @ F_u.T / (dt * dt)
-    cov = 0.5 * (cov + cov.T)
+    # F_u Q F_uᵀ of motion_jacobians at heading 0 and motion_noise, entry by entry: this runs
+    # at every scan, where 3 × 3 numpy products cost more than the arithmetic.
+    b = wheel_separation
+    ds = 0.5 * (ds_l + ds_r)
+    heading = 0.5 * (ds_r - ds_l) / b
+    c, s = math.cos(heading), math.sin(heading)
+    f = ds / (2.0 * b)
+    columns = ((0.5 * c + f * s, 0.5 * s - f * c, -1.0 / b),       # ∂/∂Δs_l
+               (0.5 * c - f * s, 0.5 * s + f * c, 1.0 / b))        # ∂/∂Δs_r
+    q = (k * abs(ds_l), k * abs(ds_r))
+    scale = 1.0 / (dt * dt)
+    cov = np.empty((3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            cov[i, j] = cov[j, i] = scale * (columns[0][i] * q[0] * columns[0][j]
+                                             + columns[1][i] * q[1] * columns[1][j])
     return delta / dt, cov
 
 
