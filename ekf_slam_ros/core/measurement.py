@@ -106,12 +106,15 @@ def predict_observations(laser: tuple[float, float, float, float, float], landma
     """
     xs, ys, _, _, heading = laser
     alpha = landmarks[:, 0] - heading
-    r = landmarks[:, 1] - xs * cos_a - ys * sin_a
+    z_hat = np.empty((landmarks.shape[0], 2))
+    r = z_hat[:, 1]
+    np.subtract(landmarks[:, 1], xs * cos_a, out=r)
+    r -= ys * sin_a
     flip = r < 0.0
-    if np.any(flip):
-        alpha = np.where(flip, alpha + np.pi, alpha)
-        r = np.abs(r)
-    z_hat = np.column_stack([wrap_angle(alpha), r]) if landmarks.shape[0] else np.zeros((0, 2))
+    if flip.any():
+        alpha[flip] += np.pi
+        np.abs(r, out=r)
+    z_hat[:, 0] = wrap_angle(alpha)
     return z_hat, flip
 
 
@@ -143,15 +146,16 @@ def line_jacobians(laser: tuple[float, float, float, float, float], cos_a: np.nd
     H_pose = np.zeros((n, 2, 3))
     H_landmark = np.zeros((n, 2, 2))
     H_pose[:, 0, 2] = -1.0
-    H_pose[:, 1, 0] = -cos_a
-    H_pose[:, 1, 1] = -sin_a
-    H_pose[:, 1, 2] = -(dxs * cos_a + dys * sin_a)
     H_landmark[:, 0, 0] = 1.0
-    H_landmark[:, 1, 0] = xs * sin_a - ys * cos_a
-    H_landmark[:, 1, 1] = 1.0
-    if np.any(flip):
-        H_pose[flip, 1, :] *= -1.0
-        H_landmark[flip, 1, :] *= -1.0
+    # The r-rows, with the sign of the side the line is seen from.
+    sign = np.where(flip, 1.0, -1.0)                       # −1 on the usual side
+    r_pose = H_pose[:, 1, :]
+    np.multiply(cos_a, sign, out=r_pose[:, 0])
+    np.multiply(sin_a, sign, out=r_pose[:, 1])
+    np.multiply(dxs * cos_a + dys * sin_a, sign, out=r_pose[:, 2])
+    r_landmark = H_landmark[:, 1, :]
+    np.negative(sign, out=r_landmark[:, 1])
+    np.multiply(xs * sin_a - ys * cos_a, r_landmark[:, 1], out=r_landmark[:, 0])
     return H_pose, H_landmark
 
 
