@@ -95,6 +95,9 @@ NODE_NAME = params.NODE_NAME
 OUTPUT_BUDGET = {'state': 10, 'landmarks': 50}
 """Most messages of each periodic topic written to ``output.mcap`` over a whole bag."""
 
+OUTPUT_BATCH = 256
+"""Scans (and periodic messages) whose output is queued before it is packed and written."""
+
 STATE_MAX_BYTES = 1_000_000
 """A periodic state larger than this (n ≳ 350: the covariance grows as n²) is left out of
 ``output.mcap``."""
@@ -565,13 +568,39 @@ class OutputBag:
         self._last_ns = 0
         self._closed = False
         self.broken = False
+        # What add_scan was given, in order, until written by _flush: a scan result (its
+        # pose and odometry are packed then) or a serialised message.
+        self._queue: list[tuple[str, Any, int]] = []
 
     def _write(self, name: str, msg: Any, record_ns: int) -> None:
         self._write_raw(name, self._serialize(msg), record_ns)
 
     def _write_raw(self, name: str, raw: bytes, record_ns: int) -> None:
+        if self._queue:
+            self._flush()
         self._writer.write(self._conn[name], record_ns, raw)
         self.counts[name] += 1
+
+    def _flush(self) -> None:
+        """Pack and write the queued messages in the order they were added."""
+        queue, self._queue = self._queue, []
+        a = adapters
+        write = self._writer.write
+        conn = self._conn
+        for name, item, record_ns in queue:
+            if name != 'scan':
+                write(conn[name], record_ns, item)
+                self.counts[name] += 1
+                continue
+            write(conn['pose'], record_ns, a.pose_cdr(item, self._map_frame))
+            # ~/odometry carries the twist between consecutive scans, as the node computes it.
+            twist, twist_cov = a.scan_twist(self._previous, item, *self._motion)
+            self._previous = item
+            write(conn['odometry'], record_ns,
+                  a.odometry_cdr(item, self._map_frame, self._base_frame, twist=twist,
+                                 twist_cov=twist_cov))
+            self.counts['pose'] += 1
+            self.counts['odometry'] += 1
 
     def add_scan(self, result: Any, filt: Any, record_ns: int) -> None:
         """
@@ -591,24 +620,24 @@ class OutputBag:
         record_ns = self._last_ns
         a = adapters
         # The two per-scan messages are packed directly (they decode to the messages the node
-        # publishes): building rclpy messages would cost a tenth of the scan's processing.
-        self._write_raw('pose', a.pose_cdr(result, self._map_frame), record_ns)
-        # ~/odometry carries the twist between consecutive scans, as the node computes it.
-        twist, twist_cov = a.scan_twist(self._previous, result, *self._motion)
-        self._previous = result
-        self._write_raw('odometry', a.odometry_cdr(result, self._map_frame, self._base_frame,
-                                                   twist=twist, twist_cov=twist_cov), record_ns)
-        # Periodic topics on the data clock, as the node's timers run on the bag's sim time.
+        # publishes; building rclpy messages would cost a tenth of the scan's processing), and
+        # in batches: packed and written in one loop they cost a fraction of what they cost
+        # between two scans' processing, whose data has pushed theirs out of the CPU caches.
+        self._queue.append(('scan', result, record_ns))
+        # Periodic topics on the data clock, as the node's timers run on the bag's sim time;
+        # built now, from the filter as it is after this scan.
         for name in ('landmarks', 'state'):
             due = self._due.get(name)
             if due is not None and result.stamp < due:
                 continue
             self._due[name] = result.stamp + self._period[name]
             if name == 'landmarks':
-                self._write(name, self._markers.build(filt, self._map_frame, result.stamp),
-                            record_ns)
+                self._queue.append((name, self._serialize(self._markers.build(
+                    filt, self._map_frame, result.stamp)), record_ns))
             elif _state_bytes(filt) <= STATE_MAX_BYTES:
-                self._write(name, a.state_msg(filt), record_ns)
+                self._queue.append((name, self._serialize(a.state_msg(filt)), record_ns))
+        if len(self._queue) >= OUTPUT_BATCH:
+            self._flush()
 
     def set_duration(self, duration_s: float) -> None:
         """
@@ -676,7 +705,11 @@ class OutputBag:
         if self._closed:
             return
         self._closed = True
-        self._writer.close()
+        try:
+            if self._queue and not self.broken:
+                self._flush()
+        finally:
+            self._writer.close()
         files = list(self._tmp.glob('*.mcap'))
         if files:
             files[0].replace(self.path)

@@ -32,7 +32,7 @@ from ekf_slam_ros.core.association import (
     associate, Association, chi2_threshold, gain_parts, GainParts, mahalanobis_2x2,
     segments_to_map, spd_gain, stacked_innovation)
 from ekf_slam_ros.core.config import param_field
-from ekf_slam_ros.core.measurement import line_to_map
+from ekf_slam_ros.core.measurement import laser_pose, line_to_map
 from ekf_slam_ros.core.motion import (
     compose_motion, POSE_DIM, propagate_composed, wrap_angle)
 import numpy as np
@@ -535,47 +535,53 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
     copied = False
     slack = gate * (1.0 + 1e-9)
     while True:
-        z_a = z[idx, 0]
-        z_r = z[idx, 1]
-        d_a = wrap_angle(z_a[:, None] - z_a[None, :])
-        d_r = z_r[:, None] - z_r[None, :]
         # Necessary for the χ² gate (d² ≥ d_α² / S_αα and d² ≥ d_r² / S_rr for a positive
         # definite S, with a relative slack for the rounding): checked first, they usually
-        # leave no pair and the geometry is not needed.
-        r_aa = R[idx, 0, 0]
-        r_rr = R[idx, 1, 1]
-        near = ((d_a * d_a <= slack * (r_aa[:, None] + r_aa[None, :]))
-                & (d_r * d_r <= slack * (r_rr[:, None] + r_rr[None, :])))
-        np.fill_diagonal(near, False)
-        uu, vv = np.nonzero(near)
-        if uu.size == 0:
-            break
-        # The geometry of those pairs alone: piece v's ends along line u's direction, against
-        # the span of u's own ends.
-        alpha_u = z[idx[uu], 0]
-        direction = np.column_stack([-np.sin(alpha_u), np.cos(alpha_u)])          # (p, 2)
-        t_v = np.einsum('pek,pk->pe', endpoints[idx[vv]], direction)
-        t_u = np.einsum('pek,pk->pe', endpoints[idx[uu]], direction)
-        apart = np.maximum(t_v.min(axis=1) - t_u.max(axis=1), t_u.min(axis=1) - t_v.max(axis=1))
-        d_near = np.column_stack((d_a[uu, vv], d_r[uu, vv]))
-        keep = (np.abs(d_near[:, 0]) < 0.5 * np.pi) & (apart <= gap)
-        if not keep.any():
-            break
-        uu, vv, d_near = uu[keep], vv[keep], d_near[keep]
-        # The χ² test only where the cheap tests pass; each 2 × 2 solve is independent, so
-        # the d² values are those a solve over all pairs gives.
-        S = R[idx[uu]] + R[idx[vv]]
-        d2_near = mahalanobis_2x2(S, d_near)
-        ok = d2_near <= gate
-        if not ok.any():
+        # leave no pair and the geometry is not needed. A scan has a handful of lines: plain
+        # floats cost less here than numpy's per-call overhead (the float wrap is numpy's,
+        # bit for bit).
+        z_a, z_r = z[idx, 0].tolist(), z[idx, 1].tolist()
+        r_aa, r_rr = R[idx, 0, 0].tolist(), R[idx, 1, 1].tolist()
+        ends = None
+        best, best_d2 = None, math.inf
+        for u, (a_u, r_u, s_a, s_r) in enumerate(zip(z_a, z_r, r_aa, r_rr)):
+            for v, (a_v, r_v, t_a, t_r) in enumerate(zip(z_a, z_r, r_aa, r_rr)):
+                d_r = r_u - r_v
+                if v == u or d_r * d_r > slack * (s_r + t_r):
+                    continue
+                d_a = math.pi - (math.pi - (a_u - a_v)) % _TWO_PI
+                if d_a * d_a > slack * (s_a + t_a) or abs(d_a) >= 0.5 * math.pi:
+                    continue
+                # The geometry: piece v's ends along line u's direction, against the span of
+                # u's own ends.
+                if ends is None:
+                    ends = endpoints[idx].reshape(-1, 4).tolist()
+                    covs = R[idx].reshape(-1, 4).tolist()
+                dx, dy = -math.sin(a_u), math.cos(a_u)
+                e = ends[u]
+                tu0, tu1 = e[0] * dx + e[1] * dy, e[2] * dx + e[3] * dy
+                e = ends[v]
+                tv0, tv1 = e[0] * dx + e[1] * dy, e[2] * dx + e[3] * dy
+                if max(min(tv0, tv1) - max(tu0, tu1), min(tu0, tu1) - max(tv0, tv1)) > gap:
+                    continue
+                # The χ² test under R_u + R_v (as mahalanobis_2x2 computes it); the closest
+                # pair is fused (the first in row order on a tie).
+                c_u, c_v = covs[u], covs[v]
+                a, b, c, e = (c_u[0] + c_v[0], c_u[1] + c_v[1], c_u[2] + c_v[2],
+                              c_u[3] + c_v[3])
+                det = a * e - b * c
+                if det == 0.0:
+                    continue
+                d2 = (e * d_a * d_a - (b + c) * d_a * d_r + a * d_r * d_r) / det
+                if d2 <= gate and d2 < best_d2:
+                    best, best_d2 = (u, v), d2
+        if best is None:
             break
         if not copied:
             # The inputs are left as they were: the fusions write into copies.
             z, R, endpoints, n_points = z.copy(), R.copy(), endpoints.copy(), n_points.copy()
             copied = True
-        # The closest pair (the first in row order on a tie, as np.nonzero lists them).
-        best = int(np.argmin(np.where(ok, d2_near, np.inf)))
-        i, j = int(idx[uu[best]]), int(idx[vv[best]])
+        i, j = int(idx[best[0]]), int(idx[best[1]])
         gain = np.linalg.solve(R[i] + R[j], R[i]).T                  # R_i (R_i + R_j)⁻¹
         dz = np.array([wrap_angle(z[j, 0] - z[i, 0]), z[j, 1] - z[i, 1]])
         z_new = z[i] + gain @ dz
@@ -1138,12 +1144,18 @@ class EkfSlam:
     def _grow_extents(self, lm: np.ndarray, endpoints: np.ndarray) -> None:
         """Extend the matched landmarks' extents with the observed segments (map frame)."""
         p = POSE_DIM
-        seg = segments_to_map(self._xbuf[:p], endpoints, self._mount)
-        alpha = self._xbuf[p + 2 * lm]
-        direction = np.column_stack([-np.sin(alpha), np.cos(alpha)])
-        t = np.einsum('kij,kj->ki', seg, direction)
-        self._ext[lm, 0] = np.minimum(self._ext[lm, 0], t.min(axis=1))
-        self._ext[lm, 1] = np.maximum(self._ext[lm, 1], t.max(axis=1))
+        # A few matches a scan: plain floats cost less than numpy's per-call overhead.
+        xs, ys, _, _, heading = laser_pose(self._xbuf[:p], self._mount)
+        c, s = math.cos(heading), math.sin(heading)
+        ext = self._ext
+        for j, (x0, y0, x1, y1), alpha in zip(lm.tolist(), endpoints.reshape(-1, 4).tolist(),
+                                              self._xbuf[p + 2 * lm].tolist()):
+            # The segment's ends in the map frame, along the line's direction.
+            dx, dy = -math.sin(alpha), math.cos(alpha)
+            t0 = (x0 * c - y0 * s + xs) * dx + (x0 * s + y0 * c + ys) * dy
+            t1 = (x1 * c - y1 * s + xs) * dx + (x1 * s + y1 * c + ys) * dy
+            lo, hi = ext[j].tolist()
+            ext[j] = (min(lo, t0, t1), max(hi, t0, t1))
 
     def _merge_duplicates(self, touched: list[int]) -> list[tuple[int, int]]:
         """
