@@ -961,7 +961,9 @@ class EkfSlam:
             # A line fit's covariance shrinks with its point count, but a wall's bends, the
             # clutter along it and the fit's bias repeat scan after scan: without this floor
             # the filter counts the same error again at every scan and grows overconfident.
-            R = R + np.diag([cfg.line_noise_alpha ** 2, cfg.line_noise_r ** 2])
+            R = R.copy()
+            R[:, 0, 0] += cfg.line_noise_alpha ** 2
+            R[:, 1, 1] += cfg.line_noise_r ** 2
         assoc = self._associate(z, R, endpoints)
         recovered = False
         # The retry can only be kept with two more matches: it needs two unmatched lines.
@@ -978,7 +980,8 @@ class EkfSlam:
                                       gain=assoc.gain)
             if mapping:
                 self._grow_extents(matches[:, 1], endpoints[matches[:, 0]])
-        matched = [(o, int(self._ids[j])) for i, j in matches for o in groups[i]]
+        matched = [(o, j) for i, j in zip(matches[:, 0].tolist(),
+                                          self._ids[matches[:, 1]].tolist()) for o in groups[i]]
         merged: list[tuple[int, int]] = []
         if mapping:
             touched = matches[:, 1].tolist()
@@ -992,22 +995,24 @@ class EkfSlam:
         new_ids: list[int] = []
         ignored: list[int] = []
         if mapping:
-            lengths = np.linalg.norm(endpoints[:, 1] - endpoints[:, 0], axis=1)
             eligible = []
-            for i in assoc.unmatched:
-                if n_points[i] >= cfg.min_init_points and lengths[i] >= cfg.min_init_length:
-                    eligible.append(int(i))
+            for i in assoc.unmatched.tolist():
+                x0, y0, x1, y1 = endpoints[i].reshape(4).tolist()
+                dx, dy = x1 - x0, y1 - y0
+                if n_points[i] >= cfg.min_init_points and \
+                        math.sqrt(dx * dx + dy * dy) >= cfg.min_init_length:
+                    eligible.append(i)
                 else:
-                    ignored.append(int(i))
+                    ignored.append(i)
             new_ids = self._handle_candidates(eligible, z, R, endpoints, counts)
         report = UpdateReport(
             scan_index=self._scan, matched=matched, new_landmarks=new_ids,
             candidates_added=counts['added'], candidates_confirmed=counts['confirmed'],
             candidates_expired=counts['expired'], candidates_pending=len(self._candidates),
             candidates_reobserved=counts['reobserved'],
-            dropped_ambiguous=sorted(o for i in assoc.ambiguous for o in groups[i]),
-            dropped_near=sorted(o for i in assoc.near for o in groups[i]),
-            unmatched=sorted(o for i in assoc.unmatched for o in groups[i]),
+            dropped_ambiguous=sorted(o for i in assoc.ambiguous.tolist() for o in groups[i]),
+            dropped_near=sorted(o for i in assoc.near.tolist() for o in groups[i]),
+            unmatched=sorted(o for i in assoc.unmatched.tolist() for o in groups[i]),
             ignored_small=sorted(o for i in ignored for o in groups[i]),
             merged_observations=[g for g in groups if len(g) > 1],
             rejected_extent=assoc.rejected_extent, nis=float(nis), dof=assoc.dof,
@@ -1325,7 +1330,8 @@ class EkfSlam:
         scan = self._scan
         batch: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         old = self._candidates
-        seg = segments_to_map(self._xbuf[:POSE_DIM], endpoints, self._mount)
+        seg = segments_to_map(self._xbuf[:POSE_DIM], endpoints, self._mount) if eligible \
+            else endpoints
         worlds = {i: self._world_line(z[i], R[i]) for i in eligible}
         spans = {i: _segment_extent(worlds[i][0], seg[i]) for i in eligible}
         # All compatible (observation, candidate) pairs, then greedily by increasing d².

@@ -40,10 +40,11 @@ def wrap_angle(angle):
         The same angle(s) in (−π, π] rad.
 
     """
-    if type(angle) is float:
+    if isinstance(angle, float):
         # Python's float % is numpy's np.mod (the sign of the divisor), bit for bit, at a
-        # fraction of the cost: the filter wraps scalars many times per scan.
-        return math.pi - (math.pi - angle) % _TWO_PI
+        # fraction of the cost: the filter wraps scalars (numpy's float64 scalars among them,
+        # a float subclass) many times per scan.
+        return math.pi - (math.pi - float(angle)) % _TWO_PI
     wrapped = np.pi - np.mod(np.pi - np.asarray(angle, dtype=float), 2.0 * np.pi)
     if np.ndim(wrapped) == 0:
         return float(wrapped)
