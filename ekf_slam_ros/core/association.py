@@ -373,6 +373,21 @@ def _extent_overlap(segments_map: np.ndarray, directions: np.ndarray, extents: n
     return (t_hi >= extents[None, :, 0] - gap) & (t_lo <= extents[None, :, 1] + gap)
 
 
+def _extent_overlap_pairs(segments_map: np.ndarray, dir_x: np.ndarray, dir_y: np.ndarray,
+                          extents: np.ndarray, gap: float) -> np.ndarray:
+    """
+    The segment-extent test of :func:`extent_compatibility` for p given pairs.
+
+    segments_map (p, 2, 2) m, each pair's observed segment in the map frame; dir_x, dir_y (p,)
+    its landmark's direction (−sin α_w, cos α_w); extents (p, 2) m its landmark's extent.
+    Returns (p,) bool.
+    """
+    t = segments_map[:, :, 0] * dir_x[:, None] + segments_map[:, :, 1] * dir_y[:, None]
+    t_lo = np.minimum(t[:, 0], t[:, 1])
+    t_hi = np.maximum(t[:, 0], t[:, 1])
+    return (t_hi >= extents[:, 0] - gap) & (t_lo <= extents[:, 1] + gap)
+
+
 def stacked_jacobian(lm: np.ndarray, H_pose: np.ndarray, H_landmark: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray]:
     """
@@ -742,8 +757,6 @@ class _JointModel:
         the hypothesis (depth-first order); this call writes the rows of position h.
         """
         ra = slice(2 * a, 2 * a + 2)
-        C = self.S[ra, ra]
-        v_a = self.v[ra]
         k = 2 * h
         if h:
             # L_h M = S_Ha by forward substitution (LAPACK dtrtrs: no Python-level overhead of a
@@ -751,29 +764,36 @@ class _JointModel:
             M, info = dtrtrs(self._L[:k, :k], self.S[self._rows[:k], ra], lower=1)
             if info != 0:
                 return float('inf')
-            schur = C - M.T @ M
-            rhs = v_a - M.T @ self._y[:k]
+            (s00, s01), (s10, s11) = (self.S[ra, ra] - M.T @ M).tolist()
+            r0, r1 = (self.v[ra] - M.T @ self._y[:k]).tolist()
         else:
-            M = np.zeros((0, 2))
-            schur = C
-            rhs = v_a
-        a11 = schur[0, 0]
-        if a11 <= 0.0:
+            M = None
+            (s00, s01), (s10, s11) = self.S[ra, ra].tolist()
+            r0, r1 = self.v[ra].tolist()
+        # The 2 × 2 Cholesky step of the Schur complement, in plain floats.
+        if not s00 > 0.0:
             return float('inf')
-        l11 = np.sqrt(a11)
-        l21 = schur[1, 0] / l11
-        a22 = schur[1, 1] - l21 * l21
-        if a22 <= 0.0:
+        l11 = math.sqrt(s00)
+        l21 = s10 / l11
+        a22 = s11 - l21 * l21
+        if not a22 > 0.0:
             return float('inf')
-        l22 = np.sqrt(a22)
-        y1 = rhs[0] / l11
-        y2 = (rhs[1] - l21 * y1) / l22
-        self._rows[k:k + 2] = (2 * a, 2 * a + 1)
-        self._L[k:k + 2, :k] = M.T
-        self._L[k:k + 2, k:k + 2] = [[l11, 0.0], [l21, l22]]
-        self._y[k:k + 2] = (y1, y2)
-        self._d2[h + 1] = self._d2[h] + y1 * y1 + y2 * y2
-        return float(self._d2[h + 1])
+        l22 = math.sqrt(a22)
+        y1 = r0 / l11
+        y2 = (r1 - l21 * y1) / l22
+        self._rows[k] = 2 * a
+        self._rows[k + 1] = 2 * a + 1
+        L = self._L
+        if M is not None:
+            L[k:k + 2, :k] = M.T
+        L[k, k] = l11
+        L[k + 1, k] = l21
+        L[k + 1, k + 1] = l22
+        self._y[k] = y1
+        self._y[k + 1] = y2
+        d2 = self._d2[h] + y1 * y1 + y2 * y2
+        self._d2[h + 1] = d2
+        return float(d2)
 
 
 def _no_conflict(pair_obs: np.ndarray, pair_lm: np.ndarray) -> bool:
@@ -957,17 +977,21 @@ def associate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray,
     v = _on_all_landmarks(v_sub, reach, m)
     flipped = _on_all_landmarks(flipped_sub, reach, m)
     ii, jj_sub = np.nonzero(maybe)
+    jj = reach[jj_sub]
+    # The extent test only where the gate can pass: it decides nothing elsewhere.
+    extent_ok = _extent_overlap_pairs(_segments_from_laser(endpoints, *laser)[ii],
+                                      -sin_a[jj], cos_a[jj], extents[jj], extent_gap)
     if ii.size:
-        jj = reach[jj_sub]
         S = HPH[jj_sub] + _pair_covariance(R, np.column_stack([ii, jj]), flipped)
-        d2[ii, jj] = mahalanobis_2x2(S, v[ii, jj])
+        d2_pairs = mahalanobis_2x2(S, v[ii, jj])
+        d2[ii, jj] = d2_pairs
+    else:
+        d2_pairs = np.zeros(0)
     gated = d2 <= gate
-    extent_ok = _on_all_landmarks(
-        _extent_overlap(_segments_from_laser(endpoints, *laser),
-                        np.vstack([-sin_a[sub], cos_a[sub]]), extents[sub], extent_gap),
-        reach, m)
-    compatible = gated & extent_ok
-    rejected_extent = int(np.count_nonzero(gated & ~extent_ok))
+    gated_pairs = d2_pairs <= gate
+    compatible = np.zeros((k, m), dtype=bool)
+    compatible[ii, jj] = gated_pairs & extent_ok
+    rejected_extent = int(np.count_nonzero(gated_pairs & ~extent_ok))
 
     pair_obs, pair_lm = np.nonzero(compatible)
     pairs = np.zeros((0, 2), dtype=int)
@@ -1019,7 +1043,9 @@ def associate(x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray,
     matches = pairs[np.asarray(chosen, dtype=int)] if chosen else np.zeros((0, 2), dtype=int)
     matches = matches[np.argsort(matches[:, 0], kind='stable')]
     has_pair = compatible.any(axis=1)
-    near = ~has_pair & ((d2 <= outer) & extent_ok).any(axis=1)
+    near = np.zeros(k, dtype=bool)
+    near[ii[(d2_pairs <= outer) & extent_ok]] = True
+    near &= ~has_pair
     is_matched = np.zeros(k, dtype=bool)
     is_matched[matches[:, 0]] = True
     return Association(matches=matches,
