@@ -54,9 +54,10 @@ from __future__ import annotations
 
 import argparse
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 import difflib
+import itertools
 import json
 import logging
 import math
@@ -1032,7 +1033,8 @@ def _run_loop(reader: Reader, plan: _Plan, config: Any, pipeline: Any, run: Repl
     topic_of = {c.id: c.topic for c in plan.connections}
     start = time.perf_counter()
     try:
-        for conn, record_ns, raw in reader.messages(connections=plan.connections):
+        for conn, record_ns, msg in _read_ahead(reader.messages(connections=plan.connections),
+                                                deserialize):
             pending += 1
             if pending >= 200:
                 bar.update(pending)
@@ -1044,10 +1046,8 @@ def _run_loop(reader: Reader, plan: _Plan, config: Any, pipeline: Any, run: Repl
             run.last_record_ns = record_ns
             if kind == 'scan':
                 run.scans_read += 1
-            try:
-                msg = deserialize(raw, conn.msgtype)
-            except Exception as err:  # noqa: B902 - a corrupt message is skipped, not fatal
-                _bad_message(run, warnings, kind, conn, record_ns, err)
+            if isinstance(msg, _Unreadable):
+                _bad_message(run, warnings, kind, conn, record_ns, msg.error)
                 continue
             if record_time:
                 msg.header.stamp = time_type(sec=record_ns // 1_000_000_000,
@@ -1100,6 +1100,49 @@ def _run_loop(reader: Reader, plan: _Plan, config: Any, pipeline: Any, run: Repl
         bar.update(pending)
         bar.close()
         run.wall_s = time.perf_counter() - start
+
+
+READ_AHEAD = 256
+"""Messages read and deserialised in one go before the pipeline takes them."""
+
+
+@dataclass(frozen=True)
+class _Unreadable:
+    """A message that could not be deserialised, in the stream in its place."""
+
+    error: Exception
+
+
+def _read_ahead(messages: Iterator[tuple[Connection, int, bytes]],
+                deserialize: Callable[[bytes, str], Any]
+                ) -> Iterator[tuple[Connection, int, Any]]:
+    """
+    Yield (connection, record time ns, message) from the reader, deserialised in batches.
+
+    Read and decoded :data:`READ_AHEAD` at a time, in one loop, the messages cost a fraction
+    of what they cost one by one between two scans' processing, whose data has pushed the
+    reader's out of the CPU caches. The order is kept; a message that does not deserialise
+    comes as :class:`_Unreadable`, and an error of the reader itself is raised after the
+    messages read before it.
+    """
+    iterator = iter(messages)
+    while True:
+        batch = []
+        failure: Exception | None = None
+        try:
+            for conn, record_ns, raw in itertools.islice(iterator, READ_AHEAD):
+                try:
+                    msg = deserialize(raw, conn.msgtype)
+                except Exception as err:  # noqa: B902 - a corrupt message is skipped
+                    msg = _Unreadable(err)
+                batch.append((conn, record_ns, msg))
+        except Exception as err:  # noqa: B902 - raised once the batch is processed
+            failure = err
+        yield from batch
+        if failure is not None:
+            raise failure
+        if len(batch) < READ_AHEAD:
+            return
 
 
 @dataclass(frozen=True)
