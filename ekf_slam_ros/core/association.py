@@ -816,12 +816,15 @@ def _jcbb(pair_obs: np.ndarray, pair_lm: np.ndarray, pair_d2: np.ndarray, model:
         d2 = joint_mahalanobis(model.v, model.S)
         if d2 <= chi2_threshold(joint_confidence, 2 * n_pairs):
             return list(range(n_pairs)), d2, True
-    by_obs = np.lexsort((pair_d2, pair_obs))
-    starts = np.flatnonzero(np.r_[True, pair_obs[by_obs][1:] != pair_obs[by_obs][:-1]])
-    groups = np.split(by_obs, starts[1:])
-    # Observations with few options first: they constrain the search most.
-    groups.sort(key=lambda g: (g.size, int(pair_obs[g[0]])))
-    options = [g.tolist() for g in groups]
+    # Each observation's options (pair indices) in order of increasing d² (ties: pair order),
+    # the observations in increasing order, then those with few options first: they
+    # constrain the search most (a stable sort keeps the observation order among equals).
+    d2_of = pair_d2.tolist()
+    by_obs: dict[int, list[int]] = {}
+    for a, obs in enumerate(pair_obs.tolist()):
+        by_obs.setdefault(obs, []).append(a)
+    options = [sorted(by_obs[obs], key=d2_of.__getitem__) for obs in sorted(by_obs)]
+    options.sort(key=len)
     lm_of = pair_lm.tolist()
     levels = len(options)
     best: list[int] = []

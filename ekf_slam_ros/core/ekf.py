@@ -1225,22 +1225,34 @@ class EkfSlam:
                 inside |= physical
             else:
                 physical = np.zeros_like(inside)
-            if not inside.any():
+            keep_pairs = inside.nonzero()[0]
+            if not keep_pairs.size:
                 break
-            cand_a, cand_b = pair_a[inside], pair_b[inside]
-            cand_phys = physical[inside]
-            d_all = np.column_stack([d_alpha[inside], d_r[inside]])
-            # S = P_aa + P_bb − P_ab − P_ba of every remaining pair; d² in closed form, each
-            # 2 × 2 on its own (a singular S, det 0, gives no distance and no fusion).
-            ia = p + 2 * cand_a[:, None] + np.arange(2)
-            ib = p + 2 * cand_b[:, None] + np.arange(2)
+            # The few pairs left, one by one in plain floats: d² under S = P_aa + P_bb − P_ab
+            # − P_ba (a singular S, det 0, gives no distance and no fusion). The first pair
+            # that fuses ends the pass: the indices change, and the screen runs again.
             P = self._P
-            S_all = (P[ia[:, :, None], ia[:, None, :]] + P[ib[:, :, None], ib[:, None, :]]
-                     - P[ia[:, :, None], ib[:, None, :]] - P[ib[:, :, None], ia[:, None, :]])
-            d2_all = mahalanobis_2x2(S_all, d_all)
-            fuse = np.isfinite(d2_all) & ((d2_all <= gate) | cand_phys)
             fused = False
-            for a, b in zip(cand_a[fuse].tolist(), cand_b[fuse].tolist()):
+            for a, b, d_alpha, d_r, physical in zip(
+                    pair_a[keep_pairs].tolist(), pair_b[keep_pairs].tolist(),
+                    d_alpha[keep_pairs].tolist(), d_r[keep_pairs].tolist(),
+                    physical[keep_pairs].tolist()):
+                ia, ib = p + 2 * a, p + 2 * b
+                (p00, p01), (p10, p11) = P[ia:ia + 2, ia:ia + 2].tolist()
+                (q00, q01), (q10, q11) = P[ib:ib + 2, ib:ib + 2].tolist()
+                (c00, c01), (c10, c11) = P[ia:ia + 2, ib:ib + 2].tolist()
+                (e00, e01), (e10, e11) = P[ib:ib + 2, ia:ia + 2].tolist()
+                s00 = p00 + q00 - c00 - e00
+                s01 = p01 + q01 - c01 - e01
+                s10 = p10 + q10 - c10 - e10
+                s11 = p11 + q11 - c11 - e11
+                det = s00 * s11 - s01 * s10
+                if det == 0.0:
+                    continue
+                d2 = (s11 * d_alpha * d_alpha - (s01 + s10) * d_alpha * d_r
+                      + s00 * d_r * d_r) / det
+                if not (math.isfinite(d2) and (d2 <= gate or physical)):
+                    continue
                 keep, drop = (a, b) if ids[a] < ids[b] else (b, a)
                 keep_id, drop_id = int(ids[keep]), int(ids[drop])
                 if not self._fuse(keep, drop):
@@ -1251,7 +1263,7 @@ class EkfSlam:
                 pending = {i - (i > drop) for i in pending if i != drop}
                 pending.add(keep - (keep > drop))
                 fused = True
-                break           # indices changed: screen again
+                break
             if not fused:
                 break
         return merged
