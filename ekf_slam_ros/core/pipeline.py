@@ -665,7 +665,7 @@ class SlamPipeline:
         if self.config.control_source != 'odom':
             return
         pose = np.asarray(pose, dtype=float)
-        if pose.shape != (3,) or not np.all(np.isfinite(pose)):
+        if pose.shape != (3,) or not all(map(math.isfinite, pose.tolist())):
             self._warn('odom_nan', f'odometry pose {pose.tolist()!r} is not a finite (x, y, θ); '
                        'sample skipped')
             return
@@ -677,11 +677,10 @@ class SlamPipeline:
         if last is not None:
             dt = self._jump_dt
             delta = relative_pose(last[1], pose)
-            step = max(math.hypot(delta[0], delta[1]),
-                       abs(delta[2]) * 0.5 * self.config.ekf.wheel_separation)
+            dx, dy, dth = delta.tolist()
+            step = max(math.hypot(dx, dy), abs(dth) * 0.5 * self.config.ekf.wheel_separation)
             cfg = self.config
-            if step > cfg.max_wheel_speed * dt + 0.05 \
-                    or abs(delta[2]) > cfg.max_turn_rate * dt + 0.1:
+            if step > cfg.max_wheel_speed * dt + 0.05 or abs(dth) > cfg.max_turn_rate * dt + 0.1:
                 self._warn('odom_jump',
                            f'odometry moved {math.hypot(delta[0], delta[1]):.3f} m / '
                            f'{math.degrees(delta[2]):.1f} deg in {dt:.3f} s (faster than '
