@@ -376,7 +376,7 @@ def _extent_overlap(segments_map: np.ndarray, directions: np.ndarray, extents: n
 def _extent_overlap_pairs(segments_map: np.ndarray, dir_x: np.ndarray, dir_y: np.ndarray,
                           extents: np.ndarray, gap: float) -> np.ndarray:
     """
-    The segment-extent test of :func:`extent_compatibility` for p given pairs.
+    Test the segment extents of p given pairs, as :func:`extent_compatibility` does.
 
     segments_map (p, 2, 2) m, each pair's observed segment in the map frame; dir_x, dir_y (p,)
     its landmark's direction (−sin α_w, cos α_w); extents (p, 2) m its landmark's extent.

@@ -29,8 +29,8 @@ from numbers import Integral, Real
 from typing import Any
 
 from ekf_slam_ros.core.association import (
-    associate, Association, chi2_threshold, gain_parts, GainParts, mahalanobis_2x2,
-    segments_to_map, spd_gain, stacked_innovation)
+    associate, Association, chi2_threshold, gain_parts, GainParts, segments_to_map, spd_gain,
+    stacked_innovation)
 from ekf_slam_ros.core.config import param_field
 from ekf_slam_ros.core.measurement import laser_pose, line_to_map
 from ekf_slam_ros.core.motion import (
