@@ -1163,3 +1163,33 @@ def test_a_scan_topic_without_messages_and_ground_truth_of_another_type_are_repo
     assert 'has the scan topic /scan but no message on it' in capsys.readouterr().err
     assert 'ground truth topic /ground_truth has message type geometry_msgs/msg/PoseStamped' \
         in caplog.text
+
+
+class _Conn:
+    msgtype = 'std_msgs/msg/String'
+
+
+@pytest.mark.parametrize('n', [0, 1, 255, 256, 257, 600])
+def test_read_ahead_keeps_order_bad_messages_and_reader_errors(n):
+    """Batched reading yields what was read, in order, before a reader error is raised."""
+    from ekf_slam_ros import replay
+
+    def reader(fail: bool):
+        for i in range(n):
+            yield _Conn(), i, b'bad' if i % 97 == 5 else str(i).encode()
+        if fail:
+            raise OSError('storage truncated')
+
+    def decode(raw, msgtype):
+        if raw == b'bad':
+            raise ValueError('garbage')
+        return int(raw)
+
+    got = list(replay._read_ahead(reader(False), decode))
+    assert [t for _, t, _ in got] == list(range(n))
+    assert all(isinstance(m, replay._Unreadable) if t % 97 == 5 else m == t for _, t, m in got)
+    seen = []
+    with pytest.raises(OSError, match='truncated'):
+        for _, t, _ in replay._read_ahead(reader(True), decode):
+            seen.append(t)
+    assert seen == list(range(n))
