@@ -387,6 +387,9 @@ _TWO_PI = 2.0 * math.pi
 FULL_DUPLICATE_CHECK_PERIOD = 50
 """Every this many scans the duplicate test runs over the whole map, not only the matched."""
 
+_DUPLICATE_BLOCK = 128
+"""Rows of the whole-map duplicate screen handled at once."""
+
 MAX_LINE_VARIANCE = 1e6
 """Largest accepted variance (rad², m²) of an observed line; beyond it the update overflows."""
 
@@ -1179,9 +1182,7 @@ class EkfSlam:
         """
         merged: list[tuple[int, int]] = []
         cfg = self._config
-        gate = chi2_threshold(self._config.gate_confidence, 2)
-        gap = self._config.extent_gap
-        physical_test = cfg.duplicate_alpha > 0.0 and cfg.duplicate_r > 0.0
+        gate = chi2_threshold(cfg.gate_confidence, 2)
         p = POSE_DIM
         pending = set(touched)
         while pending and self._m >= 2:
@@ -1191,52 +1192,16 @@ class EkfSlam:
             lines = self._xbuf[p:p + 2 * m].reshape(m, 2)
             ext = self._ext[:m]
             sd = np.sqrt(np.maximum(np.diagonal(self._P)[p:p + 2 * m], 0.0)).reshape(m, 2)
-            # Cheap vectorised screen on the angle alone, |Δα| within the gate of
-            # var(d_α) ≤ (σ_a + σ_b)² (a bound for any correlation) or within duplicate_alpha,
-            # with a relative slack for the rounding: it leaves few pairs, on which the tests
-            # below are made exactly.
-            d_alpha = np.abs(lines[None, :, 0] - lines[rows, None, 0])             # (w, m)
-            np.minimum(d_alpha, _TWO_PI - d_alpha, out=d_alpha)                    # |wrapped|
-            limit = sd[None, :, 0] + sd[rows, None, 0]
-            limit *= limit
-            limit *= gate * (1.0 + 1e-9)
-            near = d_alpha * d_alpha <= limit
-            if physical_test:
-                near |= d_alpha <= cfg.duplicate_alpha * (1.0 + 1e-9)
-            near[np.arange(rows.size), rows] = False
-            pair_i, pair_b = np.nonzero(near)
-            if pair_i.size == 0:
+            candidates = self._duplicate_candidates(rows, lines, sd, ext)
+            if candidates is None:
                 break
-            pair_a = rows[pair_i]
-            # The extents within the gap, then the tests the screen approximated.
-            near = ((ext[pair_b, 1] >= ext[pair_a, 0] - gap)
-                    & (ext[pair_b, 0] <= ext[pair_a, 1] + gap))
-            pair_a, pair_b = pair_a[near], pair_b[near]
-            d_alpha = wrap_angle(lines[pair_b, 0] - lines[pair_a, 0])
-            d_r = lines[pair_b, 1] - lines[pair_a, 1]
-            bound = (sd[pair_b] + sd[pair_a]) ** 2 * gate
-            inside = (d_alpha ** 2 <= bound[:, 0]) & (d_r ** 2 <= bound[:, 1])
-            if physical_test:
-                overlap = (np.minimum(ext[pair_a, 1], ext[pair_b, 1])
-                           - np.maximum(ext[pair_a, 0], ext[pair_b, 0]))
-                physical = ((np.abs(d_alpha) <= cfg.duplicate_alpha)
-                            & (np.abs(d_r) <= cfg.duplicate_r)
-                            & (overlap >= cfg.duplicate_overlap))
-                inside |= physical
-            else:
-                physical = np.zeros_like(inside)
-            keep_pairs = inside.nonzero()[0]
-            if not keep_pairs.size:
-                break
+            pair_a, pair_b, d_alpha, d_r, physical = candidates
             # The few pairs left, one by one in plain floats: d² under S = P_aa + P_bb − P_ab
             # − P_ba (a singular S, det 0, gives no distance and no fusion). The first pair
             # that fuses ends the pass: the indices change, and the screen runs again.
             P = self._P
             fused = False
-            for a, b, d_alpha, d_r, physical in zip(
-                    pair_a[keep_pairs].tolist(), pair_b[keep_pairs].tolist(),
-                    d_alpha[keep_pairs].tolist(), d_r[keep_pairs].tolist(),
-                    physical[keep_pairs].tolist()):
+            for a, b, d_alpha, d_r, physical in zip(pair_a, pair_b, d_alpha, d_r, physical):
                 ia, ib = p + 2 * a, p + 2 * b
                 (p00, p01), (p10, p11) = P[ia:ia + 2, ia:ia + 2].tolist()
                 (q00, q01), (q10, q11) = P[ib:ib + 2, ib:ib + 2].tolist()
@@ -1267,6 +1232,73 @@ class EkfSlam:
             if not fused:
                 break
         return merged
+
+    def _duplicate_candidates(self, rows: np.ndarray, lines: np.ndarray, sd: np.ndarray,
+                              ext: np.ndarray
+                              ) -> tuple[list, list, list, list, list] | None:
+        """
+        Pairs (a in ``rows``, b) that pass the duplicate test's cheap exact tests, in row order.
+
+        Returns lists (a, b, Δα rad, Δr m, within the physical bounds) or None when none pass.
+        ``lines`` (m, 2), ``sd`` (m, 2) the standard deviations of α and r, ``ext`` (m, 2).
+        """
+        cfg = self._config
+        gate = chi2_threshold(cfg.gate_confidence, 2)
+        gap = cfg.extent_gap
+        physical_test = cfg.duplicate_alpha > 0.0 and cfg.duplicate_r > 0.0
+        m = lines.shape[0]
+        full = rows.size == m
+        # The whole map (the periodic check) in blocks of rows, each pair once (b > a): (b, a)
+        # passes every test (a, b) passes, so the first pair in row order is the same. A
+        # block's grids stay in the CPU caches, where a whole-map grid at 1000 landmarks
+        # would not.
+        step = _DUPLICATE_BLOCK if full else max(rows.size, 1)
+        found = ([], [], [], [], [])
+        for start in range(0, rows.size, step):
+            block = rows[start:start + step]
+            first = int(block[0]) if full else 0           # full: block[i] == start + i
+            # Cheap vectorised screen on the angle alone, |Δα| within the gate of
+            # var(d_α) ≤ (σ_a + σ_b)² (a bound for any correlation) or within
+            # duplicate_alpha, with a relative slack for the rounding: it leaves few pairs,
+            # on which the tests below are made exactly.
+            d_alpha = np.abs(lines[None, first:, 0] - lines[block, None, 0])     # (w, m)
+            np.minimum(d_alpha, _TWO_PI - d_alpha, out=d_alpha)                # |wrapped|
+            limit = sd[None, first:, 0] + sd[block, None, 0]
+            limit *= limit
+            limit *= gate * (1.0 + 1e-9)
+            near = d_alpha * d_alpha <= limit
+            if physical_test:
+                near |= d_alpha <= cfg.duplicate_alpha * (1.0 + 1e-9)
+            if full:
+                near = np.triu(near, 1)
+            else:
+                near[np.arange(block.size), block] = False
+            pair_i, pair_b = np.nonzero(near)
+            if pair_i.size == 0:
+                continue
+            pair_a = block[pair_i]
+            pair_b += first
+            # The extents within the gap, then the tests the screen approximated.
+            near = ((ext[pair_b, 1] >= ext[pair_a, 0] - gap)
+                    & (ext[pair_b, 0] <= ext[pair_a, 1] + gap))
+            pair_a, pair_b = pair_a[near], pair_b[near]
+            d_alpha = wrap_angle(lines[pair_b, 0] - lines[pair_a, 0])
+            d_r = lines[pair_b, 1] - lines[pair_a, 1]
+            bound = (sd[pair_b] + sd[pair_a]) ** 2 * gate
+            inside = (d_alpha ** 2 <= bound[:, 0]) & (d_r ** 2 <= bound[:, 1])
+            if physical_test:
+                overlap = (np.minimum(ext[pair_a, 1], ext[pair_b, 1])
+                           - np.maximum(ext[pair_a, 0], ext[pair_b, 0]))
+                physical = ((np.abs(d_alpha) <= cfg.duplicate_alpha)
+                            & (np.abs(d_r) <= cfg.duplicate_r)
+                            & (overlap >= cfg.duplicate_overlap))
+                inside |= physical
+            else:
+                physical = np.zeros_like(inside)
+            keep = inside.nonzero()[0]
+            for out, values in zip(found, (pair_a, pair_b, d_alpha, d_r, physical)):
+                out.extend(values[keep].tolist())
+        return found if found[0] else None
 
     def _fuse(self, keep: int, drop: int) -> bool:
         """
