@@ -732,7 +732,7 @@ def test_a_new_wall_split_in_two_pieces_becomes_one_landmark(confirmations):
     assert not set(piece_obs) & set(report.dropped_ambiguous)
 
 
-def test_in_place_product_and_tiled_symmetrisation():
+def test_in_place_product_and_symmetrisation():
     from ekf_slam_ros.core.ekf import _subtract_product, _symmetrise_in_place
     rng = np.random.default_rng(9)
     n = 301
@@ -745,9 +745,9 @@ def test_in_place_product_and_tiled_symmetrisation():
     np.testing.assert_allclose(work, expected, rtol=1e-12, atol=1e-10)
     asym = rng.normal(size=(n, n))
     sym = asym.copy()
-    _symmetrise_in_place(sym, tile=64)
+    _symmetrise_in_place(sym)
     np.testing.assert_array_equal(sym, sym.T)
-    np.testing.assert_allclose(sym, 0.5 * (asym + asym.T), rtol=1e-15, atol=1e-15)
+    np.testing.assert_array_equal(sym, 0.5 * (asym + asym.T))
 
 
 def test_large_map_update_matches_textbook_and_stays_symmetric():

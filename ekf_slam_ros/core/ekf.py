@@ -625,20 +625,11 @@ def _subtract_product(P: np.ndarray, At: np.ndarray, Bt: np.ndarray) -> None:
         P[...] = out.T
 
 
-def _symmetrise_in_place(P: np.ndarray, tile: int = 256) -> None:
-    """P ← ½(P + Pᵀ) in cache-friendly tiles."""
-    n = P.shape[0]
-    for i in range(0, n, tile):
-        bi = slice(i, min(i + tile, n))
-        diag = P[bi, bi]
-        diag += diag.T.copy()
-        diag *= 0.5
-        for j in range(i + tile, n, tile):
-            bj = slice(j, min(j + tile, n))
-            avg = P[bi, bj] + P[bj, bi].T
-            avg *= 0.5
-            P[bi, bj] = avg
-            P[bj, bi] = avg.T
+def _symmetrise_in_place(P: np.ndarray) -> None:
+    """P ← ½(P + Pᵀ) in place (one transposed copy: faster than tiles in Python up to n ≈ 400)."""
+    transposed = P.T.copy()
+    P += transposed
+    P *= 0.5
 
 
 class EkfSlam:
