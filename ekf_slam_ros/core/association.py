@@ -11,9 +11,10 @@ Pure functions over the filter state. The pipeline for one scan is
 3. the individual-compatibility matrix d²_ij = v_ijᵀ S_ij⁻¹ v_ij over all (observation,
    landmark) pairs with S_ij = H_j P H_jᵀ + R_i, gated at χ²₂(gate_confidence). A cheap exact
    bound (vᵀS⁻¹v ≥ v_a² / S_aa for SPD S) discards most pairs before any 2 × 2 solve;
-4. the segment-extent test: the observed segment, in the map frame, projected on the landmark's
-   direction must overlap the landmark's known extent or come within ``extent_gap``; this keeps
-   a collinear wall in another room from being matched;
+4. the segment-extent test, on the pairs the bound of step 3 lets through (it decides nothing
+   elsewhere): the observed segment, in the map frame, projected on the landmark's direction
+   must overlap the landmark's known extent or come within ``extent_gap``; this keeps a
+   collinear wall in another room from being matched;
 5. a unique, jointly compatible assignment. Joint Compatibility Branch and Bound (JCBB, Neira &
    Tardós 2001) when the number of compatible pairs is at most ``jcbb_max_pairs``: it maximises
    the number of pairings; observations with the fewest options are expanded first and each
