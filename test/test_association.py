@@ -4,10 +4,12 @@
 
 from __future__ import annotations
 
+import math
+
 from ekf_slam_ros.core.association import (
     associate, chi2_threshold, extent_compatibility, innovations, innovations_nearest,
-    landmark_blocks, mahalanobis_2x2, predicted_covariance, reachable_landmarks, segments_to_map,
-    solve_spd, spd_gain)
+    landmark_blocks, mahalanobis_2x2, mahalanobis_2x2_float, predicted_covariance,
+    reachable_landmarks, segments_to_map, solve_spd, spd_gain)
 from ekf_slam_ros.core.measurement import predict_lines
 from ekf_slam_ros.core.motion import wrap_angle
 import numpy as np
@@ -533,3 +535,17 @@ def test_first_estimate_jacobians_are_taken_at_the_linearisation_point():
     # Not the Jacobians at the estimate: the test tells the two apart.
     _, H_pose_x, _ = predict_lines(pose, walls, MOUNT)
     assert np.abs(a.H_pose - H_pose_x).max() > 1e-2
+
+
+def test_the_float_mahalanobis_is_the_array_one_bit_for_bit():
+    rng = np.random.default_rng(21)
+    A = rng.normal(size=(500, 2, 2))
+    S = A @ A.transpose(0, 2, 1) + rng.uniform(0.0, 1e-3, size=(500, 1, 1)) * np.eye(2)
+    S[:, 0, 1] += rng.normal(scale=1e-12, size=500)      # not exactly symmetric either
+    d = rng.normal(size=(500, 2)) * rng.uniform(1e-3, 1e3, size=(500, 1))
+    expected = mahalanobis_2x2(S, d)
+    got = [mahalanobis_2x2_float(*s.reshape(4).tolist(), *v.tolist()) for s, v in zip(S, d)]
+    np.testing.assert_array_equal(got, expected)
+    singular = np.array([[1.0, 2.0], [2.0, 4.0]])
+    assert mahalanobis_2x2_float(*singular.reshape(4).tolist(), 1.0, 0.0) == math.inf
+    assert mahalanobis_2x2(singular[None], np.array([[1.0, 0.0]]))[0] == math.inf

@@ -605,6 +605,20 @@ def mahalanobis_2x2(S: np.ndarray, d: np.ndarray) -> np.ndarray:
         return np.where(det == 0.0, np.inf, num / det)
 
 
+def mahalanobis_2x2_float(s00: float, s01: float, s10: float, s11: float, d0: float,
+                          d1: float) -> float:
+    """
+    :func:`mahalanobis_2x2` of one 2-vector d = (d0, d1) under S = [[s00, s01], [s10, s11]].
+
+    In plain floats, for loops over a few pairs where numpy's per-call overhead dominates; the
+    same operations in the same order, so the same result bit for bit (inf when det S = 0).
+    """
+    det = s00 * s11 - s01 * s10
+    if det == 0.0:
+        return math.inf
+    return (s11 * d0 * d0 - (s01 + s10) * d0 * d1 + s00 * d1 * d1) / det
+
+
 def joint_mahalanobis(v: np.ndarray, S: np.ndarray) -> float:
     """
     Squared Mahalanobis distance vᵀ S⁻¹ v by a Cholesky solve (LU if S is not positive definite).

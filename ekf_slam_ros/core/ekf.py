@@ -29,8 +29,8 @@ from numbers import Integral, Real
 from typing import Any
 
 from ekf_slam_ros.core.association import (
-    associate, Association, chi2_threshold, gain_parts, GainParts, segments_to_map, spd_gain,
-    stacked_innovation)
+    associate, Association, chi2_threshold, gain_parts, GainParts, mahalanobis_2x2_float,
+    segments_to_map, spd_gain, stacked_innovation)
 from ekf_slam_ros.core.config import param_field
 from ekf_slam_ros.core.measurement import laser_pose, line_to_map
 from ekf_slam_ros.core.motion import (
@@ -541,8 +541,8 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
         # Necessary for the χ² gate (d² ≥ d_α² / S_αα and d² ≥ d_r² / S_rr for a positive
         # definite S, with a relative slack for the rounding): checked first, they usually
         # leave no pair and the geometry is not needed. A scan has a handful of lines: plain
-        # floats cost less here than numpy's per-call overhead (the float wrap is numpy's,
-        # bit for bit).
+        # floats cost less here than numpy's per-call overhead (and give numpy's results, bit
+        # for bit).
         z_a, z_r = z[idx, 0].tolist(), z[idx, 1].tolist()
         r_aa, r_rr = R[idx, 0, 0].tolist(), R[idx, 1, 1].tolist()
         ends = None
@@ -552,7 +552,7 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
                 d_r = r_u - r_v
                 if v == u or d_r * d_r > slack * (s_r + t_r):
                     continue
-                d_a = math.pi - (math.pi - (a_u - a_v)) % _TWO_PI
+                d_a = wrap_angle(a_u - a_v)
                 if d_a * d_a > slack * (s_a + t_a) or abs(d_a) >= 0.5 * math.pi:
                     continue
                 # The geometry: piece v's ends along line u's direction, against the span of
@@ -567,15 +567,11 @@ def _merge_collinear(z: np.ndarray, R: np.ndarray, endpoints: np.ndarray, n_poin
                 tv0, tv1 = e[0] * dx + e[1] * dy, e[2] * dx + e[3] * dy
                 if max(min(tv0, tv1) - max(tu0, tu1), min(tu0, tu1) - max(tv0, tv1)) > gap:
                     continue
-                # The χ² test under R_u + R_v (as mahalanobis_2x2 computes it); the closest
-                # pair is fused (the first in row order on a tie).
+                # The χ² test under R_u + R_v; the closest pair is fused (the first in row
+                # order on a tie).
                 c_u, c_v = covs[u], covs[v]
-                a, b, c, e = (c_u[0] + c_v[0], c_u[1] + c_v[1], c_u[2] + c_v[2],
-                              c_u[3] + c_v[3])
-                det = a * e - b * c
-                if det == 0.0:
-                    continue
-                d2 = (e * d_a * d_a - (b + c) * d_a * d_r + a * d_r * d_r) / det
+                d2 = mahalanobis_2x2_float(c_u[0] + c_v[0], c_u[1] + c_v[1], c_u[2] + c_v[2],
+                                           c_u[3] + c_v[3], d_a, d_r)
                 if d2 <= gate and d2 < best_d2:
                     best, best_d2 = (u, v), d2
         if best is None:
@@ -1198,15 +1194,9 @@ class EkfSlam:
                 (q00, q01), (q10, q11) = P[ib:ib + 2, ib:ib + 2].tolist()
                 (c00, c01), (c10, c11) = P[ia:ia + 2, ib:ib + 2].tolist()
                 (e00, e01), (e10, e11) = P[ib:ib + 2, ia:ia + 2].tolist()
-                s00 = p00 + q00 - c00 - e00
-                s01 = p01 + q01 - c01 - e01
-                s10 = p10 + q10 - c10 - e10
-                s11 = p11 + q11 - c11 - e11
-                det = s00 * s11 - s01 * s10
-                if det == 0.0:
-                    continue
-                d2 = (s11 * d_alpha * d_alpha - (s01 + s10) * d_alpha * d_r
-                      + s00 * d_r * d_r) / det
+                d2 = mahalanobis_2x2_float(p00 + q00 - c00 - e00, p01 + q01 - c01 - e01,
+                                           p10 + q10 - c10 - e10, p11 + q11 - c11 - e11,
+                                           d_alpha, d_r)
                 if not (math.isfinite(d2) and (d2 <= gate or physical)):
                     continue
                 keep, drop = (a, b) if ids[a] < ids[b] else (b, a)
