@@ -58,7 +58,7 @@ __all__ = [
 # Indices of x, y and yaw in the 6×6 (x, y, z, roll, pitch, yaw) covariance of geometry_msgs.
 _COV6_INDEX = (0, 1, 5)
 # Their row-major positions in the flattened 6×6, in the order of a flattened 3×3.
-_COV6_FLAT = np.array([6 * i + j for i in _COV6_INDEX for j in _COV6_INDEX])
+_COV6_FLAT_LIST = [6 * i + j for i in _COV6_INDEX for j in _COV6_INDEX]
 
 LANDMARK_NAMESPACE = 'landmarks'
 LANDMARK_ID_NAMESPACE = 'landmark_ids'
@@ -389,9 +389,7 @@ def joint_state_msg(stamp: float, names: Sequence[str], *,
 
 def _cov6(cov3: np.ndarray) -> np.ndarray:
     """Embed a (3, 3) [x, y, θ] covariance in the (36,) row-major 6×6 of geometry_msgs."""
-    cov6 = np.zeros(36)
-    cov6[_COV6_FLAT] = np.asarray(cov3, dtype=float).reshape(9)
-    return cov6
+    return np.array(_cov6_list(cov3))
 
 
 def _fill_pose(target: Any, pose: np.ndarray) -> None:
@@ -507,12 +505,10 @@ _NO_TWIST = [0.0] * 42
 
 def _cov6_list(cov3: Any) -> list[float]:
     """(36,) row-major 6 × 6 of geometry_msgs with a (3, 3) [x, y, θ] covariance embedded."""
-    c = np.asarray(cov3, dtype=float).reshape(9).tolist()
-    zero6 = [0.0] * 6
-    return [c[0], c[1], 0.0, 0.0, 0.0, c[2],
-            c[3], c[4], 0.0, 0.0, 0.0, c[5],
-            *zero6, *zero6, *zero6,
-            c[6], c[7], 0.0, 0.0, 0.0, c[8]]
+    cov6 = [0.0] * 36
+    for k, value in zip(_COV6_FLAT_LIST, np.asarray(cov3, dtype=float).reshape(9).tolist()):
+        cov6[k] = value
+    return cov6
 
 
 def _pose_values(pose: Any, cov3: Any) -> list[float]:
