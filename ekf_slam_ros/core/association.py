@@ -361,23 +361,16 @@ def extent_compatibility(segments_map: np.ndarray, landmarks: np.ndarray, extent
         True where the projected segment overlaps [t_min − gap, t_max + gap].
 
     """
-    directions = np.vstack([-np.sin(landmarks[:, 0]), np.cos(landmarks[:, 0])])
-    return _extent_overlap(segments_map, directions, extents, gap)
-
-
-def _extent_overlap(segments_map: np.ndarray, directions: np.ndarray, extents: np.ndarray,
-                    gap: float) -> np.ndarray:
-    """:func:`extent_compatibility` with the line directions (2, m) given."""
-    t = segments_map @ directions
-    t_lo = np.minimum(t[:, 0, :], t[:, 1, :])
-    t_hi = np.maximum(t[:, 0, :], t[:, 1, :])
-    return (t_hi >= extents[None, :, 0] - gap) & (t_lo <= extents[None, :, 1] + gap)
+    k, m = segments_map.shape[0], landmarks.shape[0]
+    obs, lm = np.divmod(np.arange(k * m), m)                      # every pair, row by row
+    return _extent_overlap_pairs(segments_map[obs], -np.sin(landmarks[lm, 0]),
+                                 np.cos(landmarks[lm, 0]), extents[lm], gap).reshape(k, m)
 
 
 def _extent_overlap_pairs(segments_map: np.ndarray, dir_x: np.ndarray, dir_y: np.ndarray,
                           extents: np.ndarray, gap: float) -> np.ndarray:
     """
-    Test the segment extents of p given pairs, as :func:`extent_compatibility` does.
+    Test the segment extents of p given (observation, landmark) pairs.
 
     segments_map (p, 2, 2) m, each pair's observed segment in the map frame; dir_x, dir_y (p,)
     its landmark's direction (−sin α_w, cos α_w); extents (p, 2) m its landmark's extent.
