@@ -92,6 +92,8 @@
     ekf.line_noise_alpha: 0.0
     # standard deviation added to the distance of every observed line: wall and fit error that does not average out over scans [m] (default: 0.0)
     ekf.line_noise_r: 0.0
+    # standard deviation of each observed segment end's offset across its line (a wall's bends and clutter): tilts a short piece more than a long one [m] (default: 0.0)
+    ekf.line_roughness: 0.0
     # position standard deviation added to the pose when the lines fit the map only after an odometry fault (slip, bump); 0 with recovery_theta_std: off [m] (default: 0.05)
     ekf.recovery_xy_std: 0.05
     # heading standard deviation added to the pose when the lines fit the map only after an odometry fault (slip, bump); 0 with recovery_xy_std: off [rad] (default: 0.03)

@@ -9,7 +9,7 @@ import dataclasses
 import math
 
 from ekf_slam_ros.core.association import associate
-from ekf_slam_ros.core.ekf import EkfConfig, EkfSlam, UpdateReport
+from ekf_slam_ros.core.ekf import EkfConfig, EkfSlam, roughness_covariance, UpdateReport
 from ekf_slam_ros.core.lines import Lines
 from ekf_slam_ros.core.measurement import line_to_map, predict_lines
 from ekf_slam_ros.core.motion import predict_pose, wrap_angle
@@ -887,7 +887,7 @@ def test_pieces_of_one_line_are_fused_by_information_weighting():
 
 # ------------------------------------------------------------------- line noise floor
 
-@pytest.mark.parametrize('field', ['line_noise_alpha', 'line_noise_r'])
+@pytest.mark.parametrize('field', ['line_noise_alpha', 'line_noise_r', 'line_roughness'])
 @pytest.mark.parametrize('value', [-1e-3, float('nan'), 'x'])
 def test_line_noise_floor_rejects_bad_values(field, value):
     with pytest.raises(ValueError, match=field):
@@ -940,6 +940,78 @@ def test_line_noise_floor_associates_a_wall_seen_a_bend_away():
             assert matched == set(range(len(ROOM)))
         else:
             assert 0 not in matched and len(matched) == len(ROOM) - 1
+
+
+def test_roughness_covariance_is_that_of_a_line_through_two_offset_ends():
+    """Σ of (α, r) from independent offsets of the segment's ends, against Monte Carlo."""
+    rng = np.random.default_rng(11)
+    sigma = 0.02
+    for alpha, r, t1, t2 in [(0.7, 2.0, 1.2, 1.9), (-2.5, 1.0, -0.4, 0.3), (3.0, 4.0, -3.0, -1.0)]:
+        normal = np.array([np.cos(alpha), np.sin(alpha)])
+        along = np.array([-normal[1], normal[0]])
+        ends = r * normal + np.array([t1, t2])[:, None] * along          # (2, 2)
+        cov = roughness_covariance(np.array([alpha]), ends[None], sigma)[0]
+        offsets = rng.normal(0.0, sigma, (100_000, 2))
+        p0 = ends[0] + offsets[:, :1] * normal
+        p1 = ends[1] + offsets[:, 1:] * normal
+        d = p1 - p0
+        n = np.column_stack([d[:, 1], -d[:, 0]]) / np.linalg.norm(d, axis=1)[:, None]
+        n *= np.sign(n @ normal)[:, None]                                  # the same side
+        samples = np.column_stack([wrap_angle(np.arctan2(n[:, 1], n[:, 0]) - alpha),
+                                   (n * p0).sum(axis=1) - r])
+        # Whitened by the formula's Σ, the sampled covariance is the identity.
+        chol = np.linalg.cholesky(cov)
+        whitened = np.linalg.solve(chol, np.linalg.solve(chol, np.cov(samples.T)).T)
+        np.testing.assert_allclose(whitened, np.eye(2), atol=0.03)
+        assert cov[0, 0] == pytest.approx(2 * sigma ** 2 / (t2 - t1) ** 2)
+
+
+def test_line_roughness_is_the_observation_covariance_plus_the_segment_term():
+    """line_roughness σ updates exactly as lines whose covariance already holds its term."""
+    pose, pose_cov = [0.3, -0.2, 0.4], np.diag([1e-3, 2e-3, 1e-4])
+    rough = EkfSlam(config(candidate_confirmations=1, line_roughness=0.03), pose=pose,
+                    pose_cov=pose_cov)
+    inflated = EkfSlam(config(candidate_confirmations=1), pose=pose, pose_cov=pose_cov)
+    truth = np.array(pose)
+    rng = np.random.default_rng(5)
+    for step in range(3):
+        lines = scan(truth, rng=rng)
+        extra = roughness_covariance(lines.alpha, lines.endpoints, 0.03)
+        reports = [rough.update(lines),
+                   inflated.update(dataclasses.replace(lines, cov=lines.cov + extra))]
+        assert reports[0].matched == reports[1].matched
+        assert len(reports[0].matched) == (0 if step == 0 else len(ROOM))
+        np.testing.assert_allclose(rough.x, inflated.x, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(rough.P, inflated.P, rtol=0, atol=1e-15)
+        for ekf in (rough, inflated):
+            ekf.predict(0.2, 0.25)
+        truth = predict_pose(truth, 0.2, 0.25, B)
+    assert_psd(rough.P)
+
+
+def test_line_roughness_matches_a_tilted_short_piece_but_not_a_tilted_wall():
+    """A 0.3 m piece tilted 8° by a wall's bend is matched; the whole wall tilted 8° is not."""
+    matched = {}
+    for roughness in (0.0, 0.02):
+        for length in (0.3, None):
+            ekf, truth, _ = mapped_filter(line_roughness=roughness)
+            lines = scan(truth)
+            ends = lines.endpoints.copy()
+            if length is not None:
+                # Wall 3's piece nearest the foot of its normal, tilted about its middle.
+                foot = lines.r[3] * np.array([np.cos(lines.alpha[3]), np.sin(lines.alpha[3])])
+                along = np.array([-np.sin(lines.alpha[3]), np.cos(lines.alpha[3])])
+                ends[3] = foot + np.array([-0.5, 0.5])[:, None] * length * along
+            tilt = np.radians(8.0)
+            middle = ends[3].mean(axis=0)
+            alpha = lines.alpha[3] + tilt
+            r = middle @ np.array([np.cos(alpha), np.sin(alpha)])
+            lines = dataclasses.replace(lines, alpha=lines.alpha + np.where(
+                np.arange(len(ROOM)) == 3, alpha - lines.alpha, 0.0),
+                r=np.where(np.arange(len(ROOM)) == 3, r, lines.r), endpoints=ends)
+            matched[roughness, length] = 3 in {o for o, _ in ekf.update(lines).matched}
+    assert matched == {(0.0, 0.3): False, (0.0, None): False, (0.02, 0.3): True,
+                       (0.02, None): False}
 
 
 # ------------------------------------------------------------------ odometry fault recovery

@@ -115,6 +115,12 @@ class EkfConfig:
         clutter along it, mixed pixels at its ends): the fit's covariance shrinks as 1/n with
         its points and, counted afresh at every scan, makes the filter overconfident until
         it can no longer re-associate after a loop.
+    line_roughness : float
+        Standard deviation (m) of each observed segment end's offset across its line, ≥ 0
+        (0: off): a wall's bends and the clutter along it, which the fit's covariance does
+        not hold and which tilt a short piece by more than a long one. Its (α, r) covariance
+        (:func:`roughness_covariance`) is added to every observation after the fusion of
+        collinear pieces, with the two floors above.
     recovery_xy_std, recovery_theta_std : float
         Odometry fault recovery (m, rad; ≥ 0, both 0 disables it). When some lines of a scan
         find no landmark, association is tried again with the pose covariance widened by
@@ -188,6 +194,10 @@ class EkfConfig:
     line_noise_r: float = param_field(0.0, 'm', 'standard deviation added to the distance of '
                                       'every observed line: wall and fit error that does not '
                                       'average out over scans', low=0.0)
+    line_roughness: float = param_field(0.0, 'm', 'standard deviation of each observed '
+                                        "segment end's offset across its line (a wall's bends "
+                                        'and clutter): tilts a short piece more than a long '
+                                        'one', low=0.0)
     recovery_xy_std: float = param_field(0.05, 'm', 'position standard deviation added to the '
                                          'pose when the lines fit the map only after an '
                                          'odometry fault (slip, bump); 0 with '
@@ -241,6 +251,7 @@ class EkfConfig:
         real('min_init_length', 0.0, False)
         real('line_noise_alpha', 0.0, False)
         real('line_noise_r', 0.0, False)
+        real('line_roughness', 0.0, False)
         real('recovery_xy_std', 0.0, False)
         real('duplicate_alpha', 0.0, False)
         real('duplicate_r', 0.0, False)
@@ -485,6 +496,43 @@ def _validate_lines(lines: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
         z[:, 0] = wrap_angle(alpha)
         z[:, 1] = r
     return z, cov, endpoints, n_points
+
+
+def roughness_covariance(alpha: np.ndarray, endpoints: np.ndarray, roughness: float
+                         ) -> np.ndarray:
+    """
+    Covariance of a line's (α, r) from independent offsets of its segment's two ends.
+
+    A wall's bends and the clutter along it move each end of a fitted segment across the line
+    by a few centimetres, whatever the point count. With the ends at t₁, t₂ along the line
+    direction (−sin α, cos α) from the foot of its normal and independent offsets of standard
+    deviation σ, δα = (e₁ − e₂)/L and δr = (e₁ t₂ − e₂ t₁)/L (L = t₂ − t₁), so
+    Σ = σ²/L² [[2, t₁ + t₂], [t₁ + t₂, t₁² + t₂²]]: a short piece's angle is poorly known, and
+    a piece far from the foot couples its angle to its distance.
+
+    Parameters
+    ----------
+    alpha : (k,) ndarray
+        Line angles (rad) in the laser frame.
+    endpoints : (k, 2, 2) ndarray
+        Segment ends (m) in the laser frame.
+    roughness : float
+        σ (m).
+
+    Returns
+    -------
+    (k, 2, 2) ndarray
+        Covariances (rad², rad·m, m²) to add to the fit's.
+
+    """
+    t = endpoints[:, :, 1] * np.cos(alpha)[:, None] - endpoints[:, :, 0] * np.sin(alpha)[:, None]
+    t1, t2 = t[:, 0], t[:, 1]
+    scale = roughness ** 2 / np.maximum((t2 - t1) ** 2, 1e-6)
+    out = np.empty((alpha.shape[0], 2, 2))
+    out[:, 0, 0] = 2.0 * scale
+    out[:, 0, 1] = out[:, 1, 0] = (t1 + t2) * scale
+    out[:, 1, 1] = (t1 * t1 + t2 * t2) * scale
+    return out
 
 
 def _segment_extent(line: np.ndarray, segment: np.ndarray) -> np.ndarray:
@@ -954,6 +1002,8 @@ class EkfSlam:
             R = R.copy()
             R[:, 0, 0] += cfg.line_noise_alpha ** 2
             R[:, 1, 1] += cfg.line_noise_r ** 2
+        if cfg.line_roughness > 0.0:
+            R = R + roughness_covariance(z[:, 0], endpoints, cfg.line_roughness)
         assoc = self._associate(z, R, endpoints)
         recovered = False
         # The retry can only be kept with two more matches: it needs two unmatched lines.
