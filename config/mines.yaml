@@ -10,11 +10,13 @@
     motion_noise_k: 0.001       # m, wheel travel variance per metre travelled
     lines.range_std_per_m: 0.01 # m/m, URG-04LX datasheet: ±1 % of the range beyond 1 m
     # Error of a wall's line fit that repeats from scan to scan (see config/radish.yaml). These
-    # rooms are full of furniture: most lines are under 1 m, and where a wall is seen from
-    # changes its fitted line by degrees. Set so that the updates are consistent, their NIS
-    # averaging its degrees of freedom: 0.98 (exp2) and 0.97 (exp1) with these values, 1.71
-    # and 1.63 with the 0.01 rad / 0.03 m of the Radish file (Intel: 0.93).
-    ekf.line_noise_alpha: 0.06  # rad, added to every observed line's angle
+    # rooms are full of furniture: most lines are under 1 m, and the walls bend by a few
+    # centimetres between their pieces, which tilts a short piece by degrees. line_roughness
+    # gives each segment end that offset across the line (a 0.3 m piece: ±6.7° in angle, a 2 m
+    # wall: ±1°); the floor covers the rest. With these the NIS per degree of freedom is 1.02
+    # (exp2) and 0.91 (exp1).
+    ekf.line_roughness: 0.025   # m, standard deviation of each segment end across its line
+    ekf.line_noise_alpha: 0.03  # rad, added to every observed line's angle
     ekf.line_noise_r: 0.1       # m, added to every observed line's distance
     # The logs stamp a scan after it was taken: at offset 0 the matched lines' angle
     # innovations follow the rotation rate (+1.6° on average above 0.6 rad/s on exp2, as if
