@@ -10,6 +10,13 @@ bag with ``/ground_truth`` (its folder, with or without ``metadata.yaml``, or it
 ``.db3`` file, opened as ``ekf_slam_replay`` opens it). Both are also pure functions
 (:func:`relation_errors`, :func:`absolute_trajectory_error`) on numpy arrays.
 
+Without ground truth, ``ekf_slam_eval scan-relations BAG GUESS.tum OUT.relations`` makes
+relations from the bag's own scans: each scan is matched by ICP on its points to the first scan
+``--window`` seconds later, starting from the relative pose of a guess trajectory (the replay's
+``odometry.tum``), and the match is kept when it holds both ways (:func:`scan_relations`).
+``ekf_slam_eval relations`` then scores any trajectory of that bag against them: how well its
+short-term motion agrees with what the laser saw, a check independent of the line map.
+
 Relation metric (Kümmerle et al., "On measuring the accuracy of SLAM algorithms", Autonomous
 Robots 27:397-407, 2009): for each relation (t1, t2, true δ) the estimated relative pose is
 ``δ̂ = T(t1)⁻¹ · T(t2)`` and the error ``e = δ⁻¹ · δ̂``; the score is the mean and the population
@@ -39,8 +46,8 @@ from pathlib import Path
 import sys
 from typing import Any, NamedTuple
 
-from ekf_slam_ros.core.motion import wrap_angle, yaw_from_quaternion
-from ekf_slam_ros.datasets import read_relations, Relations
+from ekf_slam_ros.core.motion import compose_pose, wrap_angle, yaw_from_quaternion
+from ekf_slam_ros.datasets import read_relations, Relations, write_relations
 import numpy as np
 
 LOG = logging.getLogger('ekf_slam_ros.evaluation')
@@ -53,6 +60,12 @@ DEFAULT_ATE_MAX_DT = 0.02
 
 GROUND_TRUTH_TYPE = 'nav_msgs/msg/Odometry'
 """Message type of a bag's ground-truth topic."""
+
+ICP_INLIER_DISTANCE = 0.05
+"""Distance (m) within which a matched point counts as fitting the other scan."""
+
+ICP_TRIM = 0.7
+"""Share of the closest point pairs each ICP iteration aligns (the rest: unseen or moved)."""
 
 
 class Trajectory(NamedTuple):
@@ -531,6 +544,187 @@ def absolute_trajectory_error(stamps: np.ndarray, poses: np.ndarray, gt_stamps: 
                     alignment=transform, errors=errors)
 
 
+def scan_points(ranges: np.ndarray, angle_min: float, angle_increment: float,
+                range_min: float, range_max: float) -> np.ndarray:
+    """
+    Return a LaserScan's valid returns as points (n, 2) (m) in the laser frame.
+
+    Valid: finite, range_min ≤ r < range_max (a reading at range_max is a miss). Beam i looks
+    along angle_min + i·angle_increment.
+    """
+    ranges = np.asarray(ranges, dtype=float).reshape(-1)
+    angles = angle_min + angle_increment * np.arange(ranges.shape[0])
+    with np.errstate(invalid='ignore'):
+        ok = np.isfinite(ranges) & (ranges >= range_min) & (ranges < range_max)
+    return np.column_stack([ranges[ok] * np.cos(angles[ok]), ranges[ok] * np.sin(angles[ok])])
+
+
+def _normals(points: np.ndarray, tree: Any, k: int = 6) -> np.ndarray:
+    """Return unit normals (n, 2) of a scan's points, across the line of k neighbours."""
+    _, nearest = tree.query(points, k=min(k, points.shape[0]))
+    local = points[nearest] - points[nearest].mean(axis=1, keepdims=True)
+    sxx = (local[..., 0] ** 2).sum(axis=1)
+    syy = (local[..., 1] ** 2).sum(axis=1)
+    sxy = (local[..., 0] * local[..., 1]).sum(axis=1)
+    along = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)          # the principal direction
+    return np.column_stack([-np.sin(along), np.cos(along)])
+
+
+def icp_2d(reference: np.ndarray, points: np.ndarray, initial: np.ndarray, *,
+           iterations: int = 60) -> tuple[np.ndarray, float]:
+    """
+    Align a scan's points to a reference scan's by point-to-line ICP.
+
+    Each iteration pairs every point with its nearest reference point, keeps the closest
+    :data:`ICP_TRIM` of the pairs (at least those within :data:`ICP_INLIER_DISTANCE`) and takes
+    the Gauss–Newton step that minimises their distances along the reference's local normals
+    (from the 6 nearest reference points). Walls are matched as lines, not as the points the
+    beams happened to hit, which point-to-point ICP would bias by tenths of a degree.
+
+    Parameters
+    ----------
+    reference : (n, 2) ndarray
+        Reference points (m), in the reference frame.
+    points : (p, 2) ndarray
+        Points (m) in their own frame.
+    initial : (3,) ndarray
+        Guess of the points' frame in the reference frame [x m, y m, θ rad].
+    iterations : int
+        Most iterations (it stops earlier once a step moves less than 1e-7).
+
+    Returns
+    -------
+    pose : (3,) ndarray
+        The points' frame in the reference frame [x m, y m, θ rad].
+    fit : float
+        Share of the points within ICP_INLIER_DISTANCE of a reference point at that pose.
+
+    """
+    from scipy.spatial import cKDTree
+    tree = cKDTree(reference)
+    normals = _normals(reference, tree)
+    pose = np.array(initial, dtype=float)
+
+    def placed(at: np.ndarray) -> np.ndarray:
+        c, s = math.cos(at[2]), math.sin(at[2])
+        return points @ np.array([[c, s], [-s, c]]) + at[:2]
+
+    for _ in range(iterations):
+        moved = placed(pose)
+        dist, nearest = tree.query(moved)
+        keep = dist <= max(ICP_INLIER_DISTANCE, float(np.quantile(dist, ICP_TRIM)))
+        p, n = moved[keep], normals[nearest[keep]]
+        residual = ((p - reference[nearest[keep]]) * n).sum(axis=1)
+        # ∂/∂(dx, dy, dθ) of the residual, the rotation dθ about the reference origin.
+        jac = np.column_stack([n, n[:, 1] * p[:, 0] - n[:, 0] * p[:, 1]])
+        step = np.linalg.lstsq(jac, -residual, rcond=None)[0]
+        c, s = math.cos(step[2]), math.sin(step[2])
+        pose = np.array([c * pose[0] - s * pose[1] + step[0], s * pose[0] + c * pose[1] + step[1],
+                         wrap_angle(pose[2] + step[2])])
+        if abs(step[2]) < 1e-7 and math.hypot(step[0], step[1]) < 1e-7:
+            break
+    dist, _ = tree.query(placed(pose))
+    return pose, float(np.mean(dist <= ICP_INLIER_DISTANCE))
+
+
+def _inverse(pose: np.ndarray) -> np.ndarray:
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return np.array([-(c * pose[0] + s * pose[1]), s * pose[0] - c * pose[1], -pose[2]])
+
+
+def scan_relations(stamps: np.ndarray, scans: list[np.ndarray], guess_stamps: np.ndarray,
+                   guess_poses: np.ndarray, *, window: float = 0.5, stride: int = 2,
+                   mount: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                   time_offset: float = 0.0, max_dt: float = DEFAULT_MAX_DT,
+                   min_fit: float = 0.7, max_gap: tuple[float, float] = (0.02, 0.5)
+                   ) -> Relations:
+    """
+    Relative robot poses between scans ``window`` seconds apart, from ICP on their points.
+
+    Every ``stride``-th scan is matched to the first scan at least ``window`` later, starting
+    from the guess trajectory's relative pose; the match is run again the other way, from its
+    inverse, and kept when both fit (``min_fit`` of the points within
+    :data:`ICP_INLIER_DISTANCE`) and compose to the identity within ``max_gap``.
+
+    Parameters
+    ----------
+    stamps : (n,) ndarray
+        Scan stamps (s), increasing.
+    scans : list of (p_i, 2) ndarray
+        Each scan's points (m) in the laser frame (:func:`scan_points`).
+    guess_stamps, guess_poses : ndarray
+        (g,) stamps (s) and (g, 3) robot poses [x m, y m, θ rad] of the guess (odometry).
+    window : float
+        Time (s) between the two scans of a relation.
+    stride : int
+        Take every stride-th scan as the first of a relation.
+    mount : (3,) tuple
+        Laser [x_l m, y_l m, φ_l rad] in the robot frame (an upright laser).
+    time_offset : float
+        Offset (s) of the guess's stamps against the scans' (its replay's scan_time_offset).
+    max_dt : float
+        Largest stamp difference (s) when looking up a scan's guess pose.
+    min_fit : float
+        Least share of fitting points, both ways.
+    max_gap : (2,) tuple
+        Largest translation (m) and rotation (deg) of the forward match composed with the
+        backward one.
+
+    Returns
+    -------
+    Relations
+        The kept relations: the robot pose at t2 in the robot pose at t1, stamped with the scan
+        stamps.
+
+    """
+    stamps = np.asarray(stamps, dtype=float)
+    index, found = match_stamps(np.asarray(guess_stamps, dtype=float) - time_offset, stamps,
+                                max_dt=max_dt)
+    guess_poses = np.asarray(guess_poses, dtype=float)
+    laser = np.asarray(mount, dtype=float)
+    laser_inv = _inverse(laser)
+    t1, t2, delta = [], [], []
+    for i in range(0, stamps.shape[0], max(1, int(stride))):
+        # The first scan at least ``window`` later (1 µs of slack for the stamps' rounding).
+        j = int(np.searchsorted(stamps, stamps[i] + window - 1e-6))
+        if j >= stamps.shape[0] or not (found[i] and found[j]):
+            continue
+        if min(scans[i].shape[0], scans[j].shape[0]) < 10:
+            continue
+        guess = relative_poses(guess_poses[index[i]], guess_poses[index[j]])
+        # Robot-frame motion d to laser-frame motion: M⁻¹ ⊕ d ⊕ M.
+        start = compose_pose(compose_pose(laser_inv, guess), laser)
+        forward, fit = icp_2d(scans[i], scans[j], start)
+        backward, fit_back = icp_2d(scans[j], scans[i], _inverse(forward))
+        loop = compose_pose(forward, backward)
+        if (min(fit, fit_back) < min_fit or math.hypot(loop[0], loop[1]) > max_gap[0]
+                or abs(math.degrees(loop[2])) > max_gap[1]):
+            continue
+        t1.append(stamps[i])
+        t2.append(stamps[j])
+        delta.append(compose_pose(compose_pose(laser, forward), laser_inv))
+    return Relations(t1=np.asarray(t1, dtype=float), t2=np.asarray(t2, dtype=float),
+                     delta=np.asarray(delta, dtype=float).reshape(-1, 3))
+
+
+def read_scans(path: str | Path, topic: str = '/scan') -> tuple[np.ndarray, list[np.ndarray]]:
+    """
+    Read a bag's LaserScans as (stamps (n,) s, points [(p_i, 2) m]), in header-stamp order.
+
+    Raises ValueError when the topic holds no LaserScan.
+    """
+    from ekf_slam_ros import bagio
+    rows = []
+    for _, _, msg in bagio.read_messages(path, [topic], msgtype='sensor_msgs/msg/LaserScan'):
+        rows.append((bagio.header_ns(msg) * 1e-9,
+                     scan_points(msg.ranges, msg.angle_min, msg.angle_increment,
+                                 msg.range_min, msg.range_max)))
+    if not rows:
+        raise ValueError(f'bag {path} has no sensor_msgs/msg/LaserScan on {topic}')
+    rows.sort(key=lambda row: row[0])
+    return np.array([row[0] for row in rows]), [row[1] for row in rows]
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog='ekf_slam_eval', description='Score an estimated trajectory (TUM file).')
@@ -558,6 +752,24 @@ def _build_parser() -> argparse.ArgumentParser:
                      help='stamp matching tolerance in s (default %(default)s)')
     ate.add_argument('--no-align', action='store_true', help='do not align before scoring')
     ate.add_argument('--json', action='store_true', help='print the result as JSON')
+    scan = sub.add_parser('scan-relations',
+                          help="relations from ICP between a bag's scans (no ground truth)")
+    scan.add_argument('bag', type=Path, help='the bag (folder, or .mcap / .db3 file)')
+    scan.add_argument('guess', type=Path,
+                      help='trajectory (TUM) whose relative poses start the ICP: the '
+                           "replay's odometry.tum")
+    scan.add_argument('out', type=Path, help='relations file to write')
+    scan.add_argument('--topic', default='/scan', help='LaserScan topic (default %(default)s)')
+    scan.add_argument('--window', type=float, default=0.5, metavar='SECONDS',
+                      help='time between the two scans of a relation (default %(default)s)')
+    scan.add_argument('--stride', type=int, default=2,
+                      help='every stride-th scan starts a relation (default %(default)s)')
+    scan.add_argument('--time-offset', type=float, default=0.0, metavar='SECONDS',
+                      help="the guess's stamps against the scans' (the replay's "
+                           'scan_time_offset) (default %(default)s)')
+    scan.add_argument('--laser-mount', type=float, nargs=3, default=(0.0, 0.0, 0.0),
+                      metavar=('X', 'Y', 'YAW'),
+                      help='laser pose in the robot frame, m m rad (default 0 0 0)')
     return parser
 
 
@@ -577,6 +789,8 @@ def json_safe(value: Any) -> Any:
 def main(argv: list[str] | None = None) -> int:
     """Run the ``ekf_slam_eval`` command line; return the exit code."""
     args = _build_parser().parse_args(argv)
+    if args.command == 'scan-relations':
+        return _scan_relations_main(args)
     try:
         trajectory = read_tum(args.trajectory)
         if args.command == 'relations':
@@ -618,6 +832,31 @@ def main(argv: list[str] | None = None) -> int:
               f'--time-offset SECONDS (report.json: relations.time_offset_s). Otherwise check '
               f'the stamps and --max-dt', file=sys.stderr)
         return 1
+    return 0
+
+
+def _scan_relations_main(args: argparse.Namespace) -> int:
+    from ekf_slam_ros.bagio import BagError
+    if args.window <= 0.0 or args.stride < 1:
+        print('ekf_slam_eval: error: --window must be > 0 and --stride ≥ 1', file=sys.stderr)
+        return 2
+    try:
+        guess = read_tum(args.guess)
+        stamps, scans = read_scans(args.bag, args.topic)
+        relations = scan_relations(stamps, scans, guess.stamps, guess.poses,
+                                   window=args.window, stride=args.stride,
+                                   mount=tuple(args.laser_mount), time_offset=args.time_offset)
+        if len(relations):
+            write_relations(args.out, relations)
+    except (OSError, ValueError, BagError) as err:
+        print(f'ekf_slam_eval: error: {err}', file=sys.stderr)
+        return 2
+    tried = len(range(0, stamps.shape[0], args.stride))
+    if not len(relations):
+        print(f'ekf_slam_eval: error: none of {tried} scan pairs matched both ways (is the '
+              f'guess stamped like the scans? --time-offset)', file=sys.stderr)
+        return 1
+    print(f'{len(relations)} relations of {tried} scan pairs written to {args.out}')
     return 0
 
 

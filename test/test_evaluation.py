@@ -418,3 +418,105 @@ def test_intel_raw_odometry_reproduces_readme(shared_datasets: Path) -> None:
     assert round(score.translation_std, 2) == 5.55
     assert round(score.rotation_mean_deg, 1) == 41.1
     assert round(score.rotation_std_deg, 1) == 57.9
+
+
+# ------------------------------------------------------------ relations from the bag's scans
+
+def _room_scans(poses: np.ndarray, seed: int = 3, mount=(0.0, 0.0, 0.0)) -> list[np.ndarray]:
+    """Return simulated 360° scans of the default world from the given poses, as points."""
+    from ekf_slam_ros.core.sim import default_world, LaserConfig, simulate_scan
+    world, laser = default_world(), LaserConfig(range_max=6.0, mount=mount)
+    rng = np.random.default_rng(seed)
+    return [evaluation.scan_points(simulate_scan(p, world, laser, rng)[0], laser.angle_min,
+                                   laser.angle_increment, laser.range_min, laser.range_max)
+            for p in poses]
+
+
+def _drive(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return a 10 Hz drive along the bottom corridor of the default world, turning slowly."""
+    stamps = 100.0 + 0.1 * np.arange(n)
+    heading = 0.3 * np.sin(0.4 * (stamps - 100.0))
+    poses = np.column_stack([-2.5 + 0.25 * (stamps - 100.0), 0.2 * np.sin(stamps - 100.0),
+                             heading])
+    return stamps, poses
+
+
+def test_scan_points_keeps_the_valid_returns() -> None:
+    ranges = np.array([1.0, np.inf, -np.inf, np.nan, 0.05, 2.0, 4.0])
+    pts = evaluation.scan_points(ranges, 0.0, math.pi / 2, 0.1, 4.0)
+    np.testing.assert_allclose(pts, [[1.0, 0.0], [0.0, 2.0]], atol=1e-12)
+
+
+def test_icp_recovers_a_known_motion_from_a_wrong_guess() -> None:
+    truth = np.array([[0.0, 0.0, 0.1], [0.22, -0.05, 0.1 + math.radians(9.0)]])
+    a, b = _room_scans(truth)
+    motion = evaluation.relative_poses(truth[0], truth[1])
+    guess = motion + np.array([0.06, -0.04, math.radians(4.0)])
+    pose, fit = evaluation.icp_2d(a, b, guess)
+    assert fit > 0.9
+    np.testing.assert_allclose(pose[:2], motion[:2], atol=0.01)
+    assert abs(math.degrees(pose[2] - motion[2])) < 0.2
+
+
+@pytest.mark.parametrize('mount', [(0.0, 0.0, 0.0), (0.2, -0.05, 0.4)])
+def test_scan_relations_are_the_true_motion_in_the_robot_frame(mount) -> None:
+    stamps, truth = _drive(30)
+    scans = _room_scans(truth, mount=mount)
+    # The guess: the truth with a drift of 2° and 3 cm per second, as odometry would be.
+    drift = np.column_stack([0.03 * (stamps - 100.0), np.zeros_like(stamps),
+                             np.radians(2.0) * (stamps - 100.0)])
+    relations = evaluation.scan_relations(stamps, scans, stamps + 0.05, truth + drift,
+                                          window=0.5, stride=3, mount=mount, time_offset=0.05)
+    assert len(relations) >= 7
+    i = np.searchsorted(stamps, relations.t1)
+    j = np.searchsorted(stamps, relations.t2)
+    assert np.all(stamps[j] - stamps[i] >= 0.5 - 1e-9) and np.all(j - i == 5)
+    true = evaluation.relative_poses(truth[i], truth[j])
+    np.testing.assert_allclose(relations.delta[:, :2], true[:, :2], atol=0.01)
+    assert np.abs(np.degrees(relations.delta[:, 2] - true[:, 2])).max() < 0.3
+    # The trajectory that made the scans scores near zero; one with jitter in its heading
+    # does not.
+    score = evaluation.relation_errors(stamps, truth, relations)
+    assert score.n_scored == len(relations) and score.rotation_mean_deg < 0.3
+    jitter = truth.copy()
+    jitter[::2, 2] += math.radians(3.0)
+    assert evaluation.relation_errors(stamps, jitter, relations).rotation_mean_deg > 2.0
+
+
+def test_scan_relations_leave_out_pairs_that_do_not_match_both_ways() -> None:
+    stamps, truth = _drive(12)
+    scans = _room_scans(truth)
+    scans[5] = scans[5][:5]                          # too few points
+    scans[7] = np.random.default_rng(1).uniform(-3.0, 3.0, (300, 2))   # fits nothing
+    relations = evaluation.scan_relations(stamps, scans, stamps, truth, window=0.2, stride=1)
+    kept = set(np.searchsorted(stamps, relations.t1).tolist())
+    assert kept == set(range(10)) - {3, 5, 7}, kept      # 3 → 5, 5 → 7 and 7 → 9 are out
+    # Without a guess pose for its stamps a pair is left out too.
+    none = evaluation.scan_relations(stamps, scans, stamps + 1.0, truth, window=0.2)
+    assert len(none) == 0
+
+
+def test_cli_scan_relations_scores_a_bag_without_ground_truth(
+        tmp_path: Path, bags_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bag = bags_dir / 'sim_loop'
+    gt = evaluation.read_trajectory(bag)
+    guess = tmp_path / 'guess.tum'
+    evaluation.write_tum(guess, gt.stamps, gt.poses)
+    out = tmp_path / 'scans.relations'
+    assert evaluation.main(['scan-relations', str(bag), str(guess), str(out),
+                            '--stride', '40']) == 0
+    assert 'relations of 26 scan pairs written' in capsys.readouterr().out
+    relations = read_relations(out)
+    assert 15 <= len(relations) <= 26
+    assert evaluation.main(['relations', str(guess), str(out), '--json']) == 0
+    score = json.loads(capsys.readouterr().out)
+    assert score['n_scored'] == len(relations)
+    assert score['rotation_mean_deg'] < 0.3 and score['translation_mean'] < 0.01
+    # A topic without scans, a guess stamped elsewhere: clear errors, no file.
+    assert evaluation.main(['scan-relations', str(bag), str(guess), str(tmp_path / 'x'),
+                            '--topic', '/nothing']) == 2
+    assert 'no sensor_msgs/msg/LaserScan on /nothing' in capsys.readouterr().err
+    assert evaluation.main(['scan-relations', str(bag), str(guess), str(tmp_path / 'y'),
+                            '--stride', '40', '--time-offset', '1e4']) == 1
+    assert 'none of 26 scan pairs matched' in capsys.readouterr().err
+    assert not (tmp_path / 'x').exists() and not (tmp_path / 'y').exists()
