@@ -570,8 +570,30 @@ def _normals(points: np.ndarray, tree: Any, k: int = 6) -> np.ndarray:
     return np.column_stack([-np.sin(along), np.cos(along)])
 
 
+class IcpResult(NamedTuple):
+    """
+    One ICP alignment.
+
+    Parameters
+    ----------
+    pose : (3,) ndarray
+        The points' frame in the reference frame [x m, y m, θ rad].
+    fit : float
+        Share of the points within :data:`ICP_INLIER_DISTANCE` of a reference point at pose.
+    constraint : float
+        How well the matched walls fix all three directions of the pose: √(λ_min / λ_max) of
+        the normal equations (the rotation scaled by the points' RMS distance), 0 when a
+        direction is free (a straight corridor, along it), about 1 in a room.
+
+    """
+
+    pose: np.ndarray
+    fit: float
+    constraint: float
+
+
 def icp_2d(reference: np.ndarray, points: np.ndarray, initial: np.ndarray, *,
-           iterations: int = 60) -> tuple[np.ndarray, float]:
+           iterations: int = 60) -> IcpResult:
     """
     Align a scan's points to a reference scan's by point-to-line ICP.
 
@@ -579,14 +601,16 @@ def icp_2d(reference: np.ndarray, points: np.ndarray, initial: np.ndarray, *,
     :data:`ICP_TRIM` of the pairs (at least those within :data:`ICP_INLIER_DISTANCE`) and takes
     the Gauss–Newton step that minimises their distances along the reference's local normals
     (from the 6 nearest reference points). Walls are matched as lines, not as the points the
-    beams happened to hit, which point-to-point ICP would bias by tenths of a degree.
+    beams happened to hit, which point-to-point ICP would bias by tenths of a degree. Where the
+    walls leave a direction free (a corridor), the step stays at the guess along it:
+    ``constraint`` tells.
 
     Parameters
     ----------
     reference : (n, 2) ndarray
-        Reference points (m), in the reference frame.
+        Reference points (m), in the reference frame; n ≥ 3.
     points : (p, 2) ndarray
-        Points (m) in their own frame.
+        Points (m) in their own frame; p ≥ 3.
     initial : (3,) ndarray
         Guess of the points' frame in the reference frame [x m, y m, θ rad].
     iterations : int
@@ -594,13 +618,21 @@ def icp_2d(reference: np.ndarray, points: np.ndarray, initial: np.ndarray, *,
 
     Returns
     -------
-    pose : (3,) ndarray
-        The points' frame in the reference frame [x m, y m, θ rad].
-    fit : float
-        Share of the points within ICP_INLIER_DISTANCE of a reference point at that pose.
+    IcpResult
+        The pose, its fit and how well it is constrained.
+
+    Raises
+    ------
+    ValueError
+        When either scan has fewer than 3 points.
 
     """
     from scipy.spatial import cKDTree
+    reference = np.asarray(reference, dtype=float).reshape(-1, 2)
+    points = np.asarray(points, dtype=float).reshape(-1, 2)
+    if min(reference.shape[0], points.shape[0]) < 3:
+        raise ValueError(f'ICP needs 3 points a scan, got {reference.shape[0]} and '
+                         f'{points.shape[0]}')
     tree = cKDTree(reference)
     normals = _normals(reference, tree)
     pose = np.array(initial, dtype=float)
@@ -609,6 +641,7 @@ def icp_2d(reference: np.ndarray, points: np.ndarray, initial: np.ndarray, *,
         c, s = math.cos(at[2]), math.sin(at[2])
         return points @ np.array([[c, s], [-s, c]]) + at[:2]
 
+    jac = np.zeros((0, 3))
     for _ in range(iterations):
         moved = placed(pose)
         dist, nearest = tree.query(moved)
@@ -624,7 +657,14 @@ def icp_2d(reference: np.ndarray, points: np.ndarray, initial: np.ndarray, *,
         if abs(step[2]) < 1e-7 and math.hypot(step[0], step[1]) < 1e-7:
             break
     dist, _ = tree.query(placed(pose))
-    return pose, float(np.mean(dist <= ICP_INLIER_DISTANCE))
+    constraint = 0.0
+    if jac.shape[0] >= 3:
+        # The rotation column in metres: divided by the points' RMS distance from the origin.
+        scale = math.sqrt(float(np.mean((placed(pose) ** 2).sum(axis=1)))) or 1.0
+        scaled = jac / np.array([1.0, 1.0, scale])
+        eig = np.linalg.eigvalsh(scaled.T @ scaled)
+        constraint = math.sqrt(max(eig[0], 0.0) / eig[-1]) if eig[-1] > 0.0 else 0.0
+    return IcpResult(pose, float(np.mean(dist <= ICP_INLIER_DISTANCE)), constraint)
 
 
 def _inverse(pose: np.ndarray) -> np.ndarray:
@@ -636,15 +676,18 @@ def scan_relations(stamps: np.ndarray, scans: list[np.ndarray], guess_stamps: np
                    guess_poses: np.ndarray, *, window: float = 0.5, stride: int = 2,
                    mount: tuple[float, float, float] = (0.0, 0.0, 0.0),
                    time_offset: float = 0.0, max_dt: float = DEFAULT_MAX_DT,
-                   min_fit: float = 0.7, max_gap: tuple[float, float] = (0.02, 0.5)
-                   ) -> Relations:
+                   min_fit: float = 0.7, max_gap: tuple[float, float] = (0.02, 0.5),
+                   min_constraint: float = 0.1) -> Relations:
     """
     Relative robot poses between scans ``window`` seconds apart, from ICP on their points.
 
-    Every ``stride``-th scan is matched to the first scan at least ``window`` later, starting
-    from the guess trajectory's relative pose; the match is run again the other way, from its
+    Every ``stride``-th scan is matched to the first scan at least ``window`` later (and at
+    most 1.5 ``window``: a gap in the bag gives no relation), starting from the guess
+    trajectory's relative pose; the match is run again the other way, from the guess's
     inverse, and kept when both fit (``min_fit`` of the points within
-    :data:`ICP_INLIER_DISTANCE`) and compose to the identity within ``max_gap``.
+    :data:`ICP_INLIER_DISTANCE`), compose to the identity within ``max_gap`` and fix all three
+    directions of the pose (:attr:`IcpResult.constraint` ≥ ``min_constraint``: along a
+    straight corridor ICP would return the guess).
 
     Parameters
     ----------
@@ -669,6 +712,8 @@ def scan_relations(stamps: np.ndarray, scans: list[np.ndarray], guess_stamps: np
     max_gap : (2,) tuple
         Largest translation (m) and rotation (deg) of the forward match composed with the
         backward one.
+    min_constraint : float
+        Least :attr:`IcpResult.constraint` of both matches.
 
     Returns
     -------
@@ -676,33 +721,50 @@ def scan_relations(stamps: np.ndarray, scans: list[np.ndarray], guess_stamps: np
         The kept relations: the robot pose at t2 in the robot pose at t1, stamped with the scan
         stamps.
 
+    Raises
+    ------
+    ValueError
+        For a window that is not a positive number, a stride below 1, as many scans as stamps
+        missing, or stamps that are not increasing.
+
     """
     stamps = np.asarray(stamps, dtype=float)
+    if not (math.isfinite(window) and window > 0.0):
+        raise ValueError(f'window must be a positive number of seconds, got {window!r}')
+    if int(stride) != stride or stride < 1:
+        raise ValueError(f'stride must be an integer ≥ 1, got {stride!r}')
+    if len(scans) != stamps.shape[0]:
+        raise ValueError(f'{len(scans)} scans for {stamps.shape[0]} stamps')
+    if np.any(np.diff(stamps) < 0.0):
+        raise ValueError('scan stamps must be increasing (sort the scans by stamp)')
     index, found = match_stamps(np.asarray(guess_stamps, dtype=float) - time_offset, stamps,
                                 max_dt=max_dt)
     guess_poses = np.asarray(guess_poses, dtype=float)
     laser = np.asarray(mount, dtype=float)
     laser_inv = _inverse(laser)
     t1, t2, delta = [], [], []
-    for i in range(0, stamps.shape[0], max(1, int(stride))):
+    for i in range(0, stamps.shape[0], int(stride)):
         # The first scan at least ``window`` later (1 µs of slack for the stamps' rounding).
         j = int(np.searchsorted(stamps, stamps[i] + window - 1e-6))
-        if j >= stamps.shape[0] or not (found[i] and found[j]):
+        if j >= stamps.shape[0] or stamps[j] - stamps[i] > 1.5 * window \
+                or not (found[i] and found[j]):
             continue
         if min(scans[i].shape[0], scans[j].shape[0]) < 10:
             continue
         guess = relative_poses(guess_poses[index[i]], guess_poses[index[j]])
         # Robot-frame motion d to laser-frame motion: M⁻¹ ⊕ d ⊕ M.
         start = compose_pose(compose_pose(laser_inv, guess), laser)
-        forward, fit = icp_2d(scans[i], scans[j], start)
-        backward, fit_back = icp_2d(scans[j], scans[i], _inverse(forward))
-        loop = compose_pose(forward, backward)
-        if (min(fit, fit_back) < min_fit or math.hypot(loop[0], loop[1]) > max_gap[0]
+        forward = icp_2d(scans[i], scans[j], start)
+        backward = icp_2d(scans[j], scans[i], _inverse(start))
+        loop = compose_pose(forward.pose, backward.pose)
+        if (min(forward.fit, backward.fit) < min_fit
+                or min(forward.constraint, backward.constraint) < min_constraint
+                or math.hypot(loop[0], loop[1]) > max_gap[0]
                 or abs(math.degrees(loop[2])) > max_gap[1]):
             continue
         t1.append(stamps[i])
         t2.append(stamps[j])
-        delta.append(compose_pose(compose_pose(laser, forward), laser_inv))
+        delta.append(compose_pose(compose_pose(laser, forward.pose), laser_inv))
     return Relations(t1=np.asarray(t1, dtype=float), t2=np.asarray(t2, dtype=float),
                      delta=np.asarray(delta, dtype=float).reshape(-1, 3))
 
@@ -837,8 +899,10 @@ def main(argv: list[str] | None = None) -> int:
 
 def _scan_relations_main(args: argparse.Namespace) -> int:
     from ekf_slam_ros.bagio import BagError
-    if args.window <= 0.0 or args.stride < 1:
-        print('ekf_slam_eval: error: --window must be > 0 and --stride ≥ 1', file=sys.stderr)
+    if not (math.isfinite(args.window) and args.window > 0.0) or args.stride < 1 \
+            or not math.isfinite(args.time_offset):
+        print('ekf_slam_eval: error: --window must be a positive number, --stride ≥ 1 and '
+              '--time-offset finite', file=sys.stderr)
         return 2
     try:
         guess = read_tum(args.guess)
@@ -853,10 +917,12 @@ def _scan_relations_main(args: argparse.Namespace) -> int:
         return 2
     tried = len(range(0, stamps.shape[0], args.stride))
     if not len(relations):
-        print(f'ekf_slam_eval: error: none of {tried} scan pairs matched both ways (is the '
-              f'guess stamped like the scans? --time-offset)', file=sys.stderr)
+        print(f'ekf_slam_eval: error: no relation kept from {tried} scans taken as first '
+              f'scans, {args.out} not written (is the guess stamped like the scans? '
+              f'--time-offset)', file=sys.stderr)
         return 1
-    print(f'{len(relations)} relations of {tried} scan pairs written to {args.out}')
+    print(f'{len(relations)} relations from {tried} scans taken as first scans written to '
+          f'{args.out}')
     return 0
 
 

@@ -452,10 +452,26 @@ def test_icp_recovers_a_known_motion_from_a_wrong_guess() -> None:
     a, b = _room_scans(truth)
     motion = evaluation.relative_poses(truth[0], truth[1])
     guess = motion + np.array([0.06, -0.04, math.radians(4.0)])
-    pose, fit = evaluation.icp_2d(a, b, guess)
-    assert fit > 0.9
+    pose, fit, constraint = evaluation.icp_2d(a, b, guess)
+    assert fit > 0.9 and constraint > 0.2
     np.testing.assert_allclose(pose[:2], motion[:2], atol=0.01)
     assert abs(math.degrees(pose[2] - motion[2])) < 0.2
+
+
+def test_icp_says_when_a_corridor_leaves_the_motion_along_it_free() -> None:
+    """Two long parallel walls fix the motion across them, not along: constraint near 0."""
+    rng = np.random.default_rng(0)
+    xs = np.linspace(-5.0, 5.0, 400)
+    walls = np.concatenate([np.column_stack([xs, np.full_like(xs, side)]) for side in (1, -1)])
+    seen = walls - np.array([0.3, 0.05])                  # after 0.3 m along, 5 cm across
+    result = evaluation.icp_2d(walls + rng.normal(0.0, 0.005, walls.shape),
+                               seen + rng.normal(0.0, 0.005, seen.shape),
+                               np.array([0.2, 0.0, 0.0]))
+    assert result.fit > 0.95                              # it fits, but along the corridor
+    assert abs(result.pose[1] - 0.05) < 0.005             # only the across part is known
+    assert abs(result.pose[0] - 0.3) > 0.05 and result.constraint < 0.1
+    with pytest.raises(ValueError, match='3 points'):
+        evaluation.icp_2d(walls[:2], seen, np.zeros(3))
 
 
 @pytest.mark.parametrize('mount', [(0.0, 0.0, 0.0), (0.2, -0.05, 0.4)])
@@ -494,6 +510,34 @@ def test_scan_relations_leave_out_pairs_that_do_not_match_both_ways() -> None:
     # Without a guess pose for its stamps a pair is left out too.
     none = evaluation.scan_relations(stamps, scans, stamps + 1.0, truth, window=0.2)
     assert len(none) == 0
+    # Matches that fit but disagree between the two directions by more than max_gap.
+    clean = _room_scans(truth)
+    assert len(evaluation.scan_relations(stamps, clean, stamps, truth, window=0.2,
+                                         stride=1)) == 10
+    assert len(evaluation.scan_relations(stamps, clean, stamps, truth, window=0.2, stride=1,
+                                         max_gap=(1e-5, 1e-4))) == 0
+    # A gap in the bag: no partner within 1.5 windows, no relation.
+    late = np.where(np.arange(12) >= 6, stamps + 5.0, stamps)
+    kept = evaluation.scan_relations(late, clean, late, truth, window=0.2, stride=1)
+    assert sorted(np.searchsorted(late, kept.t1).tolist()) == [0, 1, 2, 3, 6, 7, 8, 9]
+
+
+@pytest.mark.parametrize('change, message', [
+    ({'window': 0.0}, 'window'), ({'window': float('nan')}, 'window'),
+    ({'stride': 0}, 'stride'), ({'stride': 1.5}, 'stride'),
+    ({'scans': 'short'}, 'scans for'), ({'stamps': 'reversed'}, 'increasing')])
+def test_scan_relations_refuse_bad_arguments(change, message) -> None:
+    stamps, truth = _drive(4)
+    scans = _room_scans(truth)
+    kwargs = {'window': 0.2, 'stride': 1}
+    if change.get('scans') == 'short':
+        scans = scans[:3]
+    elif change.get('stamps') == 'reversed':
+        stamps = stamps[::-1]
+    else:
+        kwargs.update(change)
+    with pytest.raises(ValueError, match=message):
+        evaluation.scan_relations(stamps, scans, stamps, truth, **kwargs)
 
 
 def test_cli_scan_relations_scores_a_bag_without_ground_truth(
@@ -505,7 +549,7 @@ def test_cli_scan_relations_scores_a_bag_without_ground_truth(
     out = tmp_path / 'scans.relations'
     assert evaluation.main(['scan-relations', str(bag), str(guess), str(out),
                             '--stride', '40']) == 0
-    assert 'relations of 26 scan pairs written' in capsys.readouterr().out
+    assert 'relations from 26 scans taken as first scans written' in capsys.readouterr().out
     relations = read_relations(out)
     assert 15 <= len(relations) <= 26
     assert evaluation.main(['relations', str(guess), str(out), '--json']) == 0
@@ -518,5 +562,8 @@ def test_cli_scan_relations_scores_a_bag_without_ground_truth(
     assert 'no sensor_msgs/msg/LaserScan on /nothing' in capsys.readouterr().err
     assert evaluation.main(['scan-relations', str(bag), str(guess), str(tmp_path / 'y'),
                             '--stride', '40', '--time-offset', '1e4']) == 1
-    assert 'none of 26 scan pairs matched' in capsys.readouterr().err
+    assert 'no relation kept from 26 scans' in capsys.readouterr().err
+    assert evaluation.main(['scan-relations', str(bag), str(guess), str(tmp_path / 'z'),
+                            '--window', 'nan']) == 2
+    assert '--window must be a positive number' in capsys.readouterr().err
     assert not (tmp_path / 'x').exists() and not (tmp_path / 'y').exists()

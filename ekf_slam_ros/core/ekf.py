@@ -197,7 +197,7 @@ class EkfConfig:
     line_roughness: float = param_field(0.0, 'm', 'standard deviation of each observed '
                                         "segment end's offset across its line (a wall's bends "
                                         'and clutter): tilts a short piece more than a long '
-                                        'one', low=0.0)
+                                        'one', low=0.0, high=1.0)
     recovery_xy_std: float = param_field(0.05, 'm', 'position standard deviation added to the '
                                          'pose when the lines fit the map only after an '
                                          'odometry fault (slip, bump); 0 with '
@@ -251,7 +251,7 @@ class EkfConfig:
         real('min_init_length', 0.0, False)
         real('line_noise_alpha', 0.0, False)
         real('line_noise_r', 0.0, False)
-        real('line_roughness', 0.0, False)
+        real('line_roughness', 0.0, False, 1.0, False)
         real('recovery_xy_std', 0.0, False)
         real('duplicate_alpha', 0.0, False)
         real('duplicate_r', 0.0, False)
@@ -505,10 +505,11 @@ def roughness_covariance(alpha: np.ndarray, endpoints: np.ndarray, roughness: fl
 
     A wall's bends and the clutter along it move each end of a fitted segment across the line
     by a few centimetres, whatever the point count. With the ends at t₁, t₂ along the line
-    direction (−sin α, cos α) from the foot of its normal and independent offsets of standard
-    deviation σ, δα = (e₁ − e₂)/L and δr = (e₁ t₂ − e₂ t₁)/L (L = t₂ − t₁), so
-    Σ = σ²/L² [[2, t₁ + t₂], [t₁ + t₂, t₁² + t₂²]]: a short piece's angle is poorly known, and
-    a piece far from the foot couples its angle to its distance.
+    direction (−sin α, cos α) from the foot of its normal and independent offsets e₁, e₂ along
+    the normal (cos α, sin α), of standard deviation σ, δα = (e₁ − e₂)/L and
+    δr = (e₁ t₂ − e₂ t₁)/L (L = t₂ − t₁), so Σ = σ²/L² [[2, t₁ + t₂], [t₁ + t₂, t₁² + t₂²]]: a
+    short piece's angle is poorly known, and a piece far from the foot couples its angle to its
+    distance. A segment shorter than 1 mm counts as 1 mm long.
 
     Parameters
     ----------
