@@ -656,11 +656,12 @@ def icp_2d(reference: np.ndarray, points: np.ndarray, initial: np.ndarray, *,
                          wrap_angle(pose[2] + step[2])])
         if abs(step[2]) < 1e-7 and math.hypot(step[0], step[1]) < 1e-7:
             break
-    dist, _ = tree.query(placed(pose))
+    final = placed(pose)
+    dist, _ = tree.query(final)
     constraint = 0.0
     if jac.shape[0] >= 3:
         # The rotation column in metres: divided by the points' RMS distance from the origin.
-        scale = math.sqrt(float(np.mean((placed(pose) ** 2).sum(axis=1)))) or 1.0
+        scale = math.sqrt(float(np.mean((final ** 2).sum(axis=1)))) or 1.0
         scaled = jac / np.array([1.0, 1.0, scale])
         eig = np.linalg.eigvalsh(scaled.T @ scaled)
         constraint = math.sqrt(max(eig[0], 0.0) / eig[-1]) if eig[-1] > 0.0 else 0.0
@@ -668,8 +669,8 @@ def icp_2d(reference: np.ndarray, points: np.ndarray, initial: np.ndarray, *,
 
 
 def _inverse(pose: np.ndarray) -> np.ndarray:
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    return np.array([-(c * pose[0] + s * pose[1]), s * pose[0] - c * pose[1], -pose[2]])
+    """Return pose⁻¹ (3,): the origin seen from the pose."""
+    return relative_poses(pose, np.zeros(3))
 
 
 def scan_relations(stamps: np.ndarray, scans: list[np.ndarray], guess_stamps: np.ndarray,
@@ -778,7 +779,7 @@ def read_scans(path: str | Path, topic: str = '/scan') -> tuple[np.ndarray, list
     from ekf_slam_ros import bagio
     rows = []
     for _, _, msg in bagio.read_messages(path, [topic], msgtype='sensor_msgs/msg/LaserScan'):
-        rows.append((bagio.header_ns(msg) * 1e-9,
+        rows.append((bagio.ns_to_sec(bagio.header_ns(msg)),
                      scan_points(msg.ranges, msg.angle_min, msg.angle_increment,
                                  msg.range_min, msg.range_max)))
     if not rows:
