@@ -46,6 +46,7 @@ from pathlib import Path
 import sys
 from typing import Any, NamedTuple
 
+from ekf_slam_ros.core.lines import valid_ranges
 from ekf_slam_ros.core.motion import compose_pose, wrap_angle, yaw_from_quaternion
 from ekf_slam_ros.datasets import read_relations, Relations, write_relations
 import numpy as np
@@ -549,13 +550,12 @@ def scan_points(ranges: np.ndarray, angle_min: float, angle_increment: float,
     """
     Return a LaserScan's valid returns as points (n, 2) (m) in the laser frame.
 
-    Valid: finite, range_min ≤ r < range_max (a reading at range_max is a miss). Beam i looks
-    along angle_min + i·angle_increment.
+    Valid as for the line extraction (:func:`ekf_slam_ros.core.lines.valid_ranges`). Beam i
+    looks along angle_min + i·angle_increment.
     """
     ranges = np.asarray(ranges, dtype=float).reshape(-1)
     angles = angle_min + angle_increment * np.arange(ranges.shape[0])
-    with np.errstate(invalid='ignore'):
-        ok = np.isfinite(ranges) & (ranges >= range_min) & (ranges < range_max)
+    ok = valid_ranges(ranges, range_min, range_max)
     return np.column_stack([ranges[ok] * np.cos(angles[ok]), ranges[ok] * np.sin(angles[ok])])
 
 

@@ -193,6 +193,19 @@ def _beam_directions(n: int, angle_min: float, angle_increment: float) -> np.nda
     return directions
 
 
+def valid_ranges(ranges: np.ndarray, range_min: float, range_max: float) -> np.ndarray:
+    """
+    Return which readings (n,) of a float ranges array (n,) (m) are returns.
+
+    A return lies in [max(range_min, 1 mm), range_max) and at most 10⁹ m: NaN and ±inf are
+    not, and a reading at range_max is none (many drivers and simulators report a miss so).
+    """
+    valid = ranges >= max(float(range_min), _RANGE_FLOOR)
+    valid &= ranges < float(range_max)
+    valid &= ranges <= _RANGE_CAP
+    return valid
+
+
 def extract_lines(ranges: np.ndarray, angle_min: float, angle_increment: float,
                   range_min: float, range_max: float, *,
                   config: LineExtractionConfig = _DEFAULT_CONFIG,
@@ -282,11 +295,7 @@ def extract_lines(ranges: np.ndarray, angle_min: float, angle_increment: float,
             motion = motion[:n]
     directions = _beam_directions(n, angle_min, inc)
 
-    valid = ranges >= max(float(range_min), _RANGE_FLOOR)
-    # A reading at range_max is no return: many drivers and simulators report a miss so.
-    valid &= ranges < float(range_max)
-    valid &= ranges <= _RANGE_CAP
-    beam = valid.nonzero()[0]
+    beam = valid_ranges(ranges, range_min, range_max).nonzero()[0]
     m = beam.shape[0]
     if m < mlp:
         return Lines()
