@@ -37,6 +37,7 @@ from typing import Any, Callable
 
 from diagnostic_msgs.msg import DiagnosticArray
 from ekf_slam_ros import adapters, mapfile, params
+from ekf_slam_ros.core.ekf import InnovationWhiteness
 from ekf_slam_ros.core.motion import compose_pose, relative_pose
 from ekf_slam_ros.core.pipeline import SlamPipeline
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
@@ -208,6 +209,8 @@ class EkfSlamNode(Node):
         self._step_window: deque[float] = deque(maxlen=STEP_PERCENTILE_WINDOW)
         self._totals: Counter[str] = Counter()
         self._nis_sum = 0.0                 # joint NIS of the updates, summed
+        self._whiteness = InnovationWhiteness()
+        self._scans_counted = 0
         self._warned_tf = False
         self._control_used_seen = 0
         self._last_control_wall: float | None = None
@@ -495,6 +498,8 @@ class EkfSlamNode(Node):
         self._totals['candidates_expired'] += int(report.candidates_expired)
         self._nis_sum += float(report.nis)
         self._totals['nis_dof'] += int(report.dof)
+        self._scans_counted += 1
+        self._whiteness.add(self._scans_counted, report.innovations)
 
     # -- outputs -----------------------------------------------------------------------------
 
@@ -597,6 +602,7 @@ class EkfSlamNode(Node):
         skipped = sum(self.pipeline.skipped.values())
         problems = dict(self._input_problems)
         problems.update(self.pipeline.warning_counts)
+        lag1_alpha, lag1_r = self._whiteness.correlation() if self._whiteness.pairs else (0.0, 0.0)
         values: dict[str, object] = {
             'mode': self.config.mode,
             'scans processed': self.pipeline.scans_processed,
@@ -617,6 +623,10 @@ class EkfSlamNode(Node):
             # filter trusts its lines (or its odometry) more than they deserve.
             'NIS per dof (total)': (self._nis_sum / self._totals['nis_dof']
                                     if self._totals['nis_dof'] else 0.0),
+            # About 0 for a consistent filter; positive: a line's error repeats scan to scan.
+            'innovation lag-1 correlation alpha (total)': lag1_alpha,
+            'innovation lag-1 correlation r (total)': lag1_r,
+            'innovation lag-1 pairs (total)': self._whiteness.pairs,
             'input problems (total)': sum(problems.values()),
             'control samples used': self.pipeline.control_samples_used,
             'scans deskewed': self.pipeline.scans_deskewed,

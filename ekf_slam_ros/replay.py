@@ -73,7 +73,7 @@ import time
 from typing import Any
 
 from ekf_slam_ros import adapters, bagio, evaluation, mapfile, params, plot
-from ekf_slam_ros.core.ekf import EkfSlam
+from ekf_slam_ros.core.ekf import EkfSlam, InnovationWhiteness
 from ekf_slam_ros.core.motion import compose_pose, relative_pose
 from ekf_slam_ros.core.pipeline import ScanInput, SlamPipeline
 from ekf_slam_ros.datasets import read_relations
@@ -340,6 +340,8 @@ class ReplayRun:
     associations: Counter = field(default_factory=Counter)
     nis_sum: float = 0.0
     nis_dof: int = 0
+    whiteness: InnovationWhiteness = field(default_factory=InnovationWhiteness)
+    lag1_over_dds: dict[str, Any] | None = None
     errors: list[str] = field(default_factory=list)
     first_record_ns: int | None = None
     last_record_ns: int | None = None
@@ -1171,6 +1173,8 @@ def _record(run: ReplayRun, result: Any, pipeline: Any, output: OutputBag | None
     run.associations.update(_association_counts(result.report))
     run.nis_sum += float(result.report.nis)
     run.nis_dof += int(result.report.dof)
+    # Numbered by the result's place in the run: a reset restarts the filter's scan_index.
+    run.whiteness.add(len(run.stamps), result.report.innovations)
     if output is not None and not output.broken:
         try:
             output.add_scan(result, pipeline.filter, record_ns)
@@ -1576,6 +1580,16 @@ def _finish_dds_run(run: ReplayRun, latest: Mapping[str, Any],
     if math.isfinite(nis_per_dof) and run.associations['matched']:
         # Over DDS only the ratio is known: it is carried as a sum over one degree of freedom.
         run.nis_sum, run.nis_dof = nis_per_dof, 1
+    pairs = number('innovation lag-1 pairs (total)')
+    if pairs:
+        try:
+            run.lag1_over_dds = {
+                'alpha': round(float(diagnostics['innovation lag-1 correlation alpha (total)']),
+                               4),
+                'r': round(float(diagnostics['innovation lag-1 correlation r (total)']), 4),
+                'pairs': pairs}
+        except (KeyError, ValueError):
+            run.lag1_over_dds = None
     for key in diagnostics:
         if key.startswith('skipped: '):
             run.scans_skipped[key[len('skipped: '):]] += number(key)
@@ -1592,6 +1606,14 @@ def _finish_dds_run(run: ReplayRun, latest: Mapping[str, Any],
 
 # ---------------------------------------------------------------------------------------------
 # Outputs
+
+def _lag1(whiteness: InnovationWhiteness) -> dict[str, Any] | None:
+    """Report entry of the innovations' lag-1 correlation; None without a pair."""
+    if not whiteness.pairs:
+        return None
+    alpha, r = whiteness.correlation()
+    return {'alpha': round(alpha, 4), 'r': round(r, 4), 'pairs': whiteness.pairs}
+
 
 def _percentiles(values: Sequence[float]) -> dict[str, float | None]:
     if not values:
@@ -1754,6 +1776,10 @@ def build_report(run: ReplayRun, scores: Mapping[str, Any], *,
                          for key in ASSOCIATION_KEYS},
         # The updates' joint NIS over their degrees of freedom: 1 for a consistent filter.
         'nis_per_dof': round(run.nis_sum / run.nis_dof, 4) if run.nis_dof else None,
+        # Each landmark's normalised innovations against its own at the next scan: 0 for a
+        # consistent filter; positive when a line's error repeats from scan to scan.
+        'innovation_lag1_correlation': (run.lag1_over_dds if run.mode == 'over_dds'
+                                        else _lag1(run.whiteness)),
         'control_samples_used': run.control_used if run.mode == 'in_process' else None,
         'scans_deskewed': run.deskewed[0] if run.mode == 'in_process' else None,
         'scans_not_deskewed': run.deskewed[1] if run.mode == 'in_process' else None,
@@ -1903,6 +1929,10 @@ def summary_text(report: Mapping[str, Any]) -> str:
         parts.append(f'step {step["p50"]:.2f} ms median, {step["p99"]:.2f} ms p99')
     if report.get('nis_per_dof') is not None:
         parts.append(f'NIS per dof {report["nis_per_dof"]:.2f}')
+    lag1 = report.get('innovation_lag1_correlation')
+    if lag1:
+        parts.append(f'innovations\' lag-1 correlation {lag1["alpha"]:.2f} (α) / '
+                     f'{lag1["r"]:.2f} (r)')
     final = 'final-map ' if report.get('trajectory') == 'final_map' else ''
     if report.get('ate_m') is not None:
         odo = report.get('ate_odometry_m')

@@ -1,12 +1,17 @@
 # Copyright 2026 The ekf_slam_ros authors
 # SPDX-License-Identifier: Apache-2.0
-"""Accuracy on real data: the Intel Lab cut (Kümmerle et al. relations) and Mines exp2."""
+"""
+Accuracy on real data: the Intel Lab cut (Kümmerle et al. relations) and Mines exp2.
+
+Also the innovations' whiteness: on the simulated loop, and on Mines exp2's real walls.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from ekf_slam_ros import evaluation, params, replay
+from ekf_slam_ros.core.ekf import InnovationWhiteness
 from ekf_slam_ros.core.motion import wrap_angle
 from ekf_slam_ros.datasets import read_relations
 import numpy as np
@@ -260,6 +265,48 @@ def test_mines_exp2_updates_are_consistent(mines_exp2_run):
     # Achieved: 1.02 (1.71 with the 0.01 rad / 0.03 m floor of config/radish.yaml and no
     # roughness).
     assert 0.8 <= nis / dof <= 1.2, nis / dof
+
+
+def _lag1(results) -> tuple[float, float, int]:
+    """Lag-1 correlation of the runs' normalised innovations (α, r) and its pair count."""
+    white = InnovationWhiteness()
+    for i, result in enumerate(results):
+        white.add(i, result.report.innovations)
+    return (*white.correlation(), white.pairs)
+
+
+def test_sim_loop_innovations_are_white(project_root: Path, bags_dir: Path):
+    """
+    On the bundled simulated loop each landmark's innovations are white.
+
+    The simulation draws every scan's range noise anew, as the filter assumes: a landmark's
+    normalised innovation is then uncorrelated with its own at the next scan.
+    """
+    values = replay.load_values(project_root / 'config' / 'sim.yaml', {})
+    results = []
+    run, _ = replay.replay_in_process(bags_dir / 'sim_loop', params.build_config(values),
+                                      progress=False, on_result=results.append)
+    assert not run.errors
+    alpha, r, pairs = _lag1(results)
+    # Achieved: −0.03 in α, 0.02 in r over 3766 pairs (±0.016 for white noise).
+    assert pairs > 3000, pairs
+    assert abs(alpha) < 0.08 and abs(r) < 0.08, (alpha, r)
+
+
+def test_mines_exp2_line_errors_repeat_from_scan_to_scan(mines_exp2_run):
+    """
+    On real walls the innovations' lag-1 correlation sees what the NIS does not.
+
+    The NIS per dof of the bundled Mines exp2 run is 1.02, but a line's error repeats with the
+    wall's bends seen again from nearly the same place: each landmark's innovations are
+    correlated from one scan to the next (see README, Mines). A change that makes them whiter
+    is welcome; lower these bounds with it.
+    """
+    _, _, _, results = mines_exp2_run
+    alpha, r, pairs = _lag1(results)
+    # Achieved: 0.46 in α and 0.65 in r over 1490 pairs.
+    assert pairs > 1000, pairs
+    assert alpha > 0.3 and r > 0.45, (alpha, r)
 
 
 def turn_nis_per_dof(results, min_rate: float = 0.6) -> float:

@@ -9,7 +9,8 @@ import dataclasses
 import math
 
 from ekf_slam_ros.core.association import associate
-from ekf_slam_ros.core.ekf import EkfConfig, EkfSlam, roughness_covariance, UpdateReport
+from ekf_slam_ros.core.ekf import (EkfConfig, EkfSlam, InnovationWhiteness,
+                                   roughness_covariance, UpdateReport)
 from ekf_slam_ros.core.lines import Lines
 from ekf_slam_ros.core.measurement import line_to_map, predict_lines
 from ekf_slam_ros.core.motion import predict_pose, wrap_angle
@@ -251,8 +252,14 @@ def test_expanded_joseph_form_equals_textbook_update(mode):
     IKH = np.eye(n) - K @ H
     P_expected = IKH @ P0 @ IKH.T + K @ R @ K.T
     x_expected = x0 + K @ v
+    ids = ekf.landmark_ids.copy()
     report = ekf.update(lines)
     assert [i for i, _ in report.matched] == a.matches[:, 0].tolist()
+    # Each match's innovation over its own predicted standard deviations, before the update.
+    nu = v / np.sqrt(np.diagonal(S))
+    assert [j for j, _, _ in report.innovations] == ids[a.matches[:, 1]].tolist()
+    np.testing.assert_allclose([(ra, rr) for _, ra, rr in report.innovations],
+                               nu.reshape(-1, 2), rtol=1e-9)
     dx = ekf.x - x_expected
     dx[2::2] = wrap_angle(dx[2::2])
     np.testing.assert_allclose(dx, 0.0, atol=1e-12)
@@ -1157,3 +1164,51 @@ def test_duplicates_no_scan_sees_again_are_fused_by_the_periodic_whole_map_check
         merged += ekf.update(Lines()).merged       # nothing seen: only the periodic check
     assert merged == [(0, 1)] and list(ekf.landmark_ids) == [0]
     assert_psd(ekf.P)
+
+
+# ------------------------------------------------------------------------ innovation whiteness
+
+
+def whiteness_of(records):
+    """Feed (scan, landmark id, ν_α, ν_r) records, in scan order, to an InnovationWhiteness."""
+    white = InnovationWhiteness()
+    by_scan: dict[int, list] = {}
+    for scan_number, j, a, r in records:
+        by_scan.setdefault(scan_number, []).append((j, a, r))
+    for scan_number in sorted(by_scan):
+        white.add(scan_number, by_scan[scan_number])
+    return white
+
+
+def test_innovation_whiteness_pairs_each_landmark_with_itself_at_the_next_scan():
+    # Landmark 7 at scans 0, 1, 3; landmark 9 at scans 1, 2: the pairs are 7 (0, 1) and
+    # 9 (1, 2), never 7 at 1 with 9 at 2, nor 7 (1, 3) two scans apart.
+    white = whiteness_of([(0, 7, 1.0, 2.0), (1, 7, 2.0, -1.0), (3, 7, 5.0, 5.0),
+                          (1, 9, -1.0, 1.0), (2, 9, 3.0, 1.0)])
+    assert white.pairs == 2
+    alpha, r = white.correlation()
+    # α: (1·2 + (−1)·3) / √((1 + 1)(4 + 9)); r: (2·(−1) + 1·1) / √((4 + 1)(1 + 1)).
+    assert alpha == pytest.approx(-1.0 / math.sqrt(26.0))
+    assert r == pytest.approx(-1.0 / math.sqrt(10.0))
+    empty = InnovationWhiteness()
+    empty.add(0, [(1, 0.5, 0.5)])
+    empty.add(2, [(1, 0.5, 0.5)])
+    assert empty.pairs == 0 and all(math.isnan(c) for c in empty.correlation())
+
+
+def test_innovation_whiteness_is_zero_for_white_and_rho_for_ar1_innovations():
+    rng = np.random.default_rng(4)
+    scans, landmarks, rho = 400, 30, 0.6
+    white = rng.standard_normal((landmarks, scans, 2))
+    ar1 = white.copy()
+    for t in range(1, scans):
+        ar1[:, t] = rho * ar1[:, t - 1] + math.sqrt(1.0 - rho ** 2) * white[:, t]
+
+    def records(nu):
+        return [(t, 100 + j, *nu[j, t]) for j in range(landmarks) for t in range(scans)
+                if (t + j) % 7]                            # some scans unmatched
+
+    w = whiteness_of(records(white))
+    assert w.pairs > 8000 and all(abs(c) < 0.04 for c in w.correlation())
+    a, r = whiteness_of(records(ar1)).correlation()
+    assert a == pytest.approx(rho, abs=0.04) and r == pytest.approx(rho, abs=0.04)

@@ -17,6 +17,7 @@ import tempfile
 
 from ekf_slam_ros import bagio
 from ekf_slam_ros.core import sim
+from ekf_slam_ros.core.ekf import InnovationWhiteness
 from ekf_slam_ros.core.motion import relative_pose
 from ekf_slam_ros.evaluation import read_tum
 from ekf_slam_ros.params import ParameterError
@@ -37,7 +38,8 @@ SIM_PARAMS = ['-p', f'wheel_separation:={sim.RobotConfig().wheel_separation}',
 JOINTS = ('wheel_left_joint', 'wheel_right_joint')
 REPORT_KEYS = {'scans_processed', 'scans_skipped', 'data_duration_s', 'wall_s',
                'realtime_factor', 'step_ms', 'extract_ms', 'landmarks', 'candidates_expired',
-               'associations', 'nis_per_dof', 'warnings', 'errors'}
+               'associations', 'nis_per_dof', 'innovation_lag1_correlation', 'warnings',
+               'errors'}
 PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
 
 
@@ -146,6 +148,26 @@ def test_report_gives_the_updates_nis_per_dof(sim_bag, sim_replay):
     assert _report(out)['nis_per_dof'] == pytest.approx(expected, abs=1e-4)
     # The simulated noise is what the filter assumes: the ratio is near 1.
     assert 0.5 < expected < 1.5, expected
+
+
+def test_report_gives_the_innovations_lag1_correlation(sim_bag, sim_replay):
+    """report.json's innovation_lag1_correlation is that of the SLAM pass's matched lines."""
+    from ekf_slam_ros import params, replay
+    out, code = sim_replay
+    assert code == 0
+    values = replay.load_values(None, {'wheel_separation': sim.RobotConfig().wheel_separation,
+                                       'wheel_radius': sim.RobotConfig().wheel_radius})
+    reports = []
+    replay.replay_in_process(sim_bag, params.build_config(values), progress=False, loud=False,
+                             on_result=lambda result: reports.append(result.report))
+    white = InnovationWhiteness()
+    for i, report in enumerate(reports):
+        white.add(i, report.innovations)
+    (alpha, r), pairs = white.correlation(), white.pairs
+    lag1 = _report(out)['innovation_lag1_correlation']
+    assert lag1 == {'alpha': pytest.approx(alpha, abs=1e-4), 'r': pytest.approx(r, abs=1e-4),
+                    'pairs': pairs}
+    assert pairs > 150, pairs
 
 
 def _tum_rows(path: Path) -> list[list[str]]:
@@ -1029,8 +1051,13 @@ def test_over_dds(tmp_path):
     np.testing.assert_allclose(read_tum(out / 'odometry.tum').poses[i],
                                read_tum(ref / 'odometry.tum').poses[j], atol=1e-9)
     assert (out / 'map.yaml').is_file() and report['landmarks'] > 0
-    # The node's diagnostics carry the same consistency figure.
+    # The node's diagnostics carry the same consistency figures.
     assert report['nis_per_dof'] == pytest.approx(_report(ref)['nis_per_dof'], rel=0.1)
+    lag1, ref_lag1 = report['innovation_lag1_correlation'], _report(ref)[
+        'innovation_lag1_correlation']
+    assert lag1['pairs'] == pytest.approx(ref_lag1['pairs'], rel=0.1) and lag1['pairs'] > 20
+    assert lag1['alpha'] == pytest.approx(ref_lag1['alpha'], abs=0.1)
+    assert lag1['r'] == pytest.approx(ref_lag1['r'], abs=0.1)
 
 
 @pytest.mark.ros

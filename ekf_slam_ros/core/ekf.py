@@ -361,6 +361,11 @@ class UpdateReport:
     recovered : bool
         The odometry fault recovery widened the pose covariance for this scan (see
         ``EkfConfig.recovery_xy_std``).
+    innovations : list of (int, float, float)
+        (landmark id, ν_α, ν_r) for each matched landmark: the innovation's components over
+        their standard deviations √S_αα, √S_rr (S = H P Hᵀ + R, before the update). A
+        consistent filter's are white noise: uncorrelated from one scan to the next
+        (:class:`InnovationWhiteness`).
 
     """
 
@@ -384,6 +389,60 @@ class UpdateReport:
     merged_observations: list[list[int]] = field(default_factory=list)
     num_landmarks: int = 0
     recovered: bool = False
+    innovations: list[tuple[int, float, float]] = field(default_factory=list)
+
+
+class InnovationWhiteness:
+    """
+    Running correlation of each landmark's normalised innovation with its own at the next scan.
+
+    A consistent filter's normalised innovations are white noise, so the correlation is about
+    0 (the simulated loop: −0.03 in α, 0.02 in r). A line error that repeats from scan to scan,
+    as a wall's bends seen again from nearly the same place do, makes it positive: the filter
+    then counts the same error as new information at every scan and grows overconfident, which
+    the NIS, a spread per scan, does not show. Feed :meth:`add` the scans in order.
+    """
+
+    def __init__(self) -> None:
+        self._last: dict[int, tuple[int, float, float]] = {}
+        # Σ ν_s ν_{s+1}, Σ ν_s², Σ ν_{s+1}², for α and r.
+        self._sums = [0.0] * 6
+        self.pairs = 0
+
+    def add(self, scan: int, innovations: Any) -> None:
+        """
+        Take one scan's :attr:`UpdateReport.innovations`.
+
+        ``scan``: the scan's number, one more than the previous scan's; ``innovations``:
+        (landmark id, ν_α, ν_r) of each matched landmark. A pair is a landmark matched at
+        scans s and s + 1.
+        """
+        last, sums = self._last, self._sums
+        for j, a, r in innovations:
+            prev = last.get(j)
+            if prev is not None and prev[0] == scan - 1:
+                _, pa, pr = prev
+                sums[0] += pa * a
+                sums[1] += pa * pa
+                sums[2] += a * a
+                sums[3] += pr * r
+                sums[4] += pr * pr
+                sums[5] += r * r
+                self.pairs += 1
+            last[j] = (scan, a, r)
+
+    def correlation(self) -> tuple[float, float]:
+        """
+        Return the correlations in α and in r, Σ ν_s ν_{s+1} / √(Σ ν_s² Σ ν_{s+1}²).
+
+        The products are about zero, the innovations' expected mean; NaN without a pair.
+        """
+        s = self._sums
+
+        def rho(xy: float, xx: float, yy: float) -> float:
+            return xy / math.sqrt(xx * yy) if xx > 0.0 and yy > 0.0 else math.nan
+
+        return rho(s[0], s[1], s[2]), rho(s[3], s[4], s[5])
 
 
 def _finite_or_raise(name: str, arr: np.ndarray) -> None:
@@ -1015,10 +1074,13 @@ class EkfSlam:
         matches = assoc.matches
         mapping = cfg.mode == 'mapping'
         nis = 0.0
+        innovations: list[tuple[int, float, float]] = []
         if matches.shape[0]:
-            nis = self._kalman_update(matches, assoc.matched_v, assoc.matched_R,
-                                      assoc.H_pose, assoc.H_landmark, schmidt=not mapping,
-                                      gain=assoc.gain)
+            nis, normalised = self._kalman_update(
+                matches, assoc.matched_v, assoc.matched_R, assoc.H_pose, assoc.H_landmark,
+                schmidt=not mapping, gain=assoc.gain)
+            innovations = [(j, a, r) for j, (a, r) in
+                           zip(self._ids[matches[:, 1]].tolist(), normalised.tolist())]
             if mapping:
                 self._grow_extents(matches[:, 1], endpoints[matches[:, 0]])
         matched = [(o, j) for i, j in zip(matches[:, 0].tolist(),
@@ -1058,7 +1120,7 @@ class EkfSlam:
             merged_observations=[g for g in groups if len(g) > 1],
             rejected_extent=assoc.rejected_extent, nis=float(nis), dof=assoc.dof,
             association_method=assoc.method, merged=merged, num_landmarks=self._m,
-            recovered=recovered)
+            recovered=recovered, innovations=innovations)
         self._scan += 1
         return report
 
@@ -1118,9 +1180,12 @@ class EkfSlam:
 
     def _kalman_update(self, matches: np.ndarray, v: np.ndarray, R: np.ndarray,
                        H_pose: np.ndarray, H_landmark: np.ndarray, *, schmidt: bool,
-                       gain: GainParts | None = None) -> float:
+                       gain: GainParts | None = None) -> tuple[float, np.ndarray]:
         """
-        Stacked EKF update on the matched pairs; returns the joint NIS (seed §4).
+        Stacked EKF update on the matched pairs (seed §4).
+
+        Returns the joint NIS and the (q, 2) normalised innovations of the q matches, each
+        component of v over the square root of its diagonal entry of S = H P Hᵀ + R.
 
         Only the robot and matched landmark columns of H are non-zero, so P Hᵀ = P[:, idx] H_idxᵀ.
         The Joseph form (I − KH) P (I − KH)ᵀ + K R Kᵀ is applied as the algebraically equal
@@ -1139,6 +1204,7 @@ class EkfSlam:
             _, _, PHt, S = stacked_innovation(matches, R, P, H_pose, H_landmark)
             K_r, weighted = spd_gain(S, PHt[:p], v)              # (3, 2q), S⁻¹ v
             nis = float(v @ weighted)
+            normalised = v / np.sqrt(np.diagonal(S))
             x[:p] += K_r @ v
             C = PHt.copy()
             C[:p] -= 0.5 * (K_r @ S)
@@ -1150,6 +1216,7 @@ class EkfSlam:
                 gain = gain_parts(matches, v, R, P, H_pose, H_landmark)
             K = gain.K                                           # (n, 2q)
             nis = gain.nis
+            normalised = v.ravel() / np.sqrt(np.diagonal(gain.S))
             x += K @ v.ravel()
             # Kᵀ and Cᵀ = H P − ½ S Kᵀ as C-contiguous (2q, n) rows.
             Kt = K.T
@@ -1168,7 +1235,7 @@ class EkfSlam:
         if self._m:
             x[p::2] = wrap_angle(x[p::2])
             self._normalise_landmarks()
-        return nis
+        return nis, normalised.reshape(-1, 2)
 
     def _normalise_landmarks(self) -> None:
         """Keep r_w ≥ 0: (α, r) → (α + π, −r), negating r's rows/columns of P and the extent."""
