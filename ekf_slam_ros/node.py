@@ -210,7 +210,6 @@ class EkfSlamNode(Node):
         self._totals: Counter[str] = Counter()
         self._nis_sum = 0.0                 # joint NIS of the updates, summed
         self._whiteness = InnovationWhiteness()
-        self._scans_counted = 0
         self._warned_tf = False
         self._control_used_seen = 0
         self._last_control_wall: float | None = None
@@ -498,8 +497,7 @@ class EkfSlamNode(Node):
         self._totals['candidates_expired'] += int(report.candidates_expired)
         self._nis_sum += float(report.nis)
         self._totals['nis_dof'] += int(report.dof)
-        self._scans_counted += 1
-        self._whiteness.add(self._scans_counted, report.innovations)
+        self._whiteness.add(report.innovations)
 
     # -- outputs -----------------------------------------------------------------------------
 

@@ -1173,8 +1173,7 @@ def _record(run: ReplayRun, result: Any, pipeline: Any, output: OutputBag | None
     run.associations.update(_association_counts(result.report))
     run.nis_sum += float(result.report.nis)
     run.nis_dof += int(result.report.dof)
-    # Numbered by the result's place in the run: a reset restarts the filter's scan_index.
-    run.whiteness.add(len(run.stamps), result.report.innovations)
+    run.whiteness.add(result.report.innovations)
     if output is not None and not output.broken:
         try:
             output.add_scan(result, pipeline.filter, record_ns)

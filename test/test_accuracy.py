@@ -270,8 +270,8 @@ def test_mines_exp2_updates_are_consistent(mines_exp2_run):
 def _lag1(results) -> tuple[float, float, int]:
     """Lag-1 correlation of the runs' normalised innovations (α, r) and its pair count."""
     white = InnovationWhiteness()
-    for i, result in enumerate(results):
-        white.add(i, result.report.innovations)
+    for result in results:
+        white.add(result.report.innovations)
     return (*white.correlation(), white.pairs)
 
 

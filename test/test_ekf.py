@@ -1170,13 +1170,13 @@ def test_duplicates_no_scan_sees_again_are_fused_by_the_periodic_whole_map_check
 
 
 def whiteness_of(records):
-    """Feed (scan, landmark id, ν_α, ν_r) records, in scan order, to an InnovationWhiteness."""
+    """Feed (scan, landmark id, ν_α, ν_r) records to an InnovationWhiteness, scan by scan."""
     white = InnovationWhiteness()
     by_scan: dict[int, list] = {}
     for scan_number, j, a, r in records:
         by_scan.setdefault(scan_number, []).append((j, a, r))
-    for scan_number in sorted(by_scan):
-        white.add(scan_number, by_scan[scan_number])
+    for scan_number in range(max(by_scan) + 1):
+        white.add(by_scan.get(scan_number, []))
     return white
 
 
@@ -1190,10 +1190,10 @@ def test_innovation_whiteness_pairs_each_landmark_with_itself_at_the_next_scan()
     # α: (1·2 + (−1)·3) / √((1 + 1)(4 + 9)); r: (2·(−1) + 1·1) / √((4 + 1)(1 + 1)).
     assert alpha == pytest.approx(-1.0 / math.sqrt(26.0))
     assert r == pytest.approx(-1.0 / math.sqrt(10.0))
-    empty = InnovationWhiteness()
-    empty.add(0, [(1, 0.5, 0.5)])
-    empty.add(2, [(1, 0.5, 0.5)])
-    assert empty.pairs == 0 and all(math.isnan(c) for c in empty.correlation())
+    # A scan without landmark 1 between two with it: no pair.
+    apart = whiteness_of([(0, 1, 0.5, 0.5), (1, 2, 1.0, 1.0), (2, 1, 0.5, 0.5)])
+    assert apart.scans == 3 and apart.pairs == 0
+    assert all(math.isnan(c) for c in apart.correlation())
 
 
 def test_innovation_whiteness_is_zero_for_white_and_rho_for_ar1_innovations():

@@ -161,8 +161,8 @@ def test_report_gives_the_innovations_lag1_correlation(sim_bag, sim_replay):
     replay.replay_in_process(sim_bag, params.build_config(values), progress=False, loud=False,
                              on_result=lambda result: reports.append(result.report))
     white = InnovationWhiteness()
-    for i, report in enumerate(reports):
-        white.add(i, report.innovations)
+    for report in reports:
+        white.add(report.innovations)
     (alpha, r), pairs = white.correlation(), white.pairs
     lag1 = _report(out)['innovation_lag1_correlation']
     assert lag1 == {'alpha': pytest.approx(alpha, abs=1e-4), 'r': pytest.approx(r, abs=1e-4),

@@ -400,23 +400,25 @@ class InnovationWhiteness:
     0 (the simulated loop: −0.03 in α, 0.02 in r). A line error that repeats from scan to scan,
     as a wall's bends seen again from nearly the same place do, makes it positive: the filter
     then counts the same error as new information at every scan and grows overconfident, which
-    the NIS, a spread per scan, does not show. Feed :meth:`add` the scans in order.
+    the NIS, a spread per scan, does not show. Feed :meth:`add` every scan, in order.
     """
 
     def __init__(self) -> None:
         self._last: dict[int, tuple[int, float, float]] = {}
         # Σ ν_s ν_{s+1}, Σ ν_s², Σ ν_{s+1}², for α and r.
         self._sums = [0.0] * 6
+        self.scans = 0
         self.pairs = 0
 
-    def add(self, scan: int, innovations: Any) -> None:
+    def add(self, innovations: Any) -> None:
         """
-        Take one scan's :attr:`UpdateReport.innovations`.
+        Take the next scan's :attr:`UpdateReport.innovations`.
 
-        ``scan``: the scan's number, one more than the previous scan's; ``innovations``:
-        (landmark id, ν_α, ν_r) of each matched landmark. A pair is a landmark matched at
-        scans s and s + 1.
+        ``innovations``: (landmark id, ν_α, ν_r) of each matched landmark (none for a scan
+        without matches). A pair is a landmark matched in two successive scans.
         """
+        scan = self.scans
+        self.scans += 1
         last, sums = self._last, self._sums
         for j, a, r in innovations:
             prev = last.get(j)
