@@ -132,16 +132,23 @@ def _report(out: Path) -> dict:
     return json.loads((out / 'report.json').read_text())
 
 
-def test_report_gives_the_updates_nis_per_dof(sim_bag, sim_replay):
-    """report.json's nis_per_dof is the SLAM pass's joint NIS over its degrees of freedom."""
+@pytest.fixture(scope='module')
+def sim_reports(sim_bag) -> list:
+    """Return the UpdateReports of sim_bag replayed in process with sim_replay's parameters."""
     from ekf_slam_ros import params, replay
-    out, code = sim_replay
-    assert code == 0
     values = replay.load_values(None, {'wheel_separation': sim.RobotConfig().wheel_separation,
                                        'wheel_radius': sim.RobotConfig().wheel_radius})
     reports = []
     replay.replay_in_process(sim_bag, params.build_config(values), progress=False, loud=False,
                              on_result=lambda result: reports.append(result.report))
+    return reports
+
+
+def test_report_gives_the_updates_nis_per_dof(sim_replay, sim_reports):
+    """report.json's nis_per_dof is the SLAM pass's joint NIS over its degrees of freedom."""
+    out, code = sim_replay
+    assert code == 0
+    reports = sim_reports
     dof = sum(report.dof for report in reports)
     assert dof > 100
     expected = sum(report.nis for report in reports) / dof
@@ -150,18 +157,12 @@ def test_report_gives_the_updates_nis_per_dof(sim_bag, sim_replay):
     assert 0.5 < expected < 1.5, expected
 
 
-def test_report_gives_the_innovations_lag1_correlation(sim_bag, sim_replay):
+def test_report_gives_the_innovations_lag1_correlation(sim_replay, sim_reports):
     """report.json's innovation_lag1_correlation is that of the SLAM pass's matched lines."""
-    from ekf_slam_ros import params, replay
     out, code = sim_replay
     assert code == 0
-    values = replay.load_values(None, {'wheel_separation': sim.RobotConfig().wheel_separation,
-                                       'wheel_radius': sim.RobotConfig().wheel_radius})
-    reports = []
-    replay.replay_in_process(sim_bag, params.build_config(values), progress=False, loud=False,
-                             on_result=lambda result: reports.append(result.report))
     white = InnovationWhiteness()
-    for report in reports:
+    for report in sim_reports:
         white.add(report.innovations)
     (alpha, r), pairs = white.correlation(), white.pairs
     lag1 = _report(out)['innovation_lag1_correlation']
