@@ -38,6 +38,7 @@ from typing import Any, Callable
 from diagnostic_msgs.msg import DiagnosticArray
 from ekf_slam_ros import adapters, mapfile, params
 from ekf_slam_ros.core.ekf import InnovationWhiteness
+from ekf_slam_ros.core.mapcheck import crossing_walls
 from ekf_slam_ros.core.motion import compose_pose, relative_pose
 from ekf_slam_ros.core.pipeline import SlamPipeline
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
@@ -210,6 +211,7 @@ class EkfSlamNode(Node):
         self._totals: Counter[str] = Counter()
         self._nis_sum = 0.0                 # joint NIS of the updates, summed
         self._whiteness = InnovationWhiteness()
+        self._map_check: tuple[int, int] | None = None        # (hash of the segments, pairs)
         self._warned_tf = False
         self._control_used_seen = 0
         self._last_control_wall: float | None = None
@@ -625,6 +627,9 @@ class EkfSlamNode(Node):
             'innovation lag-1 correlation alpha (total)': lag1_alpha,
             'innovation lag-1 correlation r (total)': lag1_r,
             'innovation lag-1 pairs (total)': self._whiteness.pairs,
+            # Walls that cross another at a shallow angle: one wall drawn twice (0 in a
+            # consistent map).
+            'crossing wall pairs': self._crossing_wall_pairs(),
             'input problems (total)': sum(problems.values()),
             'control samples used': self.pipeline.control_samples_used,
             'scans deskewed': self.pipeline.scans_deskewed,
@@ -635,6 +640,14 @@ class EkfSlamNode(Node):
         for kind, count in sorted(self.pipeline.skipped.items()):
             values[f'skipped: {kind}'] = count
         return values
+
+    def _crossing_wall_pairs(self) -> int:
+        """Return the map's crossing wall pairs, checked again only when the map has moved."""
+        segments = self.pipeline.filter.segments()
+        key = hash(segments.tobytes())
+        if self._map_check is None or self._map_check[0] != key:
+            self._map_check = (key, len(crossing_walls(segments)))
+        return self._map_check[1]
 
     def _publish_diagnostics(self) -> None:
         values = self._diagnostic_values()

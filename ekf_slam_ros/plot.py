@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 MAP_COLOR = '#222222'
+CROSSING_COLOR = '#d62728'
 PATH_COLOR = '#1f5fbf'
 ODOM_COLOR = '#e07b00'
 TRUTH_COLOR = '#2ca02c'
@@ -74,6 +75,9 @@ def _title_numbers(report: Mapping[str, Any]) -> str:
         if odo.get('translation_mean_m') is not None:
             text += f' (odom {odo["translation_mean_m"]:.2f} m / {odo["rotation_mean_deg"]:.1f}°)'
         parts.append(text)
+    crossing = (report.get('map_check') or {}).get('crossing_walls')
+    if crossing:
+        parts.append(f'{crossing} crossing wall pair' + ('s' if crossing > 1 else ''))
     if report.get('errors'):
         parts.append(f'{len(report["errors"])} error(s)')
     return ' · '.join(parts)
@@ -81,7 +85,8 @@ def _title_numbers(report: Mapping[str, Any]) -> str:
 
 def plot_replay(path: str | Path, *, title: str, segments: np.ndarray, path_xy: np.ndarray,
                 odometry: np.ndarray | None = None, ground_truth: np.ndarray | None = None,
-                report: Mapping[str, Any] | None = None, dpi: int = 110) -> None:
+                report: Mapping[str, Any] | None = None,
+                crossing: np.ndarray | None = None, dpi: int = 110) -> None:
     """
     Draw the map and trajectories of a replay into a PNG.
 
@@ -101,6 +106,9 @@ def plot_replay(path: str | Path, *, title: str, segments: np.ndarray, path_xy: 
         True positions, already expressed in the map frame.
     report : mapping, optional
         The replay report; its key numbers go into the title.
+    crossing : (c,) ndarray of int, optional
+        Indices into ``segments`` of walls that cross another at a shallow angle (one wall
+        drawn twice, :mod:`ekf_slam_ros.core.mapcheck`): drawn in red over the map.
     dpi : int
         Resolution of the PNG.
 
@@ -130,6 +138,13 @@ def plot_replay(path: str | Path, *, title: str, segments: np.ndarray, path_xy: 
         ax.add_collection(LineCollection(segments, colors=MAP_COLOR, linewidths=width,
                                          capstyle='round', zorder=3,
                                          label=f'line map ({segments.shape[0]} segments)'))
+        marked = np.asarray([] if crossing is None else crossing, dtype=int).reshape(-1)
+        if marked.size:
+            ax.add_collection(LineCollection(segments[marked], colors=CROSSING_COLOR,
+                                             linewidths=width + 0.6, capstyle='round',
+                                             zorder=3.5,
+                                             label=f'walls drawn twice ({marked.size} '
+                                                   'segments crossing another)'))
     if truth.shape[0]:
         ax.plot(truth[:, 0], truth[:, 1], color=TRUTH_COLOR, lw=2.4, alpha=0.55, zorder=2,
                 label='ground truth (anchored at the first scan)')

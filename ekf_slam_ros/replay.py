@@ -34,10 +34,11 @@ Outputs in ``DIR``:
   causal estimate), the same file as ``trajectory.tum`` when there is no refinement;
 - ``odometry.tum``: the control-only dead reckoning (odom frame) at the same stamps;
 - ``map.yaml``: the final map, in the format of the node's ``save_map`` (in ``map_frame``);
-- ``report.json``: counts, timings, association statistics, warnings, and the ATE (when the
-  bag has ``/ground_truth``) or the relation metric (with ``--relations`` or a
-  ``<bag>.relations`` file next to the bag);
-- ``replay.png``: the map and paths (:mod:`ekf_slam_ros.plot`);
+- ``report.json``: counts, timings, association statistics, the map check (pairs of walls
+  that cross, :mod:`ekf_slam_ros.core.mapcheck`), warnings, and the ATE (when the bag has
+  ``/ground_truth``) or the relation metric (with ``--relations`` or a ``<bag>.relations``
+  file next to the bag);
+- ``replay.png``: the map and paths, crossing walls in red (:mod:`ekf_slam_ros.plot`);
 - ``output.mcap``: a rosbag2 (MCAP storage, single file) of the pose, odometry, landmarks,
   state and final path topics, as the node publishes them.
 
@@ -74,6 +75,7 @@ from typing import Any
 
 from ekf_slam_ros import adapters, bagio, evaluation, mapfile, params, plot
 from ekf_slam_ros.core.ekf import EkfSlam, InnovationWhiteness
+from ekf_slam_ros.core.mapcheck import crossing_walls
 from ekf_slam_ros.core.motion import compose_pose, relative_pose
 from ekf_slam_ros.core.pipeline import ScanInput, SlamPipeline
 from ekf_slam_ros.datasets import read_relations
@@ -111,6 +113,9 @@ WARNINGS_LOGGED_PER_KIND = 5
 """Pipeline warnings of one kind logged at WARNING level; later ones go to DEBUG."""
 
 PERCENTILES = (50, 95, 99)
+
+MAP_CHECK_MAX_LISTED = 100
+"""Crossing wall pairs listed by id in ``report.json`` (all are counted)."""
 
 OUTPUT_FILES = ('trajectory.tum', 'trajectory_online.tum', 'odometry.tum', 'map.yaml',
                 'report.json', 'replay.png', 'output.mcap')
@@ -349,6 +354,7 @@ class ReplayRun:
     landmarks: int = 0
     candidates_expired: int = 0
     segments: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))
+    segment_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
     map_written: bool = False
     node_diagnostics: dict[str, str] = field(default_factory=dict)
     refined_stamps: list[float] | None = None
@@ -968,6 +974,7 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
     run.landmarks = int(filt.num_landmarks)
     run.candidates_expired = int(run.associations['candidates_expired'])
     run.segments = np.asarray(filt.segments(), dtype=float).reshape(-1, 2, 2)
+    run.segment_ids = np.asarray(filt.landmark_ids, dtype=int)
     run.scans_skipped.update(pipeline.skipped)
     run.control_used = int(pipeline.control_samples_used)
     run.deskewed = (int(pipeline.scans_deskewed), int(pipeline.scans_not_deskewed))
@@ -1554,10 +1561,12 @@ def _finish_dds_run(run: ReplayRun, latest: Mapping[str, Any],
         run.landmarks = int(ids.size)
     if 'landmarks' in latest:
         markers = deserialize(latest['landmarks'], MarkerArray)
-        segments = [[(p.x, p.y) for p in m.points] for m in markers.markers
-                    if m.ns == adapters.LANDMARK_NAMESPACE and m.action == Marker.ADD
-                    and m.type == Marker.LINE_LIST and len(m.points) == 2]
-        run.segments = np.asarray(segments, dtype=float).reshape(-1, 2, 2)
+        walls = [m for m in markers.markers
+                 if m.ns == adapters.LANDMARK_NAMESPACE and m.action == Marker.ADD
+                 and m.type == Marker.LINE_LIST and len(m.points) == 2]
+        run.segments = np.asarray([[(p.x, p.y) for p in m.points] for m in walls],
+                                  dtype=float).reshape(-1, 2, 2)
+        run.segment_ids = np.asarray([m.id for m in walls], dtype=int)
     diagnostics = latest.get('diagnostics', {})
     run.node_diagnostics = dict(diagnostics)
 
@@ -1725,6 +1734,33 @@ def score_run(run: ReplayRun, relations_path: Path | None) -> dict[str, Any]:
     return out
 
 
+def map_check(ids: np.ndarray, segments: np.ndarray) -> dict[str, Any]:
+    """
+    Return the ``map_check`` entry of a report: the map's crossing walls.
+
+    Parameters
+    ----------
+    ids : (m,) ndarray of int
+        Landmark ids of the segments.
+    segments : (m, 2, 2) ndarray
+        Their segments [[x0, y0], [x1, y1]] (m) in the map frame.
+
+    Returns
+    -------
+    dict
+        ``crossing_walls`` (the number of pairs) and ``pairs``: [id, id, angle deg, overlap m]
+        for each, the first :data:`MAP_CHECK_MAX_LISTED` of them.
+
+    """
+    found = crossing_walls(segments)
+    ids = np.asarray(ids, dtype=int).reshape(-1)
+    listed = [[int(ids[i]), int(ids[j]), round(math.degrees(float(angle)), 2),
+               round(float(overlap), 3)]
+              for (i, j), angle, overlap in zip(found.pairs[:MAP_CHECK_MAX_LISTED].tolist(),
+                                                found.angle, found.overlap)]
+    return {'crossing_walls': len(found), 'pairs': listed}
+
+
 def build_report(run: ReplayRun, scores: Mapping[str, Any], *,
                  output_counts: Mapping[str, int] | None = None) -> dict[str, Any]:
     """
@@ -1779,6 +1815,9 @@ def build_report(run: ReplayRun, scores: Mapping[str, Any], *,
         # consistent filter; positive when a line's error repeats from scan to scan.
         'innovation_lag1_correlation': (run.lag1_over_dds if run.mode == 'over_dds'
                                         else _lag1(run.whiteness)),
+        # Near-parallel walls of the map that cross where they overlap: one wall drawn at two
+        # headings (see ekf_slam_ros.core.mapcheck); none in a consistent map.
+        'map_check': map_check(run.segment_ids, run.segments),
         'control_samples_used': run.control_used if run.mode == 'in_process' else None,
         'scans_deskewed': run.deskewed[0] if run.mode == 'in_process' else None,
         'scans_not_deskewed': run.deskewed[1] if run.mode == 'in_process' else None,
@@ -1898,9 +1937,11 @@ def write_outputs(run: ReplayRun, out_dir: Path, *, relations_path: Path | None,
     report = build_report(run, scores,
                           output_counts=output.counts if output is not None else None)
     try:
+        crossing = {i for pair in report['map_check']['pairs'] for i in pair[:2]}
         plot.plot_replay(out_dir / 'replay.png',
                          title=title or Path(os.path.abspath(run.bag)).name,
                          segments=run.segments, path_xy=poses,
+                         crossing=np.flatnonzero(np.isin(run.segment_ids, list(crossing))),
                          odometry=np.asarray(run.odom_poses, dtype=float).reshape(-1, 3),
                          ground_truth=ground_truth_in_map(run), report=report)
     except Exception as err:  # noqa: B902 - a plotting failure must not cost the report
@@ -1932,6 +1973,12 @@ def summary_text(report: Mapping[str, Any]) -> str:
     if lag1:
         parts.append(f'innovations\' lag-1 correlation {lag1["alpha"]:.2f} (α) / '
                      f'{lag1["r"]:.2f} (r)')
+    crossing = (report.get('map_check') or {}).get('crossing_walls')
+    if crossing:
+        pairs = report['map_check']['pairs']
+        parts.append(f'map: {crossing} pair(s) of walls crossing (landmarks '
+                     + ', '.join(f'{a}/{b}' for a, b, *_ in pairs[:5])
+                     + (', ...' if crossing > 5 else '') + '): a wall drawn twice')
     final = 'final-map ' if report.get('trajectory') == 'final_map' else ''
     if report.get('ate_m') is not None:
         odo = report.get('ate_odometry_m')

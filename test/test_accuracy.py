@@ -12,6 +12,7 @@ from pathlib import Path
 
 from ekf_slam_ros import evaluation, params, replay
 from ekf_slam_ros.core.ekf import InnovationWhiteness
+from ekf_slam_ros.core.mapcheck import crossing_walls
 from ekf_slam_ros.core.motion import wrap_angle
 from ekf_slam_ros.datasets import read_relations
 import numpy as np
@@ -248,6 +249,10 @@ def test_mines_exp2_map_and_final_map_pass(bags_dir: Path, mines_exp2_run):
             seen_in.setdefault(landmark, set()).add(result.report.scan_index)
     twice = walls_mapped_twice(lines, extents, np.asarray(filt.landmark_ids), seen_in)
     assert twice <= 3, twice
+    # No wall drawn at two headings (segments crossing at a shallow angle): achieved 0 in all
+    # six neighbouring settings of the README (exp1 keeps one, its lower-left wall).
+    crossing = crossing_walls(filt.segments())
+    assert len(crossing) == 0, crossing
 
 
 def test_mines_exp2_updates_are_consistent(mines_exp2_run):
@@ -339,3 +344,25 @@ def test_mines_scan_time_offset_fits_the_lines_of_fast_turns(project_root: Path,
     on_time = turn_nis_per_dof(results)
     # Achieved: 1.49 at offset 0, 1.34 with mines.yaml's -0.067 s (exp1: 1.74 and 1.45).
     assert on_time < 0.95 * late, (on_time, late)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason='known defect (README, Mines): exp1 draws its lower-left '
+                   'wall twice, as two lines 5.3° apart that cross halfway along it')
+def test_mines_exp1_map_has_no_crossing_walls(shared_datasets, project_root, tmp_path):
+    """
+    Mines exp1 (imported here from ../shared) with config/mines.yaml: no wall drawn twice.
+
+    Strict: when a change maps that wall once, this test fails as XPASS and the README's
+    account of exp1 (and this marker) must be brought up to date.
+    """
+    from ekf_slam_ros.importers import import_mines
+    log = shared_datasets / 'mines_paristech' / 'exp1.dat'
+    if not log.is_file():
+        pytest.skip(f'{log} missing')
+    bag = tmp_path / 'mines_exp1'
+    import_mines(log, bag)
+    config = params.build_config(replay.load_values(project_root / 'config' / 'mines.yaml', {}))
+    _, pipeline = replay.replay_in_process(bag, config, progress=False, loud=False)
+    crossing = crossing_walls(pipeline.filter.segments())
+    assert len(crossing) == 0, [pipeline.filter.landmark_ids[i] for i in crossing.pairs.ravel()]

@@ -285,6 +285,7 @@ def test_drives_forward_with_joint_states_and_params_file(harness, run, tmp_path
     values = diag_values(harness.got['diagnostics'][-1])
     assert values['scans processed'] == str(n_scans)
     assert values['landmarks'] == str(ids.size)
+    assert values['crossing wall pairs'] == '0'
     assert harness.got['diagnostics'][-1].status[0].level == adapters.DIAG_OK
 
 
@@ -500,6 +501,23 @@ def test_initial_pose_in_another_frame_or_over_a_map_being_built_is_ignored(harn
         publisher.publish(msg)
         assert harness.spin_until(lambda: node._input_problems[kind] == 1)
     np.testing.assert_array_equal(node.pipeline.filter.pose, before)
+
+
+def test_diagnostics_count_the_walls_a_map_draws_twice(harness, tmp_path):
+    """A map holding one wall at two headings 5° apart (crossing halfway): reported as one."""
+    cov = [[1e-4, 0.0], [0.0, 1e-3]]
+    walls = [(0.0, 2.0, [-3.0, 3.0]), (math.radians(5.0), 2.0, [-3.0, 3.0]),
+             (math.pi / 2, 3.0, [-1.0, 1.0])]
+    map_file = tmp_path / 'twice.yaml'
+    mapfile.save_map(map_file, {'version': 1, 'frame': 'map', 'next_id': 3, 'landmarks': [
+        {'id': i, 'alpha': a, 'r': r, 'extent': ext, 'cov': cov}
+        for i, (a, r, ext) in enumerate(walls)]})
+    harness.start(parameter_overrides=[Parameter('map_file', value=str(map_file)),
+                                       Parameter('mode', value='localization'),
+                                       Parameter('diagnostics_period', value=0.05)])
+    assert harness.spin_until(lambda: harness.got['diagnostics'])
+    values = diag_values(harness.got['diagnostics'][-1])
+    assert values['landmarks'] == '3' and values['crossing wall pairs'] == '1'
 
 
 def test_save_map_writes_the_map_frame_and_loading_checks_it(harness, tmp_path):

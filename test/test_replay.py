@@ -18,6 +18,7 @@ import tempfile
 from ekf_slam_ros import bagio
 from ekf_slam_ros.core import sim
 from ekf_slam_ros.core.ekf import InnovationWhiteness
+from ekf_slam_ros.core.mapcheck import crossing_walls
 from ekf_slam_ros.core.motion import relative_pose
 from ekf_slam_ros.evaluation import read_tum
 from ekf_slam_ros.params import ParameterError
@@ -169,6 +170,46 @@ def test_report_gives_the_innovations_lag1_correlation(sim_replay, sim_reports):
     assert lag1 == {'alpha': pytest.approx(alpha, abs=1e-4), 'r': pytest.approx(r, abs=1e-4),
                     'pairs': pairs}
     assert pairs > 150, pairs
+
+
+def test_report_gives_the_map_check(sim_replay):
+    """report.json's map_check is the crossing-wall test on the saved map's segments."""
+    out, code = sim_replay
+    assert code == 0
+    landmarks = yaml.safe_load((out / 'map.yaml').read_text())['map']['landmarks']
+    ids = np.array([lm['id'] for lm in landmarks])
+    segments = segments_from_extents([[lm['alpha'], lm['r']] for lm in landmarks],
+                                     [lm['extent'] for lm in landmarks])
+    check = _report(out)['map_check']
+    found = crossing_walls(segments)
+    assert check == {'crossing_walls': len(found),
+                     'pairs': [[int(ids[i]), int(ids[j]), pytest.approx(math.degrees(a), abs=0.01),
+                                pytest.approx(o, abs=1e-3)]
+                               for (i, j), a, o in zip(found.pairs, found.angle, found.overlap)]}
+    # The simulated room is mapped consistently: no wall is drawn twice.
+    assert check['crossing_walls'] == 0 and len(landmarks) >= 4
+
+
+def test_a_wall_drawn_twice_is_named_in_the_report_summary_and_plot(tmp_path):
+    """Two walls 5° apart crossing halfway: listed by id, in the summary line and the PNG."""
+    from ekf_slam_ros import replay
+    lines = np.array([[0.0, 2.0], [math.radians(5.0), 2.0], [math.pi / 2, 3.0]])
+    extents = np.array([[-3.0, 3.0], [-3.0, 3.0], [-1.0, 1.0]])
+    segments = segments_from_extents(lines, extents)
+    check = replay.map_check(np.array([4, 9, 12]), segments)
+    assert check['crossing_walls'] == 1
+    (a, b, angle, overlap), = check['pairs']
+    assert (a, b) == (4, 9) and angle == pytest.approx(5.0) and overlap > 5.5
+    report = {'bag': 'b', 'mode': 'in_process', 'scans_processed': 3, 'landmarks': 3,
+              'data_duration_s': 1.0, 'map_check': check}
+    assert 'map: 1 pair(s) of walls crossing (landmarks 4/9): a wall drawn twice' \
+        in replay.summary_text(report)
+    assert 'map:' not in replay.summary_text({**report, 'map_check': replay.map_check(
+        np.array([4, 12]), segments[[0, 2]])})
+    png = tmp_path / 'twice.png'
+    plot_replay(png, title='twice', segments=segments, path_xy=np.zeros((1, 3)), report=report,
+                crossing=np.array([0, 1]))
+    assert png.stat().st_size > 1000
 
 
 def _tum_rows(path: Path) -> list[list[str]]:
@@ -1059,6 +1100,10 @@ def test_over_dds(tmp_path):
     assert lag1['pairs'] == pytest.approx(ref_lag1['pairs'], rel=0.1) and lag1['pairs'] > 20
     assert lag1['alpha'] == pytest.approx(ref_lag1['alpha'], abs=0.1)
     assert lag1['r'] == pytest.approx(ref_lag1['r'], abs=0.1)
+    # The map check runs on the node's line markers: the same answer as in process.
+    assert report['map_check'] == _report(ref)['map_check']
+    assert report['node_diagnostics']['crossing wall pairs'] == str(
+        report['map_check']['crossing_walls'])
 
 
 @pytest.mark.ros
