@@ -872,7 +872,9 @@ def run_accuracy(args: argparse.Namespace) -> dict[str, Any]:
             out[name] = {'estimate': rel.get('estimate'),
                          'estimate_online': rel.get('estimate_online'),
                          'odometry': rel.get('odometry'),
-                         'landmarks': report['landmarks'], 'p50_ms': report['step_ms']['p50'],
+                         'landmarks': report['landmarks'],
+                         'crossing_walls': report['map_check']['crossing_walls'],
+                         'p50_ms': report['step_ms']['p50'],
                          'p99_ms': report['step_ms']['p99']}
     return out
 
@@ -990,7 +992,8 @@ def _summary(result: dict[str, Any]) -> str:
                           f'{online["translation_mean_m"]:.3f} m, '
                           f'{online["rotation_mean_deg"]:.2f} deg (odometry '
                           f'{odo["translation_mean_m"]:.3f} m, {odo["rotation_mean_deg"]:.2f} '
-                          f'deg), {values["landmarks"]} landmarks')
+                          f'deg), {values["landmarks"]} landmarks, '
+                          f'{values["crossing_walls"]} crossing wall pairs')
             elif bench == 'replay':
                 figure = (f'loop {values["loop_s"]:.2f} s ({values["realtime_factor"]:.1f}x), '
                           f'final-map pass {values["refine_s"]:.2f} s, '

@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 import subprocess
@@ -77,3 +78,17 @@ def test_fit_exponent_recovers_a_power_law() -> None:
     sizes = [100.0, 400.0, 1600.0]
     assert bench._fit_exponent(sizes, [3e-6 * s ** 2 for s in sizes]) == pytest.approx(2.0)
     assert bench._fit_exponent([1.0], [1.0]) is None
+
+
+def test_accuracy_row_of_the_bundled_intel_cut(tmp_path: Path, bags_dir: Path) -> None:
+    """Without the shared log the accuracy bench scores the bundled cut, and prints its row."""
+    args = argparse.Namespace(datasets=str(tmp_path / 'no_datasets'), bags=str(bags_dir))
+    out = bench.run_accuracy(args)
+    assert 'skipped' in out['intel_1088s']
+    cut = out['intel_cut']
+    assert cut['estimate']['count'] == 333 and cut['landmarks'] > 50
+    machine = {'cores': 2, 'pinning': 'none', 'load_average_1_5_15_before': None,
+               'load_average_1_5_15_after': None}
+    row = [line for line in bench._summary({'accuracy': out, 'machine': machine}).splitlines()
+           if 'intel_cut' in line][0]
+    assert '333 relations' in row and f'{cut["crossing_walls"]} crossing wall pairs' in row
