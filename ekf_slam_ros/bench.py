@@ -848,9 +848,20 @@ def _pinned_cpu(args: argparse.Namespace) -> int | None:
 def run_accuracy(args: argparse.Namespace) -> dict[str, Any]:
     """Relation error (Kümmerle et al. 2009) with config/radish.yaml: whole Intel log and cut."""
     import logging
+    # The replays' warnings (backwards stamps) are known here: quiet them for this run only.
+    logger = logging.getLogger('ekf_slam_replay')
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        return _accuracy_cases(args)
+    finally:
+        logger.setLevel(level)
+
+
+def _accuracy_cases(args: argparse.Namespace) -> dict[str, Any]:
+    """Replay the Intel log (when present) and the bundled cut; return their figures."""
     import tempfile
     from ekf_slam_ros import replay
-    logging.getLogger('ekf_slam_replay').setLevel(logging.ERROR)
     values = replay.load_values(PROJECT_ROOT / 'config' / 'radish.yaml', {})
     lab = Path(args.datasets) / 'intel_lab'
     out: dict[str, Any] = {}

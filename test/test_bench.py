@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 from pathlib import Path
 import subprocess
 import sys
@@ -83,7 +84,11 @@ def test_fit_exponent_recovers_a_power_law() -> None:
 def test_accuracy_row_of_the_bundled_intel_cut(tmp_path: Path, bags_dir: Path) -> None:
     """Without the shared log the accuracy bench scores the bundled cut, and prints its row."""
     args = argparse.Namespace(datasets=str(tmp_path / 'no_datasets'), bags=str(bags_dir))
+    logger = logging.getLogger('ekf_slam_replay')
+    level = logger.level
     out = bench.run_accuracy(args)
+    # The run quiets the replay's warnings for itself only: later replays still log them.
+    assert logger.level == level
     assert 'skipped' in out['intel_1088s']
     cut = out['intel_cut']
     assert cut['estimate']['count'] == 333 and cut['landmarks'] > 50
