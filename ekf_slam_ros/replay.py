@@ -1738,27 +1738,11 @@ def map_check(ids: np.ndarray, segments: np.ndarray) -> dict[str, Any]:
     """
     Return the ``map_check`` entry of a report: the map's crossing walls.
 
-    Parameters
-    ----------
-    ids : (m,) ndarray of int
-        Landmark ids of the segments.
-    segments : (m, 2, 2) ndarray
-        Their segments [[x0, y0], [x1, y1]] (m) in the map frame.
-
-    Returns
-    -------
-    dict
-        ``crossing_walls`` (the number of pairs) and ``pairs``: [id, id, angle deg, overlap m]
-        for each, the first :data:`MAP_CHECK_MAX_LISTED` of them.
-
+    ``ids`` (m,) are the landmark ids of the ``segments`` (m, 2, 2) [[x0, y0], [x1, y1]] (m,
+    map frame); see :meth:`~ekf_slam_ros.core.mapcheck.CrossingWalls.summary`, with at most
+    :data:`MAP_CHECK_MAX_LISTED` pairs listed.
     """
-    found = crossing_walls(segments)
-    ids = np.asarray(ids, dtype=int).reshape(-1)
-    listed = [[int(ids[i]), int(ids[j]), round(math.degrees(float(angle)), 2),
-               round(float(overlap), 3)]
-              for (i, j), angle, overlap in zip(found.pairs[:MAP_CHECK_MAX_LISTED].tolist(),
-                                                found.angle, found.overlap)]
-    return {'crossing_walls': len(found), 'pairs': listed}
+    return crossing_walls(segments).summary(ids, max_listed=MAP_CHECK_MAX_LISTED)
 
 
 def build_report(run: ReplayRun, scores: Mapping[str, Any], *,

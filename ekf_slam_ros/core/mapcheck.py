@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 import math
+from typing import Any
 
 import numpy as np
 
@@ -56,6 +57,31 @@ class CrossingWalls:
     def __len__(self) -> int:
         """Return the number of crossing pairs."""
         return int(self.pairs.shape[0])
+
+    def summary(self, ids: np.ndarray, *, max_listed: int = 100) -> dict[str, Any]:
+        """
+        Return the pairs by landmark id, as the replay report and ``ekf_slam_eval`` give them.
+
+        Parameters
+        ----------
+        ids : (m,) ndarray of int
+            Landmark id of each segment given to :func:`crossing_walls`.
+        max_listed : int
+            Pairs listed at most (all are counted).
+
+        Returns
+        -------
+        dict
+            ``crossing_walls``: the number of pairs; ``pairs``: [id, id, angle deg, overlap m]
+            for each of the first ``max_listed``.
+
+        """
+        ids = np.asarray(ids, dtype=int).reshape(-1)
+        listed = [[int(ids[i]), int(ids[j]), round(math.degrees(float(angle)), 2),
+                   round(float(overlap), 3)]
+                  for (i, j), angle, overlap in zip(self.pairs[:max_listed].tolist(),
+                                                    self.angle, self.overlap)]
+        return {'crossing_walls': len(self), 'pairs': listed}
 
 
 def crossing_walls(segments: np.ndarray, *, max_angle: float = CROSSING_MAX_ANGLE,
