@@ -17,6 +17,10 @@ relations from the bag's own scans: each scan is matched by ICP on its points to
 ``ekf_slam_eval relations`` then scores any trajectory of that bag against them: how well its
 short-term motion agrees with what the laser saw, a check independent of the line map.
 
+``ekf_slam_eval map-check MAP.yaml [--json]`` checks a saved map (the node's ``~/save_map``, a
+replay's ``map.yaml``) for walls drawn twice: near-parallel walls that cross where they overlap
+(:mod:`ekf_slam_ros.core.mapcheck`), the replay report's ``map_check``.
+
 Relation metric (Kümmerle et al., "On measuring the accuracy of SLAM algorithms", Autonomous
 Robots 27:397-407, 2009): for each relation (t1, t2, true δ) the estimated relative pose is
 ``δ̂ = T(t1)⁻¹ · T(t2)`` and the error ``e = δ⁻¹ · δ̂``; the score is the mean and the population
@@ -47,6 +51,7 @@ import sys
 from typing import Any, NamedTuple
 
 from ekf_slam_ros.core.lines import valid_ranges
+from ekf_slam_ros.core.mapcheck import CROSSING_MAX_ANGLE, CROSSING_MIN_OVERLAP, crossing_walls
 from ekf_slam_ros.core.motion import compose_pose, wrap_angle, yaw_from_quaternion
 from ekf_slam_ros.datasets import read_relations, Relations, write_relations
 import numpy as np
@@ -833,6 +838,15 @@ def _build_parser() -> argparse.ArgumentParser:
     scan.add_argument('--laser-mount', type=float, nargs=3, default=(0.0, 0.0, 0.0),
                       metavar=('X', 'Y', 'YAW'),
                       help='laser pose in the robot frame, m m rad (default 0 0 0)')
+    check = sub.add_parser('map-check', help='walls a saved map draws twice (crossing walls)')
+    check.add_argument('map', type=Path, help="map file (~/save_map, a replay's map.yaml)")
+    check.add_argument('--max-angle', type=float, default=math.degrees(CROSSING_MAX_ANGLE),
+                       metavar='DEG', help='largest angle between two crossing walls '
+                                           '(default %(default)g)')
+    check.add_argument('--min-overlap', type=float, default=CROSSING_MIN_OVERLAP, metavar='M',
+                       help='shortest stretch along which they run side by side '
+                            '(default %(default)g)')
+    check.add_argument('--json', action='store_true', help='print the result as JSON')
     return parser
 
 
@@ -854,6 +868,8 @@ def main(argv: list[str] | None = None) -> int:
     args = _build_parser().parse_args(argv)
     if args.command == 'scan-relations':
         return _scan_relations_main(args)
+    if args.command == 'map-check':
+        return _map_check_main(args)
     try:
         trajectory = read_tum(args.trajectory)
         if args.command == 'relations':
@@ -895,6 +911,32 @@ def main(argv: list[str] | None = None) -> int:
               f'--time-offset SECONDS (report.json: relations.time_offset_s). Otherwise check '
               f'the stamps and --max-dt', file=sys.stderr)
         return 1
+    return 0
+
+
+def _map_check_main(args: argparse.Namespace) -> int:
+    from ekf_slam_ros import mapfile
+    from ekf_slam_ros.core.ekf import EkfSlam
+    try:
+        # Loaded into a filter, so a map file is read and checked exactly as the node does.
+        filt = EkfSlam()
+        filt.load_map_dict(mapfile.load_map(args.map))
+        found = crossing_walls(filt.segments(), max_angle=math.radians(args.max_angle),
+                               min_overlap=args.min_overlap)
+    except (OSError, ValueError) as err:
+        where = '' if str(args.map) in str(err) else f'map file {str(args.map)!r}: '
+        print(f'ekf_slam_eval: error: {where}{err}', file=sys.stderr)
+        return 2
+    result = {'map': str(args.map), 'landmarks': filt.num_landmarks,
+              **found.summary(filt.landmark_ids, max_listed=len(found))}
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    print(f'{filt.num_landmarks} landmarks, {len(found)} pair(s) of walls crossing within '
+          f'{args.max_angle:g} deg over at least {args.min_overlap:g} m'
+          + (': each pair is one wall drawn twice' if len(found) else ''))
+    for a, b, angle, overlap in result['pairs']:
+        print(f'  landmarks {a} / {b}: {angle:.2f} deg apart, overlap {overlap:.2f} m')
     return 0
 
 

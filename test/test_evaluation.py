@@ -567,3 +567,31 @@ def test_cli_scan_relations_scores_a_bag_without_ground_truth(
                             '--window', 'nan']) == 2
     assert '--window must be a positive number' in capsys.readouterr().err
     assert not (tmp_path / 'x').exists() and not (tmp_path / 'y').exists()
+
+
+def test_map_check_of_a_saved_map(tmp_path, capsys):
+    """ekf_slam_eval map-check reads a map file as the node does and names the crossing pair."""
+    from ekf_slam_ros import mapfile
+    cov = [[1e-4, 0.0], [0.0, 1e-3]]
+    walls = [(7, 0.0, 2.0, [-3.0, 3.0]), (9, math.radians(5.0), 2.0, [-3.0, 3.0]),
+             (11, math.pi / 2, 3.0, [-1.0, 1.0])]
+    path = tmp_path / 'twice.yaml'
+    mapfile.save_map(path, {'version': 1, 'frame': 'map', 'next_id': 12, 'landmarks': [
+        {'id': i, 'alpha': a, 'r': r, 'extent': ext, 'cov': cov} for i, a, r, ext in walls]})
+    assert evaluation.main(['map-check', str(path)]) == 0
+    text = capsys.readouterr().out
+    assert '3 landmarks, 1 pair(s) of walls crossing' in text
+    assert 'landmarks 7 / 9: 5.00 deg apart' in text
+    assert evaluation.main(['map-check', str(path), '--json']) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result['crossing_walls'] == 1 and result['pairs'][0][:2] == [7, 9]
+    # A 4° limit admits no pair; a limit outside [0, 90) and a broken file are errors.
+    assert evaluation.main(['map-check', str(path), '--max-angle', '4', '--json']) == 0
+    assert json.loads(capsys.readouterr().out)['crossing_walls'] == 0
+    assert evaluation.main(['map-check', str(path), '--max-angle', '95']) == 2
+    assert 'max_angle' in capsys.readouterr().err
+    broken = tmp_path / 'broken.yaml'
+    broken.write_text('version: 2\nformat: ekf_slam_ros line map\nmap: {landmarks: [{id: 1}]}\n')
+    assert evaluation.main(['map-check', str(broken)]) == 2
+    err = capsys.readouterr().err
+    assert 'ekf_slam_eval: error:' in err and str(broken) in err
