@@ -1962,7 +1962,8 @@ def summary_text(report: Mapping[str, Any]) -> str:
         pairs = report['map_check']['pairs']
         parts.append(f'map: {crossing} pair(s) of walls crossing (landmarks '
                      + ', '.join(f'{a}/{b}' for a, b, *_ in pairs[:5])
-                     + (', ...' if crossing > 5 else '') + '): a wall drawn twice')
+                     + (', ...' if crossing > 5 else '') + '): '
+                     + ('a wall' if crossing == 1 else 'walls') + ' drawn twice')
     final = 'final-map ' if report.get('trajectory') == 'final_map' else ''
     if report.get('ate_m') is not None:
         odo = report.get('ate_odometry_m')

@@ -204,6 +204,11 @@ def test_a_wall_drawn_twice_is_named_in_the_report_summary_and_plot(tmp_path):
               'data_duration_s': 1.0, 'map_check': check}
     assert 'map: 1 pair(s) of walls crossing (landmarks 4/9): a wall drawn twice' \
         in replay.summary_text(report)
+    # A fan of four lines 3° apart, crossing near one point: six pairs, five of them named.
+    fan = segments_from_extents([[math.radians(a), 2.0] for a in (0, 3, 6, 9)], [[-3, 3]] * 4)
+    six = replay.map_check(np.array([4, 9, 5, 6]), fan)
+    assert 'map: 6 pair(s) of walls crossing (landmarks 4/9, 4/5, 4/6, 9/5, 9/6, ...): walls ' \
+        'drawn twice' in replay.summary_text({**report, 'map_check': six})
     assert 'map:' not in replay.summary_text({**report, 'map_check': replay.map_check(
         np.array([4, 12]), segments[[0, 2]])})
     png = tmp_path / 'twice.png'
