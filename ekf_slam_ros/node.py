@@ -737,7 +737,14 @@ class EkfSlamNode(Node):
         response.success = True
         response.message = (f'saved {self.pipeline.filter.num_landmarks} landmarks to '
                             f'{str(path)!r}')
-        self.get_logger().info(response.message)
+        crossing = self._crossing_wall_pairs()
+        if crossing:
+            # Saved all the same: the user decides; the map check names the pairs.
+            response.message += (f'; {crossing} pair(s) of its walls cross, walls drawn twice '
+                                 f'(ekf_slam_eval map-check {str(path)!r} names them)')
+            self.get_logger().warning(response.message)
+        else:
+            self.get_logger().info(response.message)
         return response
 
 

@@ -518,6 +518,10 @@ def test_diagnostics_count_the_walls_a_map_draws_twice(harness, tmp_path):
     assert harness.spin_until(lambda: harness.got['diagnostics'])
     values = diag_values(harness.got['diagnostics'][-1])
     assert values['landmarks'] == '3' and values['crossing wall pairs'] == '1'
+    # Saving the map says so too, and still saves it.
+    response = harness.call('/ekf_slam/save_map')
+    assert response.success and '1 pair(s) of its walls cross' in response.message
+    assert 'ekf_slam_eval map-check' in response.message
 
 
 def test_save_map_writes_the_map_frame_and_loading_checks_it(harness, tmp_path):
