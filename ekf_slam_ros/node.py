@@ -766,6 +766,12 @@ def main(args: list[str] | None = None) -> None:
     except StartupError as err:
         failure = err
         get_logger(params.NODE_NAME).error(str(err))
+    except RuntimeError:
+        # rclpy's SIGINT handler shuts the context down from another thread; an executor then
+        # building its next wait set raises RCLError. That is the shutdown asked for, not a
+        # failure (ros2cli treats it so too); any other error still propagates.
+        if rclpy.ok():
+            raise
     finally:
         if node is not None:
             node.destroy_node()

@@ -664,6 +664,29 @@ def test_corrupt_map_file_exits_non_zero(tmp_path):
     assert 'format version 7' in proc.stderr and str(bad) in proc.stderr
 
 
+SPIN_RAISING = '''
+import sys, rclpy
+from rclpy._rclpy_pybind11 import RCLError
+from ekf_slam_ros import node
+def spin(n):
+    if sys.argv[1] == 'shutdown':
+        rclpy.shutdown()      # what rclpy's SIGINT handler does, from its own thread
+    raise RCLError('failed to initialize wait set: the given context is not valid')
+rclpy.spin = spin
+node.main(['ekf_slam_node'])
+'''
+
+
+@pytest.mark.parametrize('when, code', [('shutdown', 0), ('running', 1)])
+def test_a_wait_set_error_is_a_clean_exit_only_after_shutdown(when, code):
+    """Ctrl-C can shut the context down while the executor builds a wait set (RCLError)."""
+    proc = subprocess.run([sys.executable, '-c', SPIN_RAISING, when], env=dict(os.environ),
+                          capture_output=True, text=True, timeout=30)
+    assert proc.returncode == code, proc.stderr
+    # After a shutdown it is the exit asked for; on a live context it is a real error.
+    assert ('Traceback' in proc.stderr) == (code != 0), proc.stderr
+
+
 class FakeBroadcaster:
     """Stands in for tf2_ros.TransformBroadcaster (not installable from PyPI)."""
 
