@@ -664,7 +664,7 @@ def test_corrupt_map_file_exits_non_zero(tmp_path):
     assert 'format version 7' in proc.stderr and str(bad) in proc.stderr
 
 
-SPIN_RAISING = '''
+SPIN_RAISING = """
 import sys, rclpy
 from rclpy._rclpy_pybind11 import RCLError
 from ekf_slam_ros import node
@@ -674,7 +674,7 @@ def spin(n):
     raise RCLError('failed to initialize wait set: the given context is not valid')
 rclpy.spin = spin
 node.main(['ekf_slam_node'])
-'''
+"""
 
 
 @pytest.mark.parametrize('when, code', [('shutdown', 0), ('running', 1)])
