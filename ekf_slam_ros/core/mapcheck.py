@@ -141,51 +141,62 @@ def crossing_walls(segments: np.ndarray, *, max_angle: float = CROSSING_MAX_ANGL
         if a_local.size == 0:
             continue
         a = rows[a_local]
-        ua, ub = direction[a], direction[b]
-        # Turn B to run the same way as A, then measure along their bisector.
-        ub = ub * np.where(np.einsum('ij,ij->i', ua, ub) < 0.0, -1.0, 1.0)[:, None]
-        along = ua + ub
-        along /= np.hypot(along[:, 0], along[:, 1])[:, None]
-        across = np.column_stack([-along[:, 1], along[:, 0]])
-
-        def ends(k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            """Return a segment's (s, w) ends along and across the pair's bisector, s ordered."""
-            p = seg[usable[k]]                                       # (q, 2, 2)
-            s = np.einsum('qej,qj->qe', p, along)
-            w = np.einsum('qej,qj->qe', p, across)
-            swap = s[:, 0] > s[:, 1]
-            s[swap] = s[swap, ::-1]
-            w[swap] = w[swap, ::-1]
-            return s, w
-
-        sa, wa = ends(a)
-        sb, wb = ends(b)
-        lo = np.maximum(sa[:, 0], sb[:, 0])
-        hi = np.minimum(sa[:, 1], sb[:, 1])
-        overlap = hi - lo
-        keep = overlap >= min_overlap
-        if not keep.any():
-            continue
-
-        def offset(s: np.ndarray, w: np.ndarray, at: np.ndarray) -> np.ndarray:
-            """Return a segment's offset across the bisector at positions ``at`` along it."""
-            # Within max_angle < π/2 of the bisector a segment's s-span is never empty.
-            return w[:, 0] + (at - s[:, 0]) * (w[:, 1] - w[:, 0]) / (s[:, 1] - s[:, 0])
-
-        sa, wa, sb, wb = sa[keep], wa[keep], sb[keep], wb[keep]
-        lo, hi = lo[keep], hi[keep]
-        gap_lo = offset(sb, wb, lo) - offset(sa, wa, lo)
-        gap_hi = offset(sb, wb, hi) - offset(sa, wa, hi)
-        cross = gap_lo * gap_hi < 0.0
-        found_i.append(usable[a[keep][cross]])
-        found_j.append(usable[b[keep][cross]])
-        found_angle.append(np.abs(diff[a_local, b])[keep][cross])
-        found_overlap.append(overlap[keep][cross])
+        overlap, cross = _crossing_in_overlap(seg[usable[a]], seg[usable[b]], direction[a],
+                                              direction[b], min_overlap)
+        found_i.append(usable[a[cross]])
+        found_j.append(usable[b[cross]])
+        found_angle.append(np.abs(diff[a_local, b])[cross])
+        found_overlap.append(overlap[cross])
     if not found_i:
         return CrossingWalls(pairs=np.zeros((0, 2), dtype=int), angle=np.zeros(0),
                              overlap=np.zeros(0))
+    # Blocks of increasing rows, each scanned row by row: the pairs come ordered by (i, j).
     pairs = np.column_stack([np.concatenate(found_i), np.concatenate(found_j)]).astype(int)
-    angle = np.concatenate(found_angle)
-    overlap = np.concatenate(found_overlap)
-    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
-    return CrossingWalls(pairs=pairs[order], angle=angle[order], overlap=overlap[order])
+    return CrossingWalls(pairs=pairs, angle=np.concatenate(found_angle),
+                         overlap=np.concatenate(found_overlap))
+
+
+def _ends_along(seg: np.ndarray, along: np.ndarray, across: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Return segments' ends (q, 2) along (s, ordered) and across (w) per-pair axes (q, 2)."""
+    s = np.einsum('qej,qj->qe', seg, along)
+    w = np.einsum('qej,qj->qe', seg, across)
+    swap = s[:, 0] > s[:, 1]
+    s[swap] = s[swap, ::-1]
+    w[swap] = w[swap, ::-1]
+    return s, w
+
+
+def _offset_at(s: np.ndarray, w: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Return each segment's offset across its pair's bisector at position ``at`` along it."""
+    # Within max_angle < π/2 of the bisector a segment's s-span is never empty.
+    return w[:, 0] + (at - s[:, 0]) * (w[:, 1] - w[:, 0]) / (s[:, 1] - s[:, 0])
+
+
+def _crossing_in_overlap(seg_a: np.ndarray, seg_b: np.ndarray, dir_a: np.ndarray,
+                         dir_b: np.ndarray, min_overlap: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Test q candidate pairs exactly: return their overlap (q,) (m) and whether they cross (q,).
+
+    ``seg_a``, ``seg_b`` (q, 2, 2) the two segments of each pair, ``dir_a``, ``dir_b`` (q, 2)
+    their unit directions. Measured along the bisector of the two directions (B turned to run
+    the way A does); a pair crosses when its overlap is at least ``min_overlap`` and the
+    difference of the offsets across the bisector changes sign within it.
+    """
+    dir_b = dir_b * np.where(np.einsum('ij,ij->i', dir_a, dir_b) < 0.0, -1.0, 1.0)[:, None]
+    along = dir_a + dir_b
+    along /= np.hypot(along[:, 0], along[:, 1])[:, None]
+    across = np.column_stack([-along[:, 1], along[:, 0]])
+    sa, wa = _ends_along(seg_a, along, across)
+    sb, wb = _ends_along(seg_b, along, across)
+    lo = np.maximum(sa[:, 0], sb[:, 0])
+    hi = np.minimum(sa[:, 1], sb[:, 1])
+    overlap = hi - lo
+    cross = overlap >= min_overlap
+    if cross.any():
+        k = np.flatnonzero(cross)
+        gap_lo = _offset_at(sb[k], wb[k], lo[k]) - _offset_at(sa[k], wa[k], lo[k])
+        gap_hi = _offset_at(sb[k], wb[k], hi[k]) - _offset_at(sa[k], wa[k], hi[k])
+        cross[k] = gap_lo * gap_hi < 0.0
+    return overlap, cross
