@@ -910,9 +910,82 @@ def _load_average() -> list[float] | None:
     return [round(v, 2) for v in os.getloadavg()] if hasattr(os, 'getloadavg') else None
 
 
-def machine_info(pinned: tuple[int | None, str], load_before: list[float] | None
-                 ) -> dict[str, Any]:
-    """Describe the machine and the timing conditions."""
+REFERENCE_REPEATS = 31
+"""Repeats of each reference workload (the figure is their median)."""
+
+
+def reference_timings(repeats: int = REFERENCE_REPEATS) -> dict[str, float]:
+    """
+    Time three fixed workloads that stand for what the scan step is made of.
+
+    The machine may run the same code up to twice as fast on one day as on another; these
+    figures, measured in the same process and on the same core as the benchmarks, tell such
+    days apart (compare a step time with them, not with another day's step time).
+
+    Returns
+    -------
+    dict
+        ``numpy_call_us``: mean µs per call of a fixed mix of 12 numpy calls on arrays of 8
+        elements (the association's and the duplicate test's kind of work);
+        ``python_float_us``: µs per pass of a loop of plain-float arithmetic (a 2 × 2
+        Mahalanobis distance with its wrap, as in the JCBB step);
+        ``joseph_200_ms``: ms of the covariance product of an update at 200 landmarks
+        (P ← P − A Bᵀ, P 403 × 403, rank 28 by BLAS dgemm, as in the Kalman update).
+        Each the median of ``repeats`` runs.
+
+    """
+    from scipy.linalg import blas
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal(8)
+    b = rng.standard_normal(8)
+    m2 = np.array([[2.0, 0.3], [0.3, 1.0]])
+    P = np.eye(403)
+    At = rng.standard_normal((28, 403)) * 1e-3
+    Bt = rng.standard_normal((28, 403)) * 1e-3
+
+    def numpy_mix() -> None:
+        for _ in range(50):
+            c = np.hypot(a, b)
+            mask = c < 1.0
+            idx = np.flatnonzero(mask)
+            d = a[idx] - b[idx]
+            np.concatenate([a, b])
+            np.minimum(c, 0.5, out=c)
+            np.abs(d)
+            np.column_stack([a, b])
+            np.linalg.solve(m2, a[:2])
+            (c * c).sum()
+            np.arctan2(a, b)
+            np.any(mask)
+
+    def python_mix() -> None:
+        for i in range(600):
+            s00, s01, s11, d0, d1 = 2.0 + 1e-3 * i, 0.3, 1.0, 0.1, -0.2
+            d0 = (d0 + math.pi) % (2.0 * math.pi) - math.pi
+            det = s00 * s11 - s01 * s01
+            (s11 * d0 * d0 - 2.0 * s01 * d0 * d1 + s00 * d1 * d1) / det
+
+    def joseph() -> None:
+        blas.dgemm(-1.0, Bt.T, At.T, beta=1.0, c=P.T, trans_b=1, overwrite_c=1)
+
+    def median_s(work: Callable[[], None]) -> float:
+        work()
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            work()
+            times.append(time.perf_counter() - t0)
+        return statistics.median(times)
+
+    return {'numpy_call_us': round(1e6 * median_s(numpy_mix) / (50 * 12), 3),
+            'python_float_us': round(1e6 * median_s(python_mix) / 600, 4),
+            'joseph_200_ms': round(1e3 * median_s(joseph), 4)}
+
+
+def machine_info(pinned: tuple[int | None, str], load_before: list[float] | None,
+                 reference_before: dict[str, float] | None = None,
+                 reference_after: dict[str, float] | None = None) -> dict[str, Any]:
+    """Describe the machine and the timing conditions (``reference_*``: see reference_timings)."""
     import cv2
     model = ''
     try:
@@ -934,6 +1007,8 @@ def machine_info(pinned: tuple[int | None, str], load_before: list[float] | None
         'opencv': cv2.__version__,
         'platform': platform.platform(),
         'timer': 'time.perf_counter per scan (wall); time.thread_time per pass (cpu)',
+        'reference_before': reference_before,
+        'reference_after': reference_after,
     }
 
 
@@ -1022,6 +1097,12 @@ def _summary(result: dict[str, Any]) -> str:
     rows.append(f'{machine["cores"]} cores, {machine["pinning"]}, load average before '
                 f'{machine["load_average_1_5_15_before"]}, after '
                 f'{machine["load_average_1_5_15_after"]}')
+    for when in ('before', 'after'):
+        ref = machine.get(f'reference_{when}')
+        if ref:
+            rows.append(f'machine reference {when}: numpy call {ref["numpy_call_us"]:.2f} us, '
+                        f'float loop {ref["python_float_us"]:.3f} us, Joseph product at 200 '
+                        f'landmarks {ref["joseph_200_ms"]:.3f} ms')
     return '\n'.join(rows)
 
 
@@ -1035,12 +1116,14 @@ def main(argv: list[str] | None = None) -> int:
     original = os.sched_getaffinity(0) if hasattr(os, 'sched_getaffinity') else None
     pinned = (None, 'not pinned: --no-pin') if args.no_pin else pin_to_one_core(args.cpu)
     try:
+        reference_before = reference_timings()
         names = list(BENCHMARKS) if args.command == 'all' else [args.command]
         result: dict[str, Any] = {name: BENCHMARKS[name][1](args) for name in names}
+        reference_after = reference_timings()
     finally:
         if original is not None and pinned[0] is not None:
             os.sched_setaffinity(0, original)
-    result['machine'] = machine_info(pinned, load_before)
+    result['machine'] = machine_info(pinned, load_before, reference_before, reference_after)
     text = json.dumps(result, indent=2)
     if args.json == '-':
         print(text)

@@ -42,6 +42,24 @@ def test_step_quick_json_has_the_curve_and_exponents(tmp_path: Path) -> None:
     assert Path(step['plot']).parent == tmp_path / 'bench_out'
     machine = result['machine']
     assert machine['cores'] >= 1 and 'pinning' in machine
+    # The fixed reference workloads, before and after, for comparing runs of other days.
+    for when in ('before', 'after'):
+        reference = machine[f'reference_{when}']
+        assert set(reference) == {'numpy_call_us', 'python_float_us', 'joseph_200_ms'}
+        assert all(value > 0.0 for value in reference.values()), reference
+    assert 'machine reference before: numpy call' in proc.stdout
+
+
+def test_reference_timings_scale_with_the_work() -> None:
+    """The reference figures are per call and per pass: more repeats change them little."""
+    few = bench.reference_timings(repeats=3)
+    more = bench.reference_timings(repeats=9)
+    for key in few:
+        assert 0.0 < few[key] < 50.0 * more[key] and 0.0 < more[key] < 50.0 * few[key], key
+    # A numpy call costs more than a pass of plain-float arithmetic; the 403 × 403 × 28
+    # product (about 9 Mflop) more than either.
+    assert few['numpy_call_us'] > few['python_float_us']
+    assert 1e3 * few['joseph_200_ms'] > few['numpy_call_us']
 
 
 def test_json_without_file_prints_json() -> None:
