@@ -68,7 +68,7 @@
     ekf.joint_confidence: 0.999
     # largest gap between an observed segment and a landmark's known extent along the line for them to match (another room on the same line does not) [m] (default: 1.0)
     ekf.extent_gap: 1.0
-    # consistent sightings in distinct scans before a new line enters the map (1: at once) [scans] (default: 2)
+    # consistent sightings in distinct scans before a new line enters the map (1: at once; ≤ candidate_max_age + 1) [scans] (default: 2)
     ekf.candidate_confirmations: 2
     # scans after its first sighting within which a candidate must be confirmed, else it expires [scans] (default: 10)
     ekf.candidate_max_age: 10

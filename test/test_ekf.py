@@ -385,9 +385,10 @@ def test_spurious_single_line_never_enters_the_map():
     assert ekf.candidates == ()
 
 
-@pytest.mark.parametrize('confirmations', [2, 4])
-def test_candidate_reobserved_enough_times_enters_the_map(confirmations):
-    ekf, truth, rng = mapped_filter(confirmations=confirmations)
+@pytest.mark.parametrize('confirmations, max_age', [(2, 10), (4, 10), (4, 3)])
+def test_candidate_reobserved_enough_times_enters_the_map(confirmations, max_age):
+    # (4, 3): the most confirmations a candidate_max_age allows, seen in every scan.
+    ekf, truth, rng = mapped_filter(confirmations=confirmations, candidate_max_age=max_age)
     m0 = ekf.num_landmarks
     wall = np.array([[-1.0, -2.5], [0.5, -2.0]])
     for k in range(confirmations):
@@ -429,6 +430,18 @@ def test_candidates_expire_and_small_lines_are_ignored():
     for lines in (few, short):
         report = ekf.update(lines)
         assert report.ignored_small == [0] and report.candidates_added == 0
+
+
+def test_confirmations_a_candidate_cannot_reach_are_refused():
+    """A candidate expires candidate_max_age scans after its first sighting, seen once a scan.
+
+    More confirmations than candidate_max_age + 1 could never be reached: nothing would ever
+    be mapped, silently. The configuration refuses it, naming both parameters.
+    """
+    with pytest.raises(ValueError, match=r'candidate_confirmations must be <= '
+                       r'candidate_max_age \+ 1 \(4\)'):
+        EkfConfig(candidate_confirmations=5, candidate_max_age=3)
+    assert EkfConfig(candidate_confirmations=4, candidate_max_age=3).candidate_max_age == 3
 
 
 def test_capacity_growth_gives_the_same_filter():

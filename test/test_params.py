@@ -298,6 +298,15 @@ def test_open_bounds_are_refused_and_shown_as_open():
                 params.build_config(values)
 
 
+def test_unreachable_candidate_confirmations_are_refused():
+    """12 confirmations with the default 10-scan candidate age would never map a line."""
+    with pytest.raises(params.ParameterError, match=r'candidate_confirmations must be <= '
+                       r'candidate_max_age \+ 1 \(11\)'):
+        params.build_config({'ekf.candidate_confirmations': 12})
+    config = params.build_config({'ekf.candidate_confirmations': 12, 'ekf.candidate_max_age': 11})
+    assert config.slam.ekf.candidate_confirmations == 12
+
+
 def test_laser_yaw_is_wrapped():
     """3.1416 (a backwards laser, rounded up past π) is taken, as yaw 3.1416 − 2π."""
     config = params.build_config({'laser_yaw': 3.1416})

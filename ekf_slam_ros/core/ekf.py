@@ -76,7 +76,7 @@ class EkfConfig:
         extent along the line for the two to be associated, ≥ 0.
     candidate_confirmations : int
         Consistent sightings (the first included) a candidate needs in distinct scans before it
-        becomes a landmark, ≥ 1; 1 maps an unmatched line at once.
+        becomes a landmark, in [1, candidate_max_age + 1]; 1 maps an unmatched line at once.
     candidate_max_age : int
         Scans after its first sighting within which a candidate must be confirmed, ≥ 1.
     candidate_gate_confidence : float
@@ -161,7 +161,7 @@ class EkfConfig:
                                     'match (another room on the same line does not)', low=0.0)
     candidate_confirmations: int = param_field(2, 'scans', 'consistent sightings in distinct '
                                                'scans before a new line enters the map (1: at '
-                                               'once)', low=1)
+                                               'once; ≤ candidate_max_age + 1)', low=1)
     candidate_max_age: int = param_field(10, 'scans', 'scans after its first sighting within '
                                          'which a candidate must be confirmed, else it expires',
                                          low=1)
@@ -259,6 +259,12 @@ class EkfConfig:
         real('recovery_theta_std', 0.0, False)
         integer('candidate_confirmations', 1)
         integer('candidate_max_age', 1)
+        if self.candidate_confirmations > self.candidate_max_age + 1:
+            # A candidate is seen at most once a scan and expires candidate_max_age scans after
+            # its first sighting: it could never be confirmed, and nothing would be mapped.
+            raise _bad('candidate_confirmations', self.candidate_confirmations,
+                       f'<= candidate_max_age + 1 ({self.candidate_max_age + 1}): a candidate '
+                       f'expires {self.candidate_max_age} scans after its first sighting')
         integer('min_init_points', 0)
         integer('jcbb_max_pairs', 0)
         integer('jcbb_max_nodes', 1)
