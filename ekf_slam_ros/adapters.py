@@ -952,7 +952,8 @@ def landmark_markers(filt: Any, frame: str, stamp: float, *,
     return (tracker if tracker is not None else LandmarkMarkers()).build(filt, frame, stamp)
 
 
-def scan_line_markers(lines: Any, laser_frame: str, stamp: float) -> MarkerArray:
+def scan_line_markers(lines: Any, laser_frame: str, stamp: float, *,
+                      upside_down: bool = False) -> MarkerArray:
     """
     Build the ``~/scan_lines`` MarkerArray of the lines extracted from one scan.
 
@@ -964,6 +965,10 @@ def scan_line_markers(lines: Any, laser_frame: str, stamp: float) -> MarkerArray
         Frame of the scan.
     stamp : float
         Time in s (the scan's).
+    upside_down : bool, keyword-only
+        The lines were extracted with the bearings of an upside-down laser turned back
+        (``laser_upside_down``): their y is negated, so that the markers lie on the scan's
+        points in the scan's own frame, where the scan is drawn.
 
     Returns
     -------
@@ -973,6 +978,8 @@ def scan_line_markers(lines: Any, laser_frame: str, stamp: float) -> MarkerArray
 
     """
     ends = np.asarray(lines.endpoints, dtype=float).reshape(-1, 2)
+    if upside_down:
+        ends = ends * np.array([1.0, -1.0])
     marker = Marker()
     marker.header.frame_id = laser_frame
     marker.header.stamp = _time_msg(stamp)

@@ -516,8 +516,8 @@ class EkfSlamNode(Node):
                                                      twist=twist, twist_cov=twist_cov))
         self._publish_path(result.stamp)
         laser_frame = cfg.laser_frame or scan_frame or 'laser'
-        self._scan_line_pub.publish(adapters.scan_line_markers(result.lines, laser_frame,
-                                                               result.stamp))
+        self._scan_line_pub.publish(adapters.scan_line_markers(
+            result.lines, laser_frame, result.stamp, upside_down=cfg.slam.laser_upside_down))
         if self._tf is not None:
             if cfg.odom_frame:
                 # map → odom = map → base ⊕ (odom → base)⁻¹, both at the scan's time.

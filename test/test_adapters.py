@@ -316,6 +316,45 @@ def test_scan_line_markers():
     assert empty.markers[0].action == Marker.DELETE
 
 
+def test_scan_line_markers_of_an_upside_down_laser_lie_on_its_scan():
+    """
+    With laser_upside_down the lines come from the bearings turned back (y negated).
+
+    Published in the scan's own frame, where the scan is drawn, the markers must lie on the
+    scan's points, as they do for an upright laser.
+    """
+    from ekf_slam_ros.core.ekf import EkfConfig
+    from ekf_slam_ros.core.pipeline import SlamConfig, SlamPipeline
+    from ekf_slam_ros.core.sim import default_world, LaserConfig, simulate_scan
+    laser = LaserConfig()
+    upright, _ = simulate_scan(np.array([0.3, 0.2, 0.4]), default_world(), laser,
+                               np.random.default_rng(0))
+    n = upright.size
+    # Turned over, beam i looks along −(angle_min + i·increment).
+    driver = upright[(-np.arange(n)) % n]
+    bearing = laser.angle_min + laser.angle_increment * np.arange(n)
+    seen = np.isfinite(driver)
+    points = np.column_stack([driver[seen] * np.cos(bearing[seen]),
+                              driver[seen] * np.sin(bearing[seen])])
+
+    def farthest_end(ranges, upside_down, flag_markers):
+        config = SlamConfig(ekf=EkfConfig(wheel_separation=0.16), wheel_radius=0.033,
+                            laser_upside_down=upside_down)
+        result = SlamPipeline(config).process_scan(ScanInput(
+            stamp=1.0, ranges=ranges, angle_min=laser.angle_min,
+            angle_increment=laser.angle_increment, range_min=laser.range_min,
+            range_max=laser.range_max, frame_id='laser'))
+        assert result is not None and len(result.lines.alpha) >= 3
+        (marker,) = adapters.scan_line_markers(result.lines, 'laser', result.stamp,
+                                               upside_down=flag_markers).markers
+        ends = np.array([[q.x, q.y] for q in marker.points])
+        return max(np.hypot(*(points - end).T).min() for end in ends)
+
+    assert farthest_end(driver, True, True) < 0.05
+    # Without the flag the markers are the mirror image of the scan.
+    assert farthest_end(driver, True, False) > 0.3
+
+
 def test_diagnostics_msg():
     msg = adapters.diagnostics_msg(3.0, {'scan rate (Hz)': 9.87654, 'landmarks': 4},
                                    level=adapters.DIAG_WARN, message='slow')
