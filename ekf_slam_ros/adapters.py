@@ -51,8 +51,9 @@ __all__ = [
     'WheelSample', 'delete_all_markers', 'diagnostics_msg', 'feed_wheels', 'initial_pose',
     'joint_state_msg', 'landmark_markers', 'laser_scan_msg', 'map_to_odom_transform',
     'odom_pose', 'odometry_cdr', 'odometry_msg', 'parse_state_msg', 'path_msg', 'pose_cdr',
-    'pose_msg', 'pose_stamped', 'quaternion_from_yaw', 'scan_input', 'scan_line_markers',
-    'sec_to_stamp', 'stamp_to_sec', 'state_msg', 'wheel_sample', 'yaw_from_quaternion',
+    'pose_msg', 'pose_stamped', 'quaternion_from_yaw', 'result_stamp', 'scan_input',
+    'scan_line_markers', 'sec_to_stamp', 'stamp_to_ns', 'stamp_to_sec', 'state_msg',
+    'wheel_sample', 'yaw_from_quaternion',
 ]
 
 # Indices of x, y and yaw in the 6×6 (x, y, z, roll, pitch, yaw) covariance of geometry_msgs.
@@ -105,8 +106,30 @@ def sec_to_stamp(t: float) -> tuple[int, int]:
     return total_ns // 1_000_000_000, total_ns % 1_000_000_000
 
 
-def _time_msg(t: float) -> Time:
-    sec, nanosec = sec_to_stamp(t)
+def stamp_to_ns(stamp: Any) -> int:
+    """Return a ``builtin_interfaces/Time``-like object as integer ns, exactly."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def result_stamp(result: Any) -> tuple[int, int]:
+    """
+    Return the (sec, nanosec) the outputs of one processed scan are stamped with.
+
+    The scan's header stamp exactly (plus ``scan_time_offset``) when the result carries it in
+    integer ns (``stamp_ns``), else its float ``stamp`` rounded to the ns: a float holds a
+    wall-clock stamp only to about 240 ns, and a synchronizer matching the outputs with
+    ``/scan`` by stamp needs them equal.
+    """
+    ns = getattr(result, 'stamp_ns', None)
+    if ns is None:
+        return sec_to_stamp(result.stamp)
+    ns = max(0, int(ns))
+    return ns // 1_000_000_000, ns % 1_000_000_000
+
+
+def _time_msg(t: float | tuple[int, int]) -> Time:
+    """Build a Time message from seconds, or from an exact (sec, nanosec) pair."""
+    sec, nanosec = t if isinstance(t, tuple) else sec_to_stamp(t)
     return Time(sec=sec, nanosec=nanosec)
 
 
@@ -133,7 +156,7 @@ def scan_input(msg: Any) -> ScanInput:
 
     """
     return ScanInput(
-        stamp=stamp_to_sec(msg.header.stamp),
+        stamp=stamp_to_sec(msg.header.stamp), stamp_ns=stamp_to_ns(msg.header.stamp),
         ranges=np.asarray(msg.ranges, dtype=float).reshape(-1),
         angle_min=float(msg.angle_min),
         angle_increment=float(msg.angle_increment),
@@ -418,7 +441,7 @@ def pose_msg(result: Any, frame: str) -> PoseWithCovarianceStamped:
 
     """
     msg = PoseWithCovarianceStamped()
-    msg.header.stamp = _time_msg(result.stamp)
+    msg.header.stamp = _time_msg(result_stamp(result))
     msg.header.frame_id = frame
     _fill_pose(msg.pose.pose, np.asarray(result.pose, dtype=float))
     msg.pose.covariance = _cov6(result.pose_cov)
@@ -451,7 +474,7 @@ def odometry_msg(result: Any, frame: str, child: str, *,
 
     """
     msg = Odometry()
-    msg.header.stamp = _time_msg(result.stamp)
+    msg.header.stamp = _time_msg(result_stamp(result))
     msg.header.frame_id = frame
     msg.child_frame_id = child
     _fill_pose(msg.pose.pose, np.asarray(result.pose, dtype=float))
@@ -536,7 +559,7 @@ def pose_cdr(result: Any, frame: str) -> bytes:
         :func:`pose_msg` ``(result, frame)``.
 
     """
-    return b''.join((_CDR_HEADER, _STAMP.pack(*sec_to_stamp(result.stamp)), _frames_block(frame),
+    return b''.join((_CDR_HEADER, _STAMP.pack(*result_stamp(result)), _frames_block(frame),
                      _POSE_DOUBLES.pack(*_pose_values(result.pose, result.pose_cov))))
 
 
@@ -569,7 +592,7 @@ def odometry_cdr(result: Any, frame: str, child: str, *,
         vx, vy, wz = np.asarray(twist, dtype=float).reshape(3).tolist()
         moving = [vx, vy, 0.0, 0.0, 0.0, wz, *(_NO_TWIST[6:] if twist_cov is None
                                                else _cov6_list(twist_cov))]
-    return b''.join((_CDR_HEADER, _STAMP.pack(*sec_to_stamp(result.stamp)),
+    return b''.join((_CDR_HEADER, _STAMP.pack(*result_stamp(result)),
                      _frames_block(frame, child),
                      _ODOMETRY_DOUBLES.pack(*_pose_values(result.pose, result.pose_cov),
                                             *moving)))
@@ -590,14 +613,14 @@ def scan_twist(previous: Any, result: Any, wheel_separation: float, k: float
                                 result.stamp - previous.stamp, wheel_separation, k)
 
 
-def pose_stamped(stamp: float, pose: np.ndarray, frame: str) -> PoseStamped:
+def pose_stamped(stamp: float | tuple[int, int], pose: np.ndarray, frame: str) -> PoseStamped:
     """
     Build a ``geometry_msgs/PoseStamped`` of a planar pose.
 
     Parameters
     ----------
-    stamp : float
-        Time in s.
+    stamp : float or (int, int)
+        Time in s, or an exact (sec, nanosec) pair (:func:`result_stamp`).
     pose : (3,) ndarray
         [x m, y m, θ rad] in ``frame``.
     frame : str
@@ -616,15 +639,16 @@ def pose_stamped(stamp: float, pose: np.ndarray, frame: str) -> PoseStamped:
     return msg
 
 
-def path_msg(stamps: Sequence[float], poses: Iterable[np.ndarray] | np.ndarray,
-             frame: str, *, prebuilt: Sequence[PoseStamped] | None = None) -> Path:
+def path_msg(stamps: Sequence[float | tuple[int, int]],
+             poses: Iterable[np.ndarray] | np.ndarray, frame: str, *,
+             prebuilt: Sequence[PoseStamped] | None = None) -> Path:
     """
     Build a ``nav_msgs/Path``.
 
     Parameters
     ----------
-    stamps : sequence of float
-        (k,) times in s.
+    stamps : sequence of float or (int, int)
+        (k,) times in s, or exact (sec, nanosec) pairs.
     poses : (k, 3) array_like
         [x m, y m, θ rad] in ``frame``.
     frame : str
@@ -651,8 +675,8 @@ def path_msg(stamps: Sequence[float], poses: Iterable[np.ndarray] | np.ndarray,
     return msg
 
 
-def map_to_odom_transform(transform: np.ndarray, stamp: float, parent: str,
-                          child: str) -> TransformStamped:
+def map_to_odom_transform(transform: np.ndarray, stamp: float | tuple[int, int],
+                          parent: str, child: str) -> TransformStamped:
     """
     Build the ``map → odom`` (or ``map → base``) transform for TF.
 
@@ -660,8 +684,8 @@ def map_to_odom_transform(transform: np.ndarray, stamp: float, parent: str,
     ----------
     transform : (3,) ndarray
         [x m, y m, θ rad] of the child frame in the parent frame.
-    stamp : float
-        Time in s.
+    stamp : float or (int, int)
+        Time in s, or an exact (sec, nanosec) pair (:func:`result_stamp`).
     parent, child : str
         Frame ids.
 
@@ -832,7 +856,7 @@ class LandmarkMarkers:
         self._published.clear()
         self._cache.clear()
 
-    def build(self, filt: Any, frame: str, stamp: float) -> MarkerArray:
+    def build(self, filt: Any, frame: str, stamp: float | tuple[int, int]) -> MarkerArray:
         """
         Build the marker array of the filter's current map.
 
@@ -844,8 +868,8 @@ class LandmarkMarkers:
             landmark without a finite extent is drawn as a 1 m segment around the foot).
         frame : str
             Frame of the map.
-        stamp : float
-            Time in s.
+        stamp : float or (int, int)
+            Time in s, or an exact (sec, nanosec) pair (:func:`result_stamp`).
 
         Returns
         -------
@@ -952,7 +976,7 @@ def landmark_markers(filt: Any, frame: str, stamp: float, *,
     return (tracker if tracker is not None else LandmarkMarkers()).build(filt, frame, stamp)
 
 
-def scan_line_markers(lines: Any, laser_frame: str, stamp: float, *,
+def scan_line_markers(lines: Any, laser_frame: str, stamp: float | tuple[int, int], *,
                       upside_down: bool = False) -> MarkerArray:
     """
     Build the ``~/scan_lines`` MarkerArray of the lines extracted from one scan.
@@ -963,8 +987,8 @@ def scan_line_markers(lines: Any, laser_frame: str, stamp: float, *,
         Uses ``endpoints`` (k, 2, 2) m in the laser frame.
     laser_frame : str
         Frame of the scan.
-    stamp : float
-        Time in s (the scan's).
+    stamp : float or (int, int)
+        Time in s (the scan's), or an exact (sec, nanosec) pair (:func:`result_stamp`).
     upside_down : bool, keyword-only
         The lines were extracted with the bearings of an upside-down laser turned back
         (``laser_upside_down``): their y is negated, so that the markers lie on the scan's

@@ -509,25 +509,27 @@ class EkfSlamNode(Node):
                                                cfg.slam.ekf.wheel_separation,
                                                cfg.slam.ekf.motion_noise_k)
         self._last_result = result
+        # The scan's header stamp exactly (a float would move a wall-clock stamp by ~240 ns).
+        stamp = adapters.result_stamp(result)
         self._path.append((result.stamp,
-                           adapters.pose_stamped(result.stamp, result.pose, cfg.map_frame)))
+                           adapters.pose_stamped(stamp, result.pose, cfg.map_frame)))
         self._pose_pub.publish(adapters.pose_msg(result, cfg.map_frame))
         self._odom_pub.publish(adapters.odometry_msg(result, cfg.map_frame, cfg.base_frame,
                                                      twist=twist, twist_cov=twist_cov))
-        self._publish_path(result.stamp)
+        self._publish_path(stamp)
         laser_frame = cfg.laser_frame or scan_frame or 'laser'
         self._scan_line_pub.publish(adapters.scan_line_markers(
-            result.lines, laser_frame, result.stamp, upside_down=cfg.slam.laser_upside_down))
+            result.lines, laser_frame, stamp, upside_down=cfg.slam.laser_upside_down))
         if self._tf is not None:
             if cfg.odom_frame:
                 # map → odom = map → base ⊕ (odom → base)⁻¹, both at the scan's time.
                 odom_base = self._robot_odom_pose(result)
                 transform = adapters.map_to_odom_transform(
                     compose_pose(result.pose, relative_pose(odom_base, np.zeros(3))),
-                    result.stamp, cfg.map_frame, cfg.odom_frame)
+                    stamp, cfg.map_frame, cfg.odom_frame)
             else:
-                transform = adapters.map_to_odom_transform(result.pose, result.stamp,
-                                                           cfg.map_frame, cfg.base_frame)
+                transform = adapters.map_to_odom_transform(result.pose, stamp, cfg.map_frame,
+                                                           cfg.base_frame)
             self._tf.sendTransform(transform)
 
     def _robot_odom_pose(self, result: Any) -> np.ndarray:
@@ -545,7 +547,8 @@ class EkfSlamNode(Node):
         if self._tf_buffer is None:
             return result.odom_pose
         cfg = self.config
-        stamp = Time(nanoseconds=int(round(result.stamp * 1e9)))
+        sec, nanosec = adapters.result_stamp(result)
+        stamp = Time(seconds=sec, nanoseconds=nanosec)
         problem = ''
         for when in (stamp, Time()):
             try:
@@ -562,7 +565,7 @@ class EkfSlamNode(Node):
                       f"that frame, set odom_frame:='' to publish map → {cfg.base_frame}")
         return result.odom_pose
 
-    def _publish_path(self, stamp: float) -> None:
+    def _publish_path(self, stamp: tuple[int, int]) -> None:
         # Converting a pose for DDS costs ~15 µs: a long path is sent every k-th scan so that
         # at most PATH_POSES_PER_SCAN poses are converted per scan on average, and not at all
         # while nobody listens.
@@ -575,10 +578,11 @@ class EkfSlamNode(Node):
         self._path_pub.publish(adapters.path_msg([stamp], (), self.config.map_frame,
                                                  prebuilt=[p[1] for p in self._path]))
 
-    def _output_stamp(self) -> float:
+    def _output_stamp(self) -> tuple[int, int]:
         if self._last_result is not None:
-            return float(self._last_result.stamp)
-        return self.get_clock().now().nanoseconds * 1e-9
+            return adapters.result_stamp(self._last_result)
+        now = self.get_clock().now().nanoseconds
+        return now // 1_000_000_000, now % 1_000_000_000
 
     def _publish_state(self) -> None:
         if self._state_pub.get_subscription_count() == 0:

@@ -218,6 +218,38 @@ def test_packed_pose_and_odometry_are_the_messages(frame, child, stamp):
         assert deserialize_message(raw, Odometry) == built
 
 
+@pytest.mark.parametrize('offset, expected', [
+    (0.0, (1_760_000_001, 123_457_901)), (-0.067, (1_760_000_001, 56_457_901))])
+def test_a_scans_exact_stamp_reaches_its_outputs(offset, expected):
+    """The header stamp goes through the pipeline in integer ns, plus scan_time_offset."""
+    from ekf_slam_ros.core.ekf import EkfConfig
+    from ekf_slam_ros.core.pipeline import SlamConfig, SlamPipeline
+    scan = adapters.laser_scan_msg(ScanInput(stamp=1.0, ranges=np.full(90, 2.0),
+                                             angle_min=-0.8, angle_increment=0.02,
+                                             range_min=0.1, range_max=10.0, frame_id='laser'))
+    scan.header.stamp.sec, scan.header.stamp.nanosec = 1_760_000_001, 123_457_901
+    inp = adapters.scan_input(scan)
+    assert inp.stamp_ns == 1_760_000_001_123_457_901
+    # The float stamp cannot hold it: the outputs must not be built from it.
+    assert adapters.sec_to_stamp(inp.stamp) != (1_760_000_001, 123_457_901)
+    pipe = SlamPipeline(SlamConfig(ekf=EkfConfig(wheel_separation=0.3), wheel_radius=0.05,
+                                   scan_time_offset=offset))
+    result = pipe.process_scan(inp)
+    assert result is not None and adapters.result_stamp(result) == expected
+    for msg in (adapters.pose_msg(result, 'map'),
+                adapters.odometry_msg(result, 'map', 'base_link'),
+                deserialize_message(adapters.pose_cdr(result, 'map'), PoseWithCovarianceStamped),
+                deserialize_message(adapters.odometry_cdr(result, 'map', 'base_link'), Odometry),
+                adapters.pose_stamped(adapters.result_stamp(result), result.pose, 'map'),
+                adapters.map_to_odom_transform(result.pose, adapters.result_stamp(result), 'map',
+                                               'odom'),
+                adapters.scan_line_markers(result.lines, 'laser',
+                                           adapters.result_stamp(result)).markers[0]):
+        assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == expected, type(msg)
+    # A result without the exact stamp (built by hand) is stamped from its float.
+    assert adapters.result_stamp(SimpleNamespace(stamp=1.5)) == (1, 500_000_000)
+
+
 def test_path_msg():
     poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.5, 0.2], [2.0, 1.0, 0.4]])
     msg = adapters.path_msg([1.0, 2.0, 3.0], poses, 'map')

@@ -433,8 +433,10 @@ def test_candidates_expire_and_small_lines_are_ignored():
 
 
 def test_confirmations_a_candidate_cannot_reach_are_refused():
-    """A candidate expires candidate_max_age scans after its first sighting, seen once a scan.
+    """
+    Refuse more confirmations than a candidate can get before it expires.
 
+    A candidate expires candidate_max_age scans after its first sighting, seen once a scan.
     More confirmations than candidate_max_age + 1 could never be reached: nothing would ever
     be mapped, silently. The configuration refuses it, naming both parameters.
     """

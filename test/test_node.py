@@ -220,6 +220,37 @@ def diag_values(msg: DiagnosticArray) -> dict:
     return {kv.key: kv.value for kv in msg.status[0].values}
 
 
+def test_outputs_carry_the_scans_header_stamp_exactly(harness, run, tmp_path, monkeypatch):
+    """
+    Stamp every output with the scan's header stamp, to the nanosecond.
+
+    Wall-clock stamps (≈ 1.76e9 s) in a float are 240 ns apart: the outputs must not go
+    through one. A synchronizer matching ~/pose with /scan by stamp needs them equal.
+    """
+    params_file = write_params_file(tmp_path / 'params.yaml', robot_parameters(run))
+    harness.start(cli_args=['--ros-args', '--params-file', str(params_file)])
+    sent = []
+    scan_msg = harness.scan_msg
+
+    def exact_scan_msg(stamp, ranges, run_):
+        msg = scan_msg(stamp, ranges, run_)
+        # A nanosecond a float near 1.76e9 s cannot hold (its step there is 238 ns).
+        msg.header.stamp.nanosec = msg.header.stamp.nanosec // 1000 * 1000 + 123
+        sent.append((msg.header.stamp.sec, msg.header.stamp.nanosec))
+        return msg
+    monkeypatch.setattr(harness, 'scan_msg', exact_scan_msg)
+    n_scans = harness.drive(run, stamp_offset=1_760_000_000.0)
+    assert n_scans == len(sent) > 10
+
+    def stamps(msgs):
+        return [(m.header.stamp.sec, m.header.stamp.nanosec) for m in msgs]
+    assert stamps(harness.got['pose']) == sent
+    assert stamps(harness.got['odometry']) == sent
+    assert stamps([m.markers[0] for m in harness.got['scan_lines']]) == sent
+    assert stamps(harness.got['path'][-1].poses) == sent
+    assert stamps(harness.got['path'][-1:]) == sent[-1:]
+
+
 def test_drives_forward_with_joint_states_and_params_file(harness, run, tmp_path):
     params_file = write_params_file(tmp_path / 'params.yaml', robot_parameters(run))
     node = harness.start(cli_args=['--ros-args', '--params-file', str(params_file)])

@@ -144,6 +144,9 @@ class ScanInput:
         increment gives a warning. None: not checked.
     time_increment : float
         Time (s) between two beams; 0: unknown, the scan is taken from one pose.
+    stamp_ns : int or None
+        The same header stamp in integer ns, exactly (a float holds a wall-clock stamp only to
+        about 240 ns): the outputs are stamped from it. None: from ``stamp``.
 
     """
 
@@ -156,6 +159,7 @@ class ScanInput:
     frame_id: str = ''
     angle_max: float | None = None
     time_increment: float = 0.0
+    stamp_ns: int | None = None
 
 
 @dataclass(frozen=True)
@@ -197,6 +201,9 @@ class ScanResult:
         same time. It differs from ``odom_pose`` after a jump of the odometry (a reset, a
         teleport): the dead reckoning goes on from where it was, the odometry does not (its
         odom → base TF neither). None: ``odom_pose``.
+    stamp_ns : int or None
+        ``stamp`` in integer ns, exactly: the scan's ``stamp_ns`` plus the offset. None when
+        the scan had none.
 
     """
 
@@ -210,6 +217,7 @@ class ScanResult:
     step_ms: float
     frame_id: str = ''
     input_odom_pose: np.ndarray | None = None
+    stamp_ns: int | None = None
 
 
 class _ControlTrack:
@@ -781,7 +789,8 @@ class SlamPipeline:
         if self.config.scan_time_offset:
             # From here on the scan is at the time it was taken.
             stamp += self.config.scan_time_offset
-            scan = replace(scan, stamp=stamp)
+            scan = replace(scan, stamp=stamp, stamp_ns=None if scan.stamp_ns is None else
+                           scan.stamp_ns + round(self.config.scan_time_offset * 1e9))
         problem = self._validate_scan(scan)
         if problem is not None:
             self._skip_scan('scan_malformed', f'scan skipped: {problem}')
@@ -853,7 +862,8 @@ class SlamPipeline:
                           odom_pose=self._odom_pose.copy(), lines=lines, report=report,
                           input_odom_pose=self._input_odom_pose(),
                           extract_ms=extract_ms,
-                          step_ms=1e3 * (time.perf_counter() - start), frame_id=scan.frame_id)
+                          step_ms=1e3 * (time.perf_counter() - start), frame_id=scan.frame_id,
+                          stamp_ns=scan.stamp_ns)
 
     def _sweep_motion(self, scan: ScanInput, start: float) -> np.ndarray | None:
         """
