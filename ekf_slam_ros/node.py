@@ -54,6 +54,7 @@ from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (HistoryPolicy, qos_profile_sensor_data, QoSProfile, ReliabilityPolicy)
+from rclpy.clock import Clock, ClockType
 from rclpy.time import Time
 from sensor_msgs.msg import JointState, LaserScan
 from std_msgs.msg import Float64MultiArray
@@ -76,6 +77,9 @@ HELD_SCAN_CHECK_PERIOD = 0.1
 
 SCAN_STALE_AFTER = 5.0
 """Wall time (s) without a scan after which diagnostics report WARN."""
+
+SIM_CLOCK_WAIT = 3.0
+"""Wall time (s) after start, then between reminders, to say that /clock is not arriving."""
 
 STEP_PERCENTILE_WINDOW = 4000
 """Latest scan steps (100 s at 40 Hz) over which diagnostics give the step time p50 and p99."""
@@ -256,6 +260,11 @@ class EkfSlamNode(Node):
         except StartupError:
             self.destroy_node()
             raise
+        # With use_sim_time those timers run on /clock: without it they never fire. A timer on
+        # the steady clock says so (and stops once the clock runs).
+        self._sim_clock_watch = self.create_timer(
+            SIM_CLOCK_WAIT, self._guarded(self._check_sim_clock),
+            clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.add_pre_set_parameters_callback(self._coerce_runtime_types)
         self.add_on_set_parameters_callback(self._check_runtime_parameters)
         self.add_post_set_parameters_callback(self._apply_runtime_parameters)
@@ -382,6 +391,16 @@ class EkfSlamNode(Node):
         for timer in self._periodic_timers.values():
             self.destroy_timer(timer)
         self._periodic_timers = created
+
+    def _check_sim_clock(self) -> None:
+        """Warn while use_sim_time is on and no /clock message has set the ROS clock."""
+        if self.get_clock().now().nanoseconds > 0:
+            self.destroy_timer(self._sim_clock_watch)
+            return
+        self._problem('no_clock', 'use_sim_time is true but no /clock has arrived: '
+                      '/diagnostics, ~/landmarks and ~/state are published on timers of that '
+                      'clock and wait for it (play the bag with --clock, or set '
+                      'use_sim_time:=false); poses are published as scans come')
 
     def _release_held_scans(self) -> None:
         """Process the scans that waited for control longer than the hold, on the node clock."""

@@ -251,6 +251,37 @@ def test_outputs_carry_the_scans_header_stamp_exactly(harness, run, tmp_path, mo
     assert stamps(harness.got['path'][-1:]) == sent[-1:]
 
 
+def test_sim_time_without_clock_is_reported_until_the_clock_runs(harness, monkeypatch):
+    """With use_sim_time and no /clock the ROS-clock timers never fire: the node says why."""
+    from builtin_interfaces.msg import Time as TimeMsg
+    from ekf_slam_ros import node as node_module
+    from rosgraph_msgs.msg import Clock
+    monkeypatch.setattr(node_module, 'SIM_CLOCK_WAIT', 0.2)
+    node = harness.start(parameter_overrides=[Parameter('use_sim_time', value=True),
+                                              Parameter('diagnostics_period', value=0.1)])
+    assert harness.spin_until(lambda: node._input_problems['no_clock'] >= 2, timeout=5.0)
+    assert harness.got['diagnostics'] == []
+    clock_pub = harness.driver.create_publisher(Clock, '/clock', 10)
+
+    def tick():
+        clock_pub.publish(Clock(clock=TimeMsg(sec=100, nanosec=0)))
+        return len(harness.got['diagnostics']) > 0
+    assert harness.spin_until(tick, timeout=5.0)
+    # The clock runs: no more warnings.
+    harness.spin_for(0.3)
+    count = node._input_problems['no_clock']
+    harness.spin_for(0.6)
+    assert node._input_problems['no_clock'] == count
+
+
+def test_no_clock_warning_without_sim_time(harness, monkeypatch):
+    from ekf_slam_ros import node as node_module
+    monkeypatch.setattr(node_module, 'SIM_CLOCK_WAIT', 0.1)
+    node = harness.start()
+    harness.spin_for(0.6)
+    assert node._input_problems['no_clock'] == 0
+
+
 def test_drives_forward_with_joint_states_and_params_file(harness, run, tmp_path):
     params_file = write_params_file(tmp_path / 'params.yaml', robot_parameters(run))
     node = harness.start(cli_args=['--ros-args', '--params-file', str(params_file)])
