@@ -655,6 +655,10 @@ class EkfSlamNode(Node):
             'crossing wall pairs': self._crossing_wall_pairs(),
             'input problems (total)': sum(problems.values()),
             'control samples used': self.pipeline.control_samples_used,
+            # Newest control stamp minus each scan's, as it arrives (median of the latest
+            # scans): the laser driver's latency with one clock, negative when control lags.
+            'control lead at scan arrival (s)': ('n/a' if self.pipeline.control_lead is None
+                                                 else round(self.pipeline.control_lead, 4)),
             'scans deskewed': self.pipeline.scans_deskewed,
             'scans not deskewed (implausible control)': self.pipeline.scans_not_deskewed,
         }

@@ -348,6 +348,8 @@ def test_drives_forward_with_joint_states_and_params_file(harness, run, tmp_path
     assert values['scans processed'] == str(n_scans)
     assert values['landmarks'] == str(ids.size)
     assert values['crossing wall pairs'] == '0'
+    # The driver sends each scan after the control of its time, on one clock.
+    assert abs(float(values['control lead at scan arrival (s)'])) < 0.05
     assert harness.got['diagnostics'][-1].status[0].level == adapters.DIAG_OK
 
 

@@ -292,6 +292,34 @@ def test_control_on_another_clock_than_the_scans_is_reported():
     assert not pipe.warning_counts
 
 
+@pytest.mark.parametrize('skew, reported', [
+    (0.0, False), (0.05, False), (-0.3, True), (0.7, True)])
+def test_a_lasting_clock_offset_between_control_and_scans_is_reported(skew, reported):
+    """
+    Control stamped ``skew`` s off the scans' clock (computers without NTP) is said.
+
+    At 50 Hz control and 10 Hz scans, each scan arriving after the control of its time:
+    the newest control stamp at a scan's arrival leads it by ``skew`` (+ one control
+    period at most). A lag beyond 0.1 s or a lead beyond 0.5 s, the median of 20 scans,
+    is reported once per 20 scans; a few tens of ms of driver latency is not.
+    """
+    window = pipeline_module.CONTROL_LEAD_WINDOW
+    pipe = SlamPipeline(_config(), scan_hold=0.0)
+    ranges = _ranges()
+    for k in range(2 * window + 5):
+        t = 1.0 + 0.1 * k
+        for j in range(5):
+            pipe.add_wheel_positions(t - 0.08 + 0.02 * j + skew, 0.0, 0.0)
+        assert pipe.process_scan(_scan(t, ranges)) is not None
+    assert pipe.control_lead == pytest.approx(skew, abs=1e-9)
+    warnings = [w for w in pipe.drain_warnings() if w.kind == 'control_clock_offset']
+    assert len(warnings) == (2 if reported else 0)
+    if skew < 0:
+        assert 'control arrives 0.300 s behind the scans' in warnings[0].message
+    elif reported:
+        assert 'control is 0.700 s ahead of each scan' in warnings[0].message
+
+
 def test_control_buffer_is_bounded_without_scans():
     """Hours of encoder data without a scan (laser down) do not pile up in memory."""
     limit = pipeline_module.MAX_BUFFERED_CONTROL

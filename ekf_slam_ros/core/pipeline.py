@@ -324,6 +324,15 @@ MAX_HELD_SCANS = 3
 CONTROL_FLOWING = 0.5
 """A scan is held only if the newest control sample is at most this much (s) older."""
 
+CONTROL_LEAD_WINDOW = 20
+"""Scans over which the control's lead at each scan's arrival is taken (median)."""
+
+CONTROL_LAG_LIMIT = 0.1
+"""Median lag (s) of control behind the scans, at their arrival, that is reported."""
+
+CONTROL_LEAD_LIMIT = 0.5
+"""Median lead (s) of control over the scans, at their arrival, that is reported."""
+
 _TWO_PI = 2.0 * math.pi
 _WRAP_SLACK = 1e-6
 _WRAP_LIMIT = math.pi + _WRAP_SLACK
@@ -382,6 +391,8 @@ class SlamPipeline:
         self.control_samples_used = 0
         self.scans_deskewed = 0
         self.scans_not_deskewed = 0
+        self._leads: deque[float] = deque(maxlen=CONTROL_LEAD_WINDOW)
+        self._leads_since_warning = 0
         self._warnings: list[PipelineWarning] = []
         self._track = _ControlTrack()
         self._velocity: tuple[float, np.ndarray] | None = None
@@ -468,6 +479,44 @@ class SlamPipeline:
         if self.config.deskew and scan.time_increment > 0.0:
             return scan.stamp + (np.size(scan.ranges) - 1) * scan.time_increment
         return scan.stamp
+
+    @property
+    def control_lead(self) -> float | None:
+        """
+        Median (s) over the latest scans of the newest control stamp minus the scan's.
+
+        Taken as each scan arrives, against the time it needs control up to (its stamp plus
+        ``scan_time_offset``, and its sweep with deskew). With one clock it is the laser
+        driver's latency, a few tens of ms to a few hundred; negative, control arrives later
+        than the scans it should precede. None before any control or scan.
+        """
+        return float(np.median(self._leads)) if self._leads else None
+
+    def _note_control_lead(self, scan: ScanInput) -> None:
+        """Record the control's lead at this scan's arrival; report a lasting clock offset."""
+        newest = self._last_control_stamp
+        if newest is None:
+            return
+        self._leads.append(newest - self._sweep_end(scan))
+        self._leads_since_warning += 1
+        if len(self._leads) < CONTROL_LEAD_WINDOW or \
+                self._leads_since_warning < CONTROL_LEAD_WINDOW:
+            return
+        lead = self.control_lead
+        if lead < -CONTROL_LAG_LIMIT:
+            message = (f'control arrives {-lead:.3f} s behind the scans (median of the last '
+                       f"{CONTROL_LEAD_WINDOW}): its clock lags the laser's, or it is delayed. "
+                       'Each scan waits for it and is taken with the pose of that much later: '
+                       'synchronise the clocks (NTP/chrony) of the computers involved')
+        elif lead > CONTROL_LEAD_LIMIT:
+            message = (f'control is {lead:.3f} s ahead of each scan as it arrives (median of '
+                       f'the last {CONTROL_LEAD_WINDOW}): the laser driver is that slow, or '
+                       "its clock lags the control's, and the poses lag the scans by that "
+                       'much: synchronise the clocks (NTP/chrony) of the computers involved')
+        else:
+            return
+        self._leads_since_warning = 0
+        self._warn('control_clock_offset', message)
 
     def _should_hold(self, stamp: float, until: float) -> bool:
         newest = self._last_control_stamp
@@ -814,6 +863,7 @@ class SlamPipeline:
                            f'{sweep:.3g} s over {np.size(scan.ranges)} beams, not within '
                            f'(0, {MAX_SWEEP_TIME:g}] s: the scan is taken from one pose')
                 scan = replace(scan, time_increment=0.0)
+        self._note_control_lead(scan)
         if self._should_hold(stamp, self._sweep_end(scan)):
             while len(self._held) >= MAX_HELD_SCANS:
                 self._process_held()
