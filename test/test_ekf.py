@@ -884,6 +884,59 @@ def test_first_estimate_jacobians_keep_a_noisy_run_consistent():
     assert 2.0 < anees.mean() < 5.0 and anees.max() < 8.0, np.round(anees[::10], 2)
 
 
+def _rotation_direction(ekf):
+    """
+    Return FEJ's unobservable direction, the world rotated about the map origin.
+
+    Robot (−y, x, 1) at the propagated estimate x̂(k|k−1) = x − the pending correction; each
+    line (1, 0): its angle turns, its distance to the origin does not.
+    """
+    x, y = ekf.x[:2] - ekf._fej_offset
+    return np.concatenate([[-y, x, 1.0], np.tile([1.0, 0.0], ekf.num_landmarks)])
+
+
+def test_a_robot_standing_still_gains_no_heading_information():
+    """
+    The global heading is unobservable: P_θθ cannot fall below its initial variance.
+
+    Scans seen standing still (no prediction between the updates: the pipeline skips
+    steps without wheel travel) must each be linearised as after a zero-motion step from
+    the propagated pose, or each gains heading information the map cannot give (here 9 %
+    of σ_θ0² after 200 scans).
+    """
+    theta_var = 1e-3
+    rng = np.random.default_rng(4)
+    truth = np.zeros(3)
+    ekf = EkfSlam(config(motion_noise_k=0.02, candidate_confirmations=1),
+                  pose=truth, pose_cov=np.diag([1e-6, 1e-6, theta_var]))
+    ekf.update(scan(truth, rng=rng))
+    for k in range(60):
+        if k < 3:
+            ekf.predict(0.3 + rng.normal() * 0.05, 0.35 + rng.normal() * 0.05)
+            truth = predict_pose(truth, 0.3, 0.35, B)
+        ekf.update(scan(truth, rng=rng))
+        assert ekf.P[2, 2] >= theta_var * (1.0 - 1e-9), (k, ekf.P[2, 2] / theta_var)
+
+
+def test_a_line_mapped_after_a_correction_turns_with_the_map():
+    """
+    A landmark started in the scan of a correction keeps the rotation direction.
+
+    Its cross-covariance with the robot is J_pose P_rr, so J_pose = (P_rr⁻¹ P_r,m)ᵀ. Rotating
+    the whole world about the origin turns the new line by the same angle and leaves its
+    distance to the origin: J_pose N_robot = (1, 0), with N_robot at FEJ's pose.
+    """
+    ekf, truth, rng = mapped_filter(moves=3)
+    wall = np.array([[-1.0, -2.5], [0.5, -2.0]])
+    report = ekf.update(scan(truth, segments=np.concatenate([ROOM, [wall]]), rng=rng))
+    assert len(report.new_landmarks) == 1 and len(report.matched) == len(ROOM)
+    # The update corrected the position by millimetres: the FEJ pose differs from x.
+    assert np.hypot(*ekf._fej_offset) > 3e-3
+    j = ekf.landmark_index(report.new_landmarks[0])
+    J_pose = np.linalg.solve(ekf.P[:3, :3], ekf.P[:3, 3 + 2 * j:5 + 2 * j]).T
+    np.testing.assert_allclose(J_pose @ _rotation_direction(ekf)[:3], [1.0, 0.0], atol=1e-9)
+
+
 def test_pieces_of_one_line_are_fused_by_information_weighting():
     from ekf_slam_ros.core.ekf import _merge_collinear
     R1 = np.array([[4e-6, 1e-6], [1e-6, 9e-6]])

@@ -462,6 +462,9 @@ def _finite_or_raise(name: str, arr: np.ndarray) -> None:
 
 _TWO_PI = 2.0 * math.pi
 
+_ZERO_TRAVEL = np.zeros((1, 2))
+"""One step of no wheel travel: the FEJ prediction of a robot standing still."""
+
 FULL_DUPLICATE_CHECK_PERIOD = 50
 """Every this many scans the duplicate test runs over the whole map, not only the matched."""
 
@@ -1060,6 +1063,12 @@ class EkfSlam:
         """
         z, R, endpoints, n_points = _validate_lines(lines)
         cfg = self._config
+        if cfg.first_estimate_jacobians and (self._fej_offset[0] or self._fej_offset[1]):
+            # No prediction since the last correction (the robot stands still): FEJ's
+            # Jacobians are those of a zero-motion step from the propagated estimate. Without
+            # it this update's H is taken at the corrected pose, and each scan seen standing
+            # gains heading information the map cannot give (the unobservable rotation).
+            self.predict_travels(_ZERO_TRAVEL)
         z, R, endpoints, n_points, groups = _merge_collinear(
             z, R, endpoints, n_points, gate=chi2_threshold(cfg.gate_confidence, 2),
             gap=cfg.extent_gap)
@@ -1619,10 +1628,18 @@ class EkfSlam:
         self._resize(m0 + len(batch))
         P = self._P
         pose = self._xbuf[:p]
+        # FEJ: the pose Jacobian as at the propagated estimate, the pose the next prediction's
+        # Jacobian starts from, x̂(k|k) minus this scan's correction o. Only ∂r_w/∂θ depends on
+        # the position: at the corrected pose it would give the new line a share of the
+        # rotation about the map origin that the rest of the state does not have.
+        fej_x, fej_y = (self._fej_offset.tolist() if self._config.first_estimate_jacobians
+                        else (0.0, 0.0))
         ids = []
         for b, (z, R, extent) in enumerate(batch):
             n = p + 2 * (m0 + b)
             line, J_pose, J_z = line_to_map(pose, z, self._mount)
+            if fej_x or fej_y:
+                J_pose[1, 2] += fej_x * math.sin(line[0]) - fej_y * math.cos(line[0])
             P_mx = J_pose @ P[:p, :n]                             # (2, n)
             P_mm = J_z @ R @ J_z.T + J_pose @ P[:p, :p] @ J_pose.T
             self._xbuf[n:n + 2] = line
