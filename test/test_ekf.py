@@ -1184,6 +1184,38 @@ def test_one_wall_mapped_twice_is_fused_whatever_the_covariance_says():
         assert report.merged == [] and ekf.num_landmarks == 2
 
 
+def test_two_copies_of_a_line_through_the_origin_in_opposite_forms_are_fused():
+    """
+    A wall whose line passes 1 cm from the map origin (the robot started in its doorway).
+
+    Its two copies can be stored on either side of the origin: (α, 0.01) and (α + π, 0.01),
+    the same line 2 cm apart, whose extents run opposite ways. The duplicate test compares
+    the nearer forms, and the fusion writes the dropped copy in the kept one's form first.
+    """
+    alpha, cov = 0.5, [[1e-4, 0.0], [0.0, 4e-4]]
+    ekf = EkfSlam(config(), pose=[2.0, 0.0, 0.0], pose_cov=np.diag([1e-4] * 3))
+    ekf.load_map_dict({'version': 1, 'landmarks': [
+        {'id': 0, 'alpha': alpha, 'r': 0.01, 'extent': [-2.0, 0.5], 'cov': cov},
+        {'id': 1, 'alpha': alpha - math.pi, 'r': 0.01, 'extent': [-1.0, 3.0], 'cov': cov}]})
+    # In landmark 0's direction the second copy spans [−3, 1].
+    assert ekf._merge_duplicates([0, 1]) == [(0, 1)] and ekf.num_landmarks == 1
+    line = ekf.landmarks[0]
+    if abs(wrap_angle(line[0] - alpha)) > 0.5 * math.pi:
+        line = np.array([wrap_angle(line[0] + math.pi), -line[1]])
+    # Equal, independent covariances: the fused line is their mean, the line through 0.
+    np.testing.assert_allclose([wrap_angle(line[0] - alpha), line[1]], [0.0, 0.0], atol=1e-9)
+    assert ekf.landmarks[0, 1] >= 0.0
+    length = float(np.ptp(ekf.extents[0]))
+    assert length == pytest.approx(4.0, abs=1e-6)            # the union [−3, 1]
+    assert_psd(ekf.P)
+    # Two copies of a line 0.3 m on either side of the origin are two walls.
+    far = EkfSlam(config(), pose=[2.0, 0.0, 0.0], pose_cov=np.diag([1e-4] * 3))
+    far.load_map_dict({'version': 1, 'landmarks': [
+        {'id': 0, 'alpha': alpha, 'r': 0.3, 'extent': [-2.0, 0.5], 'cov': cov},
+        {'id': 1, 'alpha': alpha - math.pi, 'r': 0.3, 'extent': [-1.0, 3.0], 'cov': cov}]})
+    assert far._merge_duplicates([0, 1]) == [] and far.num_landmarks == 2
+
+
 def test_fusing_two_far_copies_at_an_angle_keeps_the_wall_where_it_is():
     """Extents are coordinates along each line: fused, they are re-projected, not unioned."""
     wall = np.array([[20.0, -1.0], [20.0, 1.0]])                 # 2 m, 20 m from the origin

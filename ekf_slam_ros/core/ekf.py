@@ -1256,11 +1256,14 @@ class EkfSlam:
 
     def _normalise_landmarks(self) -> None:
         """Keep r_w ≥ 0: (α, r) → (α + π, −r), negating r's rows/columns of P and the extent."""
+        neg = np.flatnonzero(self._xv()[POSE_DIM + 1::2] < 0.0)
+        if neg.size:
+            self._flip_landmarks(neg)
+
+    def _flip_landmarks(self, neg: np.ndarray) -> None:
+        """Write the landmarks ``neg`` (state indices) as (α + π, −r): the same lines."""
         p = POSE_DIM
         x = self._xv()
-        neg = np.flatnonzero(x[p + 1::2] < 0.0)
-        if neg.size == 0:
-            return
         P = self._P
         r_idx = p + 2 * neg + 1
         x[r_idx - 1] = wrap_angle(x[r_idx - 1] + np.pi)
@@ -1317,18 +1320,22 @@ class EkfSlam:
             candidates = self._duplicate_candidates(rows, lines, sd, ext)
             if candidates is None:
                 break
-            pair_a, pair_b, d_alpha, d_r, physical = candidates
+            pair_a, pair_b, d_alpha, d_r, physical, flipped = candidates
             # The few pairs left, one by one in plain floats: d² under S = P_aa + P_bb − P_ab
-            # − P_ba (a singular S, det 0, gives no distance and no fusion). The first pair
-            # that fuses ends the pass: the indices change, and the screen runs again.
+            # − P_ba (a singular S, det 0, gives no distance and no fusion), with b's r rows
+            # and columns negated when b is compared in its other form. The first pair that
+            # fuses ends the pass: the indices change, and the screen runs again.
             P = self._P
             fused = False
-            for a, b, d_alpha, d_r, physical in zip(pair_a, pair_b, d_alpha, d_r, physical):
+            for a, b, d_alpha, d_r, physical, flip in zip(pair_a, pair_b, d_alpha, d_r,
+                                                          physical, flipped):
                 ia, ib = p + 2 * a, p + 2 * b
                 (p00, p01), (p10, p11) = P[ia:ia + 2, ia:ia + 2].tolist()
                 (q00, q01), (q10, q11) = P[ib:ib + 2, ib:ib + 2].tolist()
                 (c00, c01), (c10, c11) = P[ia:ia + 2, ib:ib + 2].tolist()
                 (e00, e01), (e10, e11) = P[ib:ib + 2, ia:ia + 2].tolist()
+                if flip:
+                    q01, q10, c01, c11, e10, e11 = -q01, -q10, -c01, -c11, -e10, -e11
                 d2 = mahalanobis_2x2_float(p00 + q00 - c00 - e00, p01 + q01 - c01 - e01,
                                            p10 + q10 - c10 - e10, p11 + q11 - c11 - e11,
                                            d_alpha, d_r)
@@ -1336,7 +1343,12 @@ class EkfSlam:
                     continue
                 keep, drop = (a, b) if ids[a] < ids[b] else (b, a)
                 keep_id, drop_id = int(ids[keep]), int(ids[drop])
+                if flip:
+                    # The one to drop in the kept one's form (r < 0 until it is removed).
+                    self._flip_landmarks(np.array([drop]))
                 if not self._fuse(keep, drop):
+                    if flip:
+                        self._normalise_landmarks()
                     continue
                 merged.append((keep_id, drop_id))
                 # Landmark ``drop`` is gone and the ones after it moved up by one; the kept
@@ -1351,11 +1363,12 @@ class EkfSlam:
 
     def _duplicate_candidates(self, rows: np.ndarray, lines: np.ndarray, sd: np.ndarray,
                               ext: np.ndarray
-                              ) -> tuple[list, list, list, list, list] | None:
+                              ) -> tuple[list, list, list, list, list, list] | None:
         """
         Pairs (a in ``rows``, b) that pass the duplicate test's cheap exact tests, in row order.
 
-        Returns lists (a, b, Δα rad, Δr m, within the physical bounds) or None when none pass.
+        Returns lists (a, b, Δα rad, Δr m, within the physical bounds, b compared in its
+        (α + π, −r) form) or None when none pass.
         ``lines`` (m, 2), ``sd`` (m, 2) the standard deviations of α and r, ``ext`` (m, 2).
         """
         cfg = self._config
@@ -1369,7 +1382,7 @@ class EkfSlam:
         # block's grids stay in the CPU caches, where a whole-map grid at 1000 landmarks
         # would not.
         step = _DUPLICATE_BLOCK if full else max(rows.size, 1)
-        found = ([], [], [], [], [])
+        found = ([], [], [], [], [], [])
         for start in range(0, rows.size, step):
             block = rows[start:start + step]
             first = int(block[0]) if full else 0           # full: block[i] == start + i
@@ -1379,6 +1392,9 @@ class EkfSlam:
             # on which the tests below are made exactly.
             d_alpha = np.abs(lines[None, first:, 0] - lines[block, None, 0])     # (w, m)
             np.minimum(d_alpha, _TWO_PI - d_alpha, out=d_alpha)                # |wrapped|
+            # Of the nearer forms: a line near the map origin may be stored as (α, r) in one
+            # landmark and (α + π, r') in the other (r and r' ≥ 0 on either side of it).
+            np.minimum(d_alpha, np.pi - d_alpha, out=d_alpha)
             limit = sd[None, first:, 0] + sd[block, None, 0]
             limit *= limit
             limit *= gate * (1.0 + 1e-9)
@@ -1394,25 +1410,33 @@ class EkfSlam:
                 continue
             pair_a = block[pair_i]
             pair_b += first
-            # The extents within the gap, then the tests the screen approximated.
-            near = ((ext[pair_b, 1] >= ext[pair_a, 0] - gap)
-                    & (ext[pair_b, 0] <= ext[pair_a, 1] + gap))
-            pair_a, pair_b = pair_a[near], pair_b[near]
+            # Each pair in b's nearer form: a line near the map origin may be stored as (α, r)
+            # and (α + π, r'), and b's extent then runs the other way along the line.
             d_alpha = wrap_angle(lines[pair_b, 0] - lines[pair_a, 0])
             d_r = lines[pair_b, 1] - lines[pair_a, 1]
+            ext_b = ext[pair_b]
+            flipped = np.abs(d_alpha) > 0.5 * np.pi
+            if flipped.any():
+                d_alpha[flipped] = wrap_angle(d_alpha[flipped] - np.pi)
+                d_r[flipped] = -lines[pair_b[flipped], 1] - lines[pair_a[flipped], 1]
+                ext_b = ext_b.copy()
+                ext_b[flipped] = -ext_b[flipped][:, ::-1]
+            # The extents within the gap, then the tests the screen approximated.
+            ext_a = ext[pair_a]
+            near = (ext_b[:, 1] >= ext_a[:, 0] - gap) & (ext_b[:, 0] <= ext_a[:, 1] + gap)
             bound = (sd[pair_b] + sd[pair_a]) ** 2 * gate
-            inside = (d_alpha ** 2 <= bound[:, 0]) & (d_r ** 2 <= bound[:, 1])
+            inside = near & (d_alpha ** 2 <= bound[:, 0]) & (d_r ** 2 <= bound[:, 1])
             if physical_test:
-                overlap = (np.minimum(ext[pair_a, 1], ext[pair_b, 1])
-                           - np.maximum(ext[pair_a, 0], ext[pair_b, 0]))
-                physical = ((np.abs(d_alpha) <= cfg.duplicate_alpha)
+                overlap = (np.minimum(ext_a[:, 1], ext_b[:, 1])
+                           - np.maximum(ext_a[:, 0], ext_b[:, 0]))
+                physical = (near & (np.abs(d_alpha) <= cfg.duplicate_alpha)
                             & (np.abs(d_r) <= cfg.duplicate_r)
                             & (overlap >= cfg.duplicate_overlap))
                 inside |= physical
             else:
                 physical = np.zeros_like(inside)
             keep = inside.nonzero()[0]
-            for out, values in zip(found, (pair_a, pair_b, d_alpha, d_r, physical)):
+            for out, values in zip(found, (pair_a, pair_b, d_alpha, d_r, physical, flipped)):
                 out.extend(values[keep].tolist())
         return found if found[0] else None
 
