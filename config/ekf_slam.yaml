@@ -104,6 +104,8 @@
     ekf.duplicate_r: 0.2
     # overlap of the extents along the line that makes two near landmarks one wall [m] (default: 0.5)
     ekf.duplicate_overlap: 0.5
+    # two landmarks within the physical duplicate bounds are fused only if the filter holds them apart by at most this many standard deviations (beyond: two surfaces, a wall and a cabinet in front); 0: no limit (default: 20.0)
+    ekf.duplicate_max_sigma: 20.0
     # range noise standard deviation at zero range [m] (default: 0.01)
     lines.range_std: 0.01
     # growth of the range standard deviation with range [m/m] (default: 0.0)

@@ -366,3 +366,41 @@ def test_mines_exp1_map_has_no_crossing_walls(shared_datasets, project_root, tmp
     _, pipeline = replay.replay_in_process(bag, config, progress=False, loud=False)
     crossing = crossing_walls(pipeline.filter.segments())
     assert len(crossing) == 0, [pipeline.filter.landmark_ids[i] for i in crossing.pairs.ravel()]
+
+
+# Achieved with config/radish.yaml: the Intel log started at 75, 150, ..., 750 s (and at 0),
+# final-map trajectory 0.031 m mean over the ten starts, 0.039 m the worst (without
+# ekf.duplicate_max_sigma: 0.100 m mean, 0.580 m from 300 s). Bounds × 1.3.
+GENERALISATION_STARTS_S = (0.0, 75.0, 150.0, 225.0, 300.0, 375.0, 450.0, 525.0, 600.0, 750.0)
+GENERALISATION_MEAN_BOUND_M = 0.041
+GENERALISATION_MAX_BOUND_M = 0.051
+
+
+@pytest.mark.slow
+def test_intel_log_started_anywhere_is_mapped_as_well(shared_datasets, project_root, tmp_path):
+    """
+    The Radish file, unchanged, on the Intel log started at ten different times.
+
+    Each start is another run through the same building: the map is started from another
+    place and heading, and the loops close in another order. It stands in for the other
+    Radish logs the file must also do well on, which the project does not have.
+    """
+    from ekf_slam_ros.importers import import_carmen
+    lab = shared_datasets / 'intel_lab'
+    if not (lab / 'intel-1088s.clf').is_file():
+        pytest.skip(f'{lab / "intel-1088s.clf"} missing')
+    config = params.build_config(replay.load_values(project_root / 'config' / 'radish.yaml', {}))
+    errors = {}
+    for start in GENERALISATION_STARTS_S:
+        bag, rel = tmp_path / f'intel_{start:g}', tmp_path / f'intel_{start:g}.relations'
+        import_carmen(lab / 'intel-1088s.clf', bag, start=start,
+                      relations=lab / 'intel.relations', relations_out=rel)
+        run, pipeline = replay.replay_in_process(bag, config, progress=False, loud=False)
+        final = replay.refine_in_process(bag, config, pipeline.filter.to_map_dict())
+        score = evaluation.relation_errors(np.asarray(final.stamps),
+                                           np.asarray(final.poses).reshape(-1, 3),
+                                           read_relations(rel))
+        assert score.n_scored > 150, (start, score.n_scored)
+        errors[start] = round(score.translation_mean, 4)
+    assert np.mean(list(errors.values())) <= GENERALISATION_MEAN_BOUND_M, errors
+    assert max(errors.values()) <= GENERALISATION_MAX_BOUND_M, errors

@@ -1155,14 +1155,19 @@ def test_an_ordinary_scan_never_triggers_recovery_and_is_unchanged_by_it():
 
 # --------------------------------------------------------------- physical duplicate fusion
 
-def two_copies_filter(offset, **kw):
-    """Return a map with one wall twice, ``offset`` (m) apart, each known to ~1 mm."""
+def two_copies_filter(offset, r_var=3.2e-5, **kw):
+    """
+    Return a map with one wall twice, ``offset`` (m) apart, each r known to √r_var.
+
+    The default: 0.12 m apart is 15σ of their difference, beyond the χ² gate (3σ) and
+    within duplicate_max_sigma (20σ).
+    """
     base = line_of(ROOM[4])
     d = {'version': 1, 'landmarks': [
         {'id': 0, 'alpha': float(base[0]), 'r': float(base[1]), 'extent': [-2.0, 2.0],
-         'cov': [[1e-8, 0.0], [0.0, 1e-6]]},
+         'cov': [[1e-8, 0.0], [0.0, r_var]]},
         {'id': 1, 'alpha': float(base[0]), 'r': float(base[1] + offset),
-         'extent': [-1.0, 1.5], 'cov': [[1e-8, 0.0], [0.0, 1e-6]]}]}
+         'extent': [-1.0, 1.5], 'cov': [[1e-8, 0.0], [0.0, r_var]]}]}
     ekf = EkfSlam(config(**kw), pose_cov=np.diag([1e-6, 1e-6, 1e-8]))
     ekf.load_map_dict(d)
     return ekf
@@ -1182,6 +1187,24 @@ def test_one_wall_mapped_twice_is_fused_whatever_the_covariance_says():
                 two_copies_filter(0.12, duplicate_overlap=3.0)):
         report = ekf.update(lines)
         assert report.merged == [] and ekf.num_landmarks == 2
+
+
+def test_two_surfaces_the_filter_holds_far_apart_are_not_fused():
+    """
+    Within the physical bounds but 85σ apart (each known to 1 mm): two surfaces.
+
+    A wall and a cabinet 12 cm in front of it, both seen scan after scan, are known that
+    well; fusing them moves the map and the pose by the whole difference. duplicate_max_sigma
+    (20σ) leaves them apart; 0 removes the limit.
+    """
+    lines = scan(np.zeros(3), segments=ROOM[4:5])
+    for sigma, merged in ((20.0, []), (90.0, [(0, 1)]), (0.0, [(0, 1)])):
+        ekf = two_copies_filter(0.12, r_var=1e-6, duplicate_max_sigma=sigma)
+        assert ekf.update(lines).merged == merged, sigma
+    ekf = two_copies_filter(0.12, r_var=1e-6, duplicate_max_sigma=20.0)
+    assert ekf.update(lines).merged == [] and ekf.num_landmarks == 2
+    # The same pair at 15σ apart is one wall seen twice.
+    assert two_copies_filter(0.12).update(lines).merged == [(0, 1)]
 
 
 def test_two_copies_of_a_line_through_the_origin_in_opposite_forms_are_fused():
@@ -1223,12 +1246,13 @@ def test_fusing_two_far_copies_at_an_angle_keeps_the_wall_where_it_is():
     normal = np.array([math.cos(tilted), math.sin(tilted)])
     t_copy = wall @ np.array([-normal[1], normal[0]])             # ≈ [−2.0, 0.0] along its line
     ekf = EkfSlam(config(), pose=[18.0, 0.0, 0.0], pose_cov=np.diag([1e-6, 1e-6, 1e-8]))
+    # Angles known to 3 mrad: the copies are 12σ apart, fused by the physical test.
     ekf.load_map_dict({'version': 1, 'landmarks': [
         {'id': 0, 'alpha': 0.0, 'r': 20.0, 'extent': [-1.0, 1.0],
-         'cov': [[1e-6, 0.0], [0.0, 1e-4]]},
+         'cov': [[1e-5, 0.0], [0.0, 1e-4]]},
         {'id': 1, 'alpha': tilted, 'r': float(wall[0] @ normal),
          'extent': [float(t_copy.min()), float(t_copy.max())],
-         'cov': [[1e-6, 0.0], [0.0, 1e-4]]}]})
+         'cov': [[1e-5, 0.0], [0.0, 1e-4]]}]})
     report = ekf.update(scan(np.array([18.0, 0.0, 0.0]), segments=[wall]))
     assert report.merged == [(0, 1)] and ekf.num_landmarks == 1
     lo, hi = ekf.extents[0]

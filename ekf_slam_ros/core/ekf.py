@@ -143,6 +143,13 @@ class EkfConfig:
         segments for one). Measuring the gap where the segments are was tried and fused more
         pairs, wrongly on the Intel log (0.03 m turned into 0.5 m under small parameter
         changes).
+    duplicate_max_sigma : float
+        A pair within the physical bounds is fused only if the filter holds the two apart by
+        at most this many standard deviations (√d², d² under the pair's full covariance; ≥ 0,
+        0: no limit). Beyond, they are more likely two surfaces than one wall seen twice (a
+        wall and a cabinet 15–20 cm in front of it, seen side by side scan after scan): fusing
+        those moved the heading by up to 5° a time, and a new line started again beside the
+        fused one, to be fused again a few scans later.
 
     """
 
@@ -214,6 +221,11 @@ class EkfConfig:
                                      'overlapping landmarks are one wall; 0: off', low=0.0)
     duplicate_overlap: float = param_field(0.5, 'm', 'overlap of the extents along the line '
                                            'that makes two near landmarks one wall', low=0.0)
+    duplicate_max_sigma: float = param_field(20.0, '', 'two landmarks within the physical '
+                                             'duplicate bounds are fused only if the filter '
+                                             'holds them apart by at most this many standard '
+                                             'deviations (beyond: two surfaces, a wall and a '
+                                             'cabinet in front); 0: no limit', low=0.0)
 
     def __post_init__(self) -> None:
         """Validate every field, raising ValueError naming the field and the bad value."""
@@ -256,6 +268,7 @@ class EkfConfig:
         real('duplicate_alpha', 0.0, False)
         real('duplicate_r', 0.0, False)
         real('duplicate_overlap', 0.0, False)
+        real('duplicate_max_sigma', 0.0, False)
         real('recovery_theta_std', 0.0, False)
         integer('candidate_confirmations', 1)
         integer('candidate_max_age', 1)
@@ -1303,11 +1316,13 @@ class EkfSlam:
         copy of a and is marginalised out; the extent spans both segments, projected onto the fused
         line (each extent is a coordinate along its own line). Pairs within the
         physical duplicate bounds (``duplicate_alpha``, ``duplicate_r``, ``duplicate_overlap``)
-        are fused whatever their χ².
+        are fused beyond the χ² gate, up to ``duplicate_max_sigma`` standard deviations.
         """
         merged: list[tuple[int, int]] = []
         cfg = self._config
         gate = chi2_threshold(cfg.gate_confidence, 2)
+        physical_max = cfg.duplicate_max_sigma ** 2 if cfg.duplicate_max_sigma > 0.0 \
+            else math.inf
         p = POSE_DIM
         pending = set(touched)
         while pending and self._m >= 2:
@@ -1339,7 +1354,7 @@ class EkfSlam:
                 d2 = mahalanobis_2x2_float(p00 + q00 - c00 - e00, p01 + q01 - c01 - e01,
                                            p10 + q10 - c10 - e10, p11 + q11 - c11 - e11,
                                            d_alpha, d_r)
-                if not (math.isfinite(d2) and (d2 <= gate or physical)):
+                if not (math.isfinite(d2) and (d2 <= gate or (physical and d2 <= physical_max))):
                     continue
                 keep, drop = (a, b) if ids[a] < ids[b] else (b, a)
                 keep_id, drop_id = int(ids[keep]), int(ids[drop])
