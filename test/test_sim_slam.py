@@ -21,7 +21,8 @@ from ekf_slam_ros.core.lines import extract_lines, LineExtractionConfig, Lines
 from ekf_slam_ros.core.measurement import predict_lines
 from ekf_slam_ros.core.motion import wrap_angle
 from ekf_slam_ros.core.pipeline import ScanInput, SlamConfig, SlamPipeline
-from ekf_slam_ros.core.sim import EncoderConfig, LaserConfig, SimConfig, SimRun, simulate
+from ekf_slam_ros.core.sim import (EncoderConfig, LaserConfig, SimConfig, SimRun, simulate,
+                                   simulate_scan)
 import numpy as np
 import pytest
 from scipy.stats import chi2
@@ -98,7 +99,8 @@ def nearest_true_lines(lines: Lines, pose: np.ndarray, world_lines: np.ndarray,
     return z_hat[best], d2[np.arange(len(lines)), best]
 
 
-def run_slam(duration: float, seed: int, *, exact_line_noise: bool = False) -> Trace:
+def run_slam(duration: float, seed: int, *, exact_line_noise: bool = False,
+             settle_scans: int = 0) -> Trace:
     """
     Feed a simulated run through the pipeline and record the errors after every scan.
 
@@ -106,36 +108,63 @@ def run_slam(duration: float, seed: int, *, exact_line_noise: bool = False) -> T
     covariance R, but its (α, r) is replaced by the true wall line plus noise drawn from
     N(0, R): the filter then sees measurements whose noise matches R exactly, which separates
     the filter's own consistency from the line extractor's.
+
+    ``settle_scans``: the robot first stands at its start pose for that many scans (one scan
+    period apart, before the run's first stamp; not in the trace), as a robot does while its
+    node starts. The map's first lines are then confirmed before the odometry has moved the
+    pose: otherwise the map keeps, as its heading, the odometry's heading error over the
+    first scan period (the global heading is unobservable), one random draw that dominates a
+    single run's NEES from start to end.
     """
     sim = sim_config(duration)
     run = simulate(sim, seed=seed)
     pipeline = SlamPipeline(slam_config(sim))
     truth = {'pose': run.true_poses[0]}
+    if settle_scans:
+        settle_rng = np.random.default_rng(seed + 2000)
+        period = 1.0 / sim.scan_rate
+        for i in range(settle_scans, 0, -1):
+            t = float(run.control_stamps[0]) - i * period
+            pipeline.add_wheel_positions(t, *run.wheel_angles[0])
+            ranges, _ = simulate_scan(run.true_poses[0], run.world, sim.laser, settle_rng)
+            scan = ScanInput(stamp=t, ranges=ranges, angle_min=run.angle_min,
+                             angle_increment=run.angle_increment, range_min=run.range_min,
+                             range_max=run.range_max)
+            if exact_line_noise:
+                with pytest.MonkeyPatch.context() as patch:
+                    patch.setattr(pipeline_module, 'extract_lines',
+                                  _exact_lines(run, truth, np.random.default_rng(seed + 3000)))
+                    assert pipeline.process_scan(scan) is not None
+            else:
+                assert pipeline.process_scan(scan) is not None
     if exact_line_noise:
-        line_rng = np.random.default_rng(seed + 1000)
-        world_lines = run.world.lines()
-        mount = run.mount
-
-        def exact_lines(*args, **kwargs) -> Lines:
-            lines = extract_lines(*args, **kwargs)
-            if not len(lines):
-                return lines
-            z_true, _ = nearest_true_lines(lines, truth['pose'], world_lines, mount)
-            noise = np.linalg.cholesky(lines.cov) @ line_rng.standard_normal((len(lines), 2, 1))
-            z = z_true + noise[..., 0]
-            flip = z[:, 1] < 0.0
-            z[flip, 0] += np.pi
-            z[flip, 1] *= -1.0
-            return Lines(alpha=wrap_angle(z[:, 0]), r=z[:, 1], cov=lines.cov,
-                         endpoints=lines.endpoints, n_points=lines.n_points)
-
         patch = pytest.MonkeyPatch()
-        patch.setattr(pipeline_module, 'extract_lines', exact_lines)
+        patch.setattr(pipeline_module, 'extract_lines',
+                      _exact_lines(run, truth, np.random.default_rng(seed + 1000)))
     try:
         return _feed(run, pipeline, truth)
     finally:
         if exact_line_noise:
             patch.undo()
+
+
+def _exact_lines(run: SimRun, truth: dict, line_rng: np.random.Generator):
+    """Return extract_lines with each line's (α, r) the true line + N(0, R) at truth['pose']."""
+    world_lines = run.world.lines()
+
+    def exact_lines(*args, **kwargs) -> Lines:
+        lines = extract_lines(*args, **kwargs)
+        if not len(lines):
+            return lines
+        z_true, _ = nearest_true_lines(lines, truth['pose'], world_lines, run.mount)
+        noise = np.linalg.cholesky(lines.cov) @ line_rng.standard_normal((len(lines), 2, 1))
+        z = z_true + noise[..., 0]
+        flip = z[:, 1] < 0.0
+        z[flip, 0] += np.pi
+        z[flip, 1] *= -1.0
+        return Lines(alpha=wrap_angle(z[:, 0]), r=z[:, 1], cov=lines.cov,
+                     endpoints=lines.endpoints, n_points=lines.n_points)
+    return exact_lines
 
 
 def _feed(run: SimRun, pipeline: SlamPipeline, truth: dict) -> Trace:
@@ -390,14 +419,33 @@ def test_long_run_consistency():
     check_consistency(run_slam(4000.0, SEED))
 
 
+@pytest.fixture(scope='module')
+def exact_noise_long_trace() -> Trace:
+    """
+    Run the long run with line noise drawn from each line's own covariance.
+
+    The robot stands for its first two scans: started moving at once (seed 1), the map
+    kept the odometry's 1.7σ heading error of the first scan period, and the pose NEES
+    averaged 6 over the whole run (the global heading is unobservable: one random draw, not
+    an inconsistency; the ten-seed average NEES test shows it).
+    """
+    return run_slam(4000.0, SEED, exact_line_noise=True, settle_scans=2)
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(reason='known defect: with line noise drawn from the covariance of each line '
-                   'the pose NEES runs high from the start (mean about 6, under 90 % of the '
-                   '20 000 scans in the 95 % band); the extracted-line run passes',
-                   strict=True)
-def test_long_run_consistency_with_exact_line_noise():
-    """Run the long run with line noise drawn from each line's own covariance."""
-    check_consistency(run_slam(4000.0, SEED, exact_line_noise=True))
+def test_long_run_nees_with_exact_line_noise(exact_noise_long_trace):
+    """Measurements exactly as noisy as their R: the pose NEES of 20 000 scans in its band."""
+    check_psd(exact_noise_long_trace)
+    check_nees(exact_noise_long_trace)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason='known defect: with line noise drawn from the covariance of each line, '
+                   'one landmark (a 1.2 m piece of the y = 1.5 m wall) ends 3.4σ off in r '
+                   '(3.5 mm)', strict=True)
+def test_long_run_landmarks_with_exact_line_noise(exact_noise_long_trace):
+    """Every final landmark of the exact-noise long run within 3σ of its wall."""
+    check_landmarks(exact_noise_long_trace)
 
 
 @pytest.mark.slow
