@@ -392,7 +392,7 @@ class SlamPipeline:
         self.scans_deskewed = 0
         self.scans_not_deskewed = 0
         self._leads: deque[float] = deque(maxlen=CONTROL_LEAD_WINDOW)
-        self._leads_since_warning = 0
+        self._leads_since_check = 0
         self._warnings: list[PipelineWarning] = []
         self._track = _ControlTrack()
         self._velocity: tuple[float, np.ndarray] | None = None
@@ -498,10 +498,11 @@ class SlamPipeline:
         if newest is None:
             return
         self._leads.append(newest - self._sweep_end(scan))
-        self._leads_since_warning += 1
-        if len(self._leads) < CONTROL_LEAD_WINDOW or \
-                self._leads_since_warning < CONTROL_LEAD_WINDOW:
+        self._leads_since_check += 1
+        if self._leads_since_check < CONTROL_LEAD_WINDOW:
             return
+        # Once a window: a lasting offset is said every CONTROL_LEAD_WINDOW scans.
+        self._leads_since_check = 0
         lead = self.control_lead
         if lead < -CONTROL_LAG_LIMIT:
             message = (f'control arrives {-lead:.3f} s behind the scans (median of the last '
@@ -515,7 +516,6 @@ class SlamPipeline:
                        'much: synchronise the clocks (NTP/chrony) of the computers involved')
         else:
             return
-        self._leads_since_warning = 0
         self._warn('control_clock_offset', message)
 
     def _should_hold(self, stamp: float, until: float) -> bool:
