@@ -78,7 +78,7 @@ HELD_SCAN_CHECK_PERIOD = 0.1
 SCAN_STALE_AFTER = 5.0
 """Wall time (s) without a scan after which diagnostics report WARN."""
 
-SIM_CLOCK_WAIT = 3.0
+SIM_CLOCK_WAIT = WARNING_THROTTLE_PERIOD
 """Wall time (s) after start, then between reminders, to say that /clock is not arriving."""
 
 STEP_PERCENTILE_WINDOW = 4000

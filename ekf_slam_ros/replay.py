@@ -642,7 +642,7 @@ class OutputBag:
             self._due[name] = result.stamp + self._period[name]
             if name == 'landmarks':
                 self._queue.append((name, self._serialize(self._markers.build(
-                    filt, self._map_frame, result.stamp)), record_ns))
+                    filt, self._map_frame, a.result_stamp(result))), record_ns))
             elif _state_bytes(filt) <= STATE_MAX_BYTES:
                 self._queue.append((name, self._serialize(a.state_msg(filt)), record_ns))
         if len(self._queue) >= OUTPUT_BATCH:

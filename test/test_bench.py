@@ -51,7 +51,7 @@ def test_step_quick_json_has_the_curve_and_exponents(tmp_path: Path) -> None:
 
 
 def test_reference_timings_scale_with_the_work() -> None:
-    """The reference figures are per call and per pass: more repeats change them little."""
+    """The reference figures are per call and per pass: not scaled by the repeats' count."""
     few = bench.reference_timings(repeats=3)
     more = bench.reference_timings(repeats=9)
     for key in few:

@@ -1239,6 +1239,49 @@ def test_two_copies_of_a_line_through_the_origin_in_opposite_forms_are_fused():
     assert far._merge_duplicates([0, 1]) == [] and far.num_landmarks == 2
 
 
+def _origin_pair(extents, cov=((1e-4, 0.0), (0.0, 4e-4)), **kw):
+    """Two copies of the line α = 0.5 rad, r = 0.01 m: the second in its (α − π, r) form."""
+    ekf = EkfSlam(config(**kw), pose=[2.0, 0.0, 0.0], pose_cov=np.diag([1e-4] * 3))
+    ekf.load_map_dict({'version': 1, 'landmarks': [
+        {'id': 0, 'alpha': 0.5, 'r': 0.01, 'extent': list(extents[0]), 'cov': cov},
+        {'id': 1, 'alpha': 0.5 - math.pi, 'r': 0.01, 'extent': list(extents[1]),
+         'cov': cov}]})
+    return ekf
+
+
+def test_a_flipped_copy_is_tested_as_if_written_in_the_same_form():
+    """
+    With correlated P, the duplicate test of a copy in the other form is that of the same copy
+    written first as (α, −r): the same decision (χ² alone here), the same fused state.
+    """
+    rng = np.random.default_rng(11)
+    decisions = []
+    for _ in range(40):
+        ekf = _origin_pair(([-2.0, 2.0], [-2.0, 2.0]), duplicate_alpha=0.0)
+        A = rng.normal(size=(7, 7)) * rng.uniform(0.0005, 0.005)
+        ekf._P[...] = A @ A.T + 1e-6 * np.eye(7)
+        same = copy.deepcopy(ekf)
+        same._flip_landmarks(np.array([1]))              # (α, −r): the same line, a's form
+        merged, merged_same = ekf._merge_duplicates([0, 1]), same._merge_duplicates([0, 1])
+        assert merged == merged_same
+        decisions.append(bool(merged))
+        same._normalise_landmarks()                     # not fused: b back in its own form
+        np.testing.assert_allclose(ekf.x, same.x, atol=1e-12)
+        np.testing.assert_allclose(ekf.P, same.P, atol=1e-15)
+    # The draws fall on both sides of the gate: a wrong sign would change some decisions.
+    assert 5 <= sum(decisions) <= 35, sum(decisions)
+
+
+def test_a_flipped_copys_extent_runs_the_other_way():
+    """b spans [−3, −1] along its own direction, [1, 3] along a's: 0.5 m beyond a's [−2, 0.5]."""
+    cov = ((1e-4, 0.0), (0.0, 4e-4))
+    apart = _origin_pair(([-2.0, 0.5], [-3.0, -1.0]), cov, extent_gap=0.25)
+    assert apart._merge_duplicates([0, 1]) == [] and apart.num_landmarks == 2
+    near = _origin_pair(([-2.0, 0.5], [-3.0, -1.0]), cov, extent_gap=1.0)
+    assert near._merge_duplicates([0, 1]) == [(0, 1)]
+    np.testing.assert_allclose(np.ptp(near.extents[0]), 5.0, atol=1e-6)     # [−2, 3]
+
+
 def test_fusing_two_far_copies_at_an_angle_keeps_the_wall_where_it_is():
     """Extents are coordinates along each line: fused, they are re-projected, not unioned."""
     wall = np.array([[20.0, -1.0], [20.0, 1.0]])                 # 2 m, 20 m from the origin

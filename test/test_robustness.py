@@ -320,6 +320,30 @@ def test_a_lasting_clock_offset_between_control_and_scans_is_reported(skew, repo
         assert 'control is 0.700 s ahead of each scan' in warnings[0].message
 
 
+def test_control_that_stops_is_not_taken_for_a_clock_offset():
+    """Control for 1 s, then scans only (the driver died): no clock advice; 5 Hz odometry neither."""
+    window = pipeline_module.CONTROL_LEAD_WINDOW
+    ranges = _ranges()
+    pipe = SlamPipeline(_config(), scan_hold=0.0)
+    for k in range(3 * window):
+        t = 1.0 + 0.1 * k
+        if k < 10:
+            for j in range(5):
+                pipe.add_wheel_positions(t - 0.08 + 0.02 * j, 0.0, 0.0)
+        pipe.process_scan(_scan(t, ranges))
+    assert pipe.warning_counts['control_clock_offset'] == 0
+    assert pipe.control_lead == pytest.approx(0.0, abs=1e-9)
+    # Control at half the scan rate, on one clock: each scan after new control leads by 5 ms.
+    pipe = SlamPipeline(_config(), scan_hold=0.0)
+    for k in range(3 * window):
+        t = 1.0 + 0.1 * k
+        if k % 2 == 0:
+            pipe.add_wheel_positions(t, 0.0, 0.0)
+        pipe.process_scan(_scan(t + 0.005, ranges))
+    assert pipe.warning_counts['control_clock_offset'] == 0
+    assert pipe.control_lead == pytest.approx(-0.005, abs=1e-9)
+
+
 def test_control_buffer_is_bounded_without_scans():
     """Hours of encoder data without a scan (laser down) do not pile up in memory."""
     limit = pipeline_module.MAX_BUFFERED_CONTROL

@@ -122,6 +122,7 @@ def run_slam(duration: float, seed: int, *, exact_line_noise: bool = False,
     truth = {'pose': run.true_poses[0]}
     if settle_scans:
         settle_rng = np.random.default_rng(seed + 2000)
+        settle_lines = _exact_lines(run, truth, np.random.default_rng(seed + 3000))
         period = 1.0 / sim.scan_rate
         for i in range(settle_scans, 0, -1):
             t = float(run.control_stamps[0]) - i * period
@@ -132,8 +133,7 @@ def run_slam(duration: float, seed: int, *, exact_line_noise: bool = False,
                              range_max=run.range_max)
             if exact_line_noise:
                 with pytest.MonkeyPatch.context() as patch:
-                    patch.setattr(pipeline_module, 'extract_lines',
-                                  _exact_lines(run, truth, np.random.default_rng(seed + 3000)))
+                    patch.setattr(pipeline_module, 'extract_lines', settle_lines)
                     assert pipeline.process_scan(scan) is not None
             else:
                 assert pipeline.process_scan(scan) is not None

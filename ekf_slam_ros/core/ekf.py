@@ -277,7 +277,8 @@ class EkfConfig:
             # its first sighting: it could never be confirmed, and nothing would be mapped.
             raise _bad('candidate_confirmations', self.candidate_confirmations,
                        f'<= candidate_max_age + 1 ({self.candidate_max_age + 1}): a candidate '
-                       f'expires {self.candidate_max_age} scans after its first sighting')
+                       'is seen at most once a scan and expires candidate_max_age scans '
+                       'after its first sighting')
         integer('min_init_points', 0)
         integer('jcbb_max_pairs', 0)
         integer('jcbb_max_nodes', 1)

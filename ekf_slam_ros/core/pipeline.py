@@ -393,6 +393,7 @@ class SlamPipeline:
         self.scans_not_deskewed = 0
         self._leads: deque[float] = deque(maxlen=CONTROL_LEAD_WINDOW)
         self._leads_since_check = 0
+        self._control_since_scan = False
         self._warnings: list[PipelineWarning] = []
         self._track = _ControlTrack()
         self._velocity: tuple[float, np.ndarray] | None = None
@@ -485,18 +486,21 @@ class SlamPipeline:
         """
         Median (s) over the latest scans of the newest control stamp minus the scan's.
 
-        Taken as each scan arrives, against the time it needs control up to (its stamp plus
-        ``scan_time_offset``, and its sweep with deskew). With one clock it is the laser
-        driver's latency, a few tens of ms to a few hundred; negative, control arrives later
-        than the scans it should precede. None before any control or scan.
+        Taken as each scan arrives after new control, against the time it needs control up
+        to (its stamp plus ``scan_time_offset``, and its sweep with deskew). With one clock it
+        is the laser driver's latency, a few tens of ms to a few hundred; negative, control
+        arrives later than the scans it should precede. None before any control or scan.
         """
         return float(np.median(self._leads)) if self._leads else None
 
     def _note_control_lead(self, scan: ScanInput) -> None:
         """Record the control's lead at this scan's arrival; report a lasting clock offset."""
         newest = self._last_control_stamp
-        if newest is None:
+        if newest is None or not self._control_since_scan:
+            # No control since the last scan (it stopped, or comes slower than the scans):
+            # its stamp says nothing of the clocks, and a stopped driver is not an offset.
             return
+        self._control_since_scan = False
         self._leads.append(newest - self._sweep_end(scan))
         self._leads_since_check += 1
         if self._leads_since_check < CONTROL_LEAD_WINDOW:
@@ -616,6 +620,7 @@ class SlamPipeline:
         self._jump_dt = max(raw_dt, _NOMINAL_JUMP_DT)
         self._last_control_stamp = used
         self._last_raw_control_stamp = stamp
+        self._control_since_scan = True
         samples = self._track.samples
         if len(samples) >= MAX_BUFFERED_CONTROL:
             # No scan for long (laser down): predict through the older half now, exactly as
