@@ -1251,8 +1251,9 @@ def _origin_pair(extents, cov=((1e-4, 0.0), (0.0, 4e-4)), **kw):
 
 def test_a_flipped_copy_is_tested_as_if_written_in_the_same_form():
     """
-    With correlated P, the duplicate test of a copy in the other form is that of the same copy
-    written first as (α, −r): the same decision (χ² alone here), the same fused state.
+    Test a copy in the other form as the same copy written first as (α, −r).
+
+    With a correlated P: the same decision (χ² alone here), the same fused state.
     """
     rng = np.random.default_rng(11)
     decisions = []
