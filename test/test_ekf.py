@@ -1274,7 +1274,7 @@ def test_a_flipped_copy_is_tested_as_if_written_in_the_same_form():
 
 
 def test_a_flipped_copys_extent_runs_the_other_way():
-    """b spans [−3, −1] along its own direction, [1, 3] along a's: 0.5 m beyond a's [−2, 0.5]."""
+    """Landmark b spans [−3, −1] along its own direction, [1, 3] (0.5 m beyond a) along a's."""
     cov = ((1e-4, 0.0), (0.0, 4e-4))
     apart = _origin_pair(([-2.0, 0.5], [-3.0, -1.0]), cov, extent_gap=0.25)
     assert apart._merge_duplicates([0, 1]) == [] and apart.num_landmarks == 2
