@@ -321,7 +321,7 @@ def test_a_lasting_clock_offset_between_control_and_scans_is_reported(skew, repo
 
 
 def test_control_that_stops_is_not_taken_for_a_clock_offset():
-    """Control for 1 s, then scans only (the driver died): no clock advice; slow odometry neither."""
+    """Control for 1 s, then scans only (a driver died): no clock advice; slow odometry neither."""
     window = pipeline_module.CONTROL_LEAD_WINDOW
     ranges = _ranges()
     pipe = SlamPipeline(_config(), scan_hold=0.0)
