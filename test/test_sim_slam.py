@@ -441,7 +441,7 @@ def test_long_run_nees_with_exact_line_noise(exact_noise_long_trace):
 
 @pytest.mark.slow
 @pytest.mark.xfail(reason='known defect: with line noise drawn from the covariance of each line, '
-                   'one landmark (a 1.2 m piece of the y = 1.5 m wall) ends 3.4σ off in r '
+                   'one landmark (a 1.2 m piece of the y = 1.5 m wall) ends 3.5σ off in r '
                    '(3.5 mm)', strict=True)
 def test_long_run_landmarks_with_exact_line_noise(exact_noise_long_trace):
     """Every final landmark of the exact-noise long run within 3σ of its wall."""
