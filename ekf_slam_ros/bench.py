@@ -925,8 +925,9 @@ def reference_timings(repeats: int = REFERENCE_REPEATS) -> dict[str, float]:
     Returns
     -------
     dict
-        ``numpy_call_us``: mean µs per call of a fixed mix of 12 numpy calls on arrays of 8
-        elements (the association's and the duplicate test's kind of work);
+        ``numpy_call_us``: mean µs per statement of a fixed mix of 12 numpy statements on
+        arrays of 8 elements (a call or two each: the association's and the duplicate test's
+        kind of work);
         ``python_float_us``: µs per pass of a loop of plain-float arithmetic (a 2 × 2
         Mahalanobis distance with its wrap, as in the JCBB step);
         ``joseph_200_ms``: ms of the covariance product of an update at 200 landmarks

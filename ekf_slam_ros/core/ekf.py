@@ -147,9 +147,10 @@ class EkfConfig:
         A pair within the physical bounds is fused only if the filter holds the two apart by
         at most this many standard deviations (√d², d² under the pair's full covariance; ≥ 0,
         0: no limit). Beyond, they are more likely two surfaces than one wall seen twice (a
-        wall and a cabinet 15–20 cm in front of it, seen side by side scan after scan): fusing
-        those moved the heading by up to 5° a time, and a new line started again beside the
-        fused one, to be fused again a few scans later.
+        wall and a cabinet in front of it, both seen scan after scan). On the Intel log
+        started at 300 s, fusing such pairs (18 cm apart, 30σ) turned the heading by 5° at a
+        time, and a line started again beside the fused one was fused again a few scans
+        later, for a minute.
 
     """
 
