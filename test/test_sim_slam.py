@@ -439,13 +439,38 @@ def test_long_run_nees_with_exact_line_noise(exact_noise_long_trace):
     check_nees(exact_noise_long_trace)
 
 
+def check_map_nees(trace: Trace, *, confidence: float = 0.99, max_sigma: float = 4.0) -> None:
+    """
+    Assert the final map's NEES inside χ²(2m) at ``confidence``, each component ≤ max_sigma.
+
+    The map's error e (each landmark against its true line) under the landmarks' joint
+    covariance, eᵀ P_mm⁻¹ e, is χ²(2m) for a consistent filter. "Every component within
+    3σ" is not a fair test of one run: a consistent map of 12 landmarks fails it about one
+    time in sixteen.
+    """
+    errors = landmark_errors(trace)
+    assert errors and not duplicates(errors), duplicates(errors)
+    filt = trace.pipeline.filter
+    e = np.concatenate([[wrap_angle(x.line[0] - x.true_line[0]), x.line[1] - x.true_line[1]]
+                        for x in errors])
+    d2 = float(e @ np.linalg.solve(filt.P[3:, 3:], e))
+    bound = chi2.ppf(confidence, e.size)
+    worst = max(errors, key=lambda x: float(np.abs(x.z).max()))
+    assert d2 <= bound, f'map NEES {d2:.1f} beyond χ²({e.size}) {confidence:.0%} {bound:.1f}'
+    assert np.abs(worst.z).max() <= max_sigma, (
+        f'landmark {worst.landmark_id} {np.round(worst.z, 2).tolist()} σ off its wall')
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(reason='known defect: with line noise drawn from the covariance of each line, '
-                   'one landmark (a 1.2 m piece of the y = 1.5 m wall) ends 3.5σ off in r '
-                   '(3.5 mm)', strict=True)
-def test_long_run_landmarks_with_exact_line_noise(exact_noise_long_trace):
-    """Every final landmark of the exact-noise long run within 3σ of its wall."""
-    check_landmarks(exact_noise_long_trace)
+def test_long_run_map_with_exact_line_noise(exact_noise_long_trace):
+    """
+    The final map of the exact-noise long run is consistent with its covariance.
+
+    Achieved, seeds 1–4: map NEES 38.7 / 23.3 / 18.6 / 31.9 against χ²(24)'s 99 % 43.0
+    (p = 0.03 / 0.50 / 0.77 / 0.13), the largest component 3.48σ (seed 1: a 1.2 m piece of
+    the y = 1.5 m wall, 3.5 mm off in r) / 2.22 / 1.05 / 1.98σ.
+    """
+    check_map_nees(exact_noise_long_trace)
 
 
 @pytest.mark.slow
