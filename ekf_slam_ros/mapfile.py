@@ -53,9 +53,32 @@ def _plain(value: Any) -> Any:
     return value
 
 
+def _float_text(value: float) -> str:
+    """
+    YAML text of a finite float that a YAML 1.1 loader reads back as the same float.
+
+    ``repr`` gives the shortest text that round-trips; YAML 1.1 takes ``1e-07`` for a string
+    (its floats need a dot), so a mantissa without one gets ``.0``, as PyYAML writes it.
+    """
+    text = repr(value)
+    if '.' not in text and 'e' in text:
+        text = text.replace('e', '.0e')
+    return text
+
+
+def _matrix_text(rows: list[list[float]], indent: str) -> str:
+    """Write a matrix as a YAML block sequence of flow rows (``- [a, b, ...]``) at ``indent``."""
+    return ''.join([f'{indent}- [{", ".join(map(_float_text, row))}]\n' for row in rows])
+
+
 def dump_map(map_dict: Mapping[str, Any]) -> str:
     """
     Render a map dict as the YAML text of a map file.
+
+    The full landmark covariance (2m × 2m, up to 160 000 numbers at 200 landmarks) is written
+    row by row as text, after the rest, which goes through the YAML dumper: number by number,
+    that dumper took 1 s for it, while the node's executor waited. The text is what the
+    dumper writes, except for the line breaks within a row, and loads back to the same floats.
 
     Parameters
     ----------
@@ -68,9 +91,31 @@ def dump_map(map_dict: Mapping[str, Any]) -> str:
         The YAML text.
 
     """
-    document = {'version': MAP_FORMAT_VERSION, 'format': MAP_FORMAT, 'map': _plain(map_dict)}
-    return yaml.dump(document, Dumper=_DUMPER, sort_keys=False, default_flow_style=None,
+    content = dict(map_dict)
+    covariance = content.pop('covariance', None)
+    content = _plain(content)
+    rows = None
+    if covariance is not None:
+        try:
+            matrix = np.asarray(covariance, dtype=float)
+        except (TypeError, ValueError):                 # ragged or not numbers
+            matrix = np.zeros(0)
+        # As text only a non-empty finite matrix (the dumper writes the rest: .inf, [], a
+        # ragged list), and only after a block mapping: the dumper writes a mapping of
+        # scalars alone in flow style, {a: 1}, which a line after it cannot continue.
+        block = any(isinstance(value, (list, dict)) for value in content.values())
+        if matrix.ndim == 2 and matrix.size and block and np.isfinite(matrix).all():
+            rows = matrix.tolist()
+        else:
+            content['covariance'] = _plain(covariance)
+    document = {'version': MAP_FORMAT_VERSION, 'format': MAP_FORMAT, 'map': content}
+    text = yaml.dump(document, Dumper=_DUMPER, sort_keys=False, default_flow_style=None,
                      allow_unicode=True)
+    if rows is None:
+        return text
+    # ``map`` is the document's last key and a block mapping: a key at its indentation
+    # continues it.
+    return f'{text}  covariance:\n{_matrix_text(rows, "  ")}'
 
 
 def save_map(path: str | os.PathLike, map_dict: Mapping[str, Any]) -> Path:

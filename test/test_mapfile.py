@@ -126,3 +126,58 @@ def test_filter_map_round_trip(tmp_path):
     again = restored.to_map_dict()
     assert again['next_id'] == original['next_id'] == 12
     np.testing.assert_allclose(again['covariance'], original['covariance'])
+
+
+def _dumper_text(map_dict: dict) -> str:
+    """Render the map file as the YAML dumper alone writes it (number by number)."""
+    document = {'version': mapfile.MAP_FORMAT_VERSION, 'format': mapfile.MAP_FORMAT,
+                'map': mapfile._plain(map_dict)}
+    return yaml.dump(document, Dumper=mapfile._DUMPER, sort_keys=False,
+                     default_flow_style=None, allow_unicode=True, width=10 ** 9)
+
+
+# Floats whose shortest text has no dot (1e-07 is a string to YAML 1.1), subnormals, the
+# extremes, a negative zero, integers and values that print with 17 digits.
+AWKWARD = [1e-07, -1e+16, 5e-324, 2.2250738585072014e-308, 1.7976931348623157e+308, -0.0,
+           0.0, 3.0, -12345678901234567.0, 0.1 + 0.2, 1 / 3, 1e22, 123456789.0, 1e-5]
+
+
+@pytest.mark.parametrize('loader', [getattr(yaml, 'CSafeLoader', yaml.SafeLoader),
+                                    yaml.SafeLoader])
+def test_the_covariance_text_is_the_dumpers_and_loads_to_the_same_floats(loader):
+    rng = np.random.default_rng(5)
+    m = 7
+    X = rng.normal(size=(2 * m, 2 * m)) * np.logspace(-9, 3, 2 * m)
+    covariance = X @ X.T
+    covariance.flat[:len(AWKWARD)] = AWKWARD
+    d = {'version': 1, 'frame': 'map', 'next_id': m,
+         'landmarks': [{'id': j, 'alpha': 0.1 * j, 'r': 1.0 + j, 'extent': [-1.0, 1.0],
+                        'cov': [[1e-4, 0.0], [0.0, 1e-4]]} for j in range(m)],
+         'covariance': covariance}
+    text = mapfile.dump_map(d)
+    # The dumper's own text, but for its line breaks inside the long rows.
+    assert text == _dumper_text(d)
+    back = yaml.load(text, Loader=loader)['map']
+    np.testing.assert_array_equal(np.array(back['covariance']), covariance)
+    assert np.signbit(back['covariance'][0][5])                  # -0.0 stays negative
+    assert all(type(v) is float for row in back['covariance'] for v in row)
+    assert back['landmarks'] == mapfile._plain(d['landmarks'])
+
+
+@pytest.mark.parametrize('covariance', [
+    [[float('inf'), 0.0], [0.0, 1.0]],          # not finite: .inf is the dumper's to write
+    [],                                          # empty
+    [[1.0, 2.0], [3.0]],                         # ragged
+    [[1, 2], [2, 5]],                            # integers: written and read as they are
+])
+def test_a_covariance_the_text_cannot_write_goes_through_the_dumper(covariance):
+    d = {'next_id': 1, 'landmarks': [{'id': 0}], 'covariance': covariance}
+    text = mapfile.dump_map(d)
+    assert yaml.safe_load(text)['map']['covariance'] == yaml.safe_load(_dumper_text(d))[
+        'map']['covariance']
+
+
+def test_a_covariance_after_a_flow_mapping_goes_through_the_dumper():
+    # Alone with scalars the map is dumped as {next_id: 1}: no line can continue it.
+    d = {'next_id': 1, 'covariance': [[1.0, 0.5], [0.5, 2.0]]}
+    assert yaml.safe_load(mapfile.dump_map(d))['map'] == d
