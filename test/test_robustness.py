@@ -344,6 +344,26 @@ def test_control_that_stops_is_not_taken_for_a_clock_offset():
     assert pipe.control_lead == pytest.approx(-0.005, abs=1e-9)
 
 
+@pytest.mark.parametrize('skew, reported', [(0.0, False), (-0.1, False), (-0.3, True)])
+def test_slow_control_on_the_scans_clock_is_not_taken_for_a_clock_offset(skew, reported):
+    """
+    Odometry at 5 Hz, scans at 5 Hz 0.15 s after each sample: control lags by up to one interval.
+
+    The newest control at a scan's arrival is 0.15 s older than the scan, legitimately (the
+    next sample is due 0.05 s later); only a lag beyond 0.1 s more than the control's own
+    interval (0.2 s) is reported.
+    """
+    window = pipeline_module.CONTROL_LEAD_WINDOW
+    ranges = _ranges()
+    pipe = SlamPipeline(_config(), scan_hold=0.0)
+    for k in range(2 * window + 5):
+        t = 1.0 + 0.2 * k
+        pipe.add_wheel_positions(t + skew, 0.0, 0.0)
+        pipe.process_scan(_scan(t + 0.15, ranges))
+    assert pipe.control_lead == pytest.approx(skew - 0.15, abs=1e-9)
+    assert (pipe.warning_counts['control_clock_offset'] > 0) == reported
+
+
 def test_control_buffer_is_bounded_without_scans():
     """Hours of encoder data without a scan (laser down) do not pile up in memory."""
     limit = pipeline_module.MAX_BUFFERED_CONTROL

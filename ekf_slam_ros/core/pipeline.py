@@ -328,7 +328,9 @@ CONTROL_LEAD_WINDOW = 20
 """Scans over which the control's lead at each scan's arrival is taken (median)."""
 
 CONTROL_LAG_LIMIT = 0.1
-"""Median lag (s) of control behind the scans, at their arrival, that is reported."""
+"""Median lag (s) of control behind the scans, at their arrival, beyond the control's own
+interval (the median of the latest ones), that is reported: slow control on the scans'
+clock lags a scan by up to one interval."""
 
 CONTROL_LEAD_LIMIT = 0.5
 """Median lead (s) of control over the scans, at their arrival, that is reported."""
@@ -392,6 +394,7 @@ class SlamPipeline:
         self.scans_deskewed = 0
         self.scans_not_deskewed = 0
         self._leads: deque[float] = deque(maxlen=CONTROL_LEAD_WINDOW)
+        self._control_intervals: deque[float] = deque(maxlen=CONTROL_LEAD_WINDOW)
         self._leads_since_check = 0
         self._control_since_scan = False
         self._warnings: list[PipelineWarning] = []
@@ -508,7 +511,9 @@ class SlamPipeline:
         # Once a window: a lasting offset is said every CONTROL_LEAD_WINDOW scans.
         self._leads_since_check = 0
         lead = self.control_lead
-        if lead < -CONTROL_LAG_LIMIT:
+        # The newest control may be up to one of its intervals older than a scan on one clock.
+        interval = float(np.median(self._control_intervals)) if self._control_intervals else 0.0
+        if lead < -(CONTROL_LAG_LIMIT + interval):
             message = (f'control arrives {-lead:.3f} s behind the scans (median of the last '
                        f"{CONTROL_LEAD_WINDOW}): its clock lags the laser's, or it is delayed. "
                        'Each scan waits for it and is taken with the pose of that much later: '
@@ -618,6 +623,8 @@ class SlamPipeline:
         # samples 0.2 s apart, and a clamped stamp says nothing of the time that passed.
         raw_dt = stamp - self._last_raw_control_stamp if previous is not None else 0.0
         self._jump_dt = max(raw_dt, _NOMINAL_JUMP_DT)
+        if raw_dt > 0.0:
+            self._control_intervals.append(raw_dt)
         self._last_control_stamp = used
         self._last_raw_control_stamp = stamp
         self._control_since_scan = True
