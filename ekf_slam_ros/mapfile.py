@@ -14,6 +14,8 @@ crash) never sees half a map.
 from __future__ import annotations
 
 from collections.abc import Mapping
+import itertools
+import math
 import os
 from pathlib import Path
 import tempfile
@@ -66,6 +68,31 @@ def _float_text(value: float) -> str:
     return text
 
 
+def _float_rows(value: Any) -> list[list[float]] | None:
+    """
+    Return the rows of ``value`` if it is a matrix of finite floats, else None.
+
+    A non-empty 2-D float ndarray, or a non-empty list (or tuple) of lists (or tuples) of
+    floats, all finite; anything else (integers, bools, strings, .inf, masked or object
+    arrays, an empty matrix) gives None and is left to the YAML dumper.
+    """
+    if type(value) is np.ndarray:
+        if value.dtype.kind != 'f' or value.ndim != 2 or not value.size:
+            return None
+        rows = value.tolist()
+    elif (isinstance(value, (list, tuple)) and value
+          and all(type(row) in (list, tuple) for row in value)):
+        rows = list(value)
+    else:
+        return None
+    # One pass each over all the numbers, in C (map, set, all): 160 000 of them at 200 landmarks.
+    numbers = itertools.chain.from_iterable(rows)
+    if not set(map(type, numbers)) <= {float} or not all(
+            map(math.isfinite, itertools.chain.from_iterable(rows))):
+        return None
+    return rows
+
+
 def _matrix_text(rows: list[list[float]], indent: str) -> str:
     """Write a matrix as a YAML block sequence of flow rows (``- [a, b, ...]``) at ``indent``."""
     return ''.join([f'{indent}- [{", ".join(map(_float_text, row))}]\n' for row in rows])
@@ -78,7 +105,8 @@ def dump_map(map_dict: Mapping[str, Any]) -> str:
     The full landmark covariance (2m × 2m, up to 160 000 numbers at 200 landmarks) is written
     row by row as text, after the rest, which goes through the YAML dumper: number by number,
     that dumper took 1 s for it, while the node's executor waited. The text is what the
-    dumper writes, except for the line breaks within a row, and loads back to the same floats.
+    dumper writes, except for the line breaks within a row (and the covariance comes last in
+    ``map``), and loads back to the same floats.
 
     Parameters
     ----------
@@ -92,29 +120,20 @@ def dump_map(map_dict: Mapping[str, Any]) -> str:
 
     """
     content = dict(map_dict)
-    covariance = content.pop('covariance', None)
+    rows = _float_rows(content['covariance']) if 'covariance' in content else None
+    if rows is not None:
+        del content['covariance']
     content = _plain(content)
-    rows = None
-    if covariance is not None:
-        try:
-            matrix = np.asarray(covariance, dtype=float)
-        except (TypeError, ValueError):                 # ragged or not numbers
-            matrix = np.zeros(0)
-        # As text only a non-empty finite matrix (the dumper writes the rest: .inf, [], a
-        # ragged list), and only after a block mapping: the dumper writes a mapping of
-        # scalars alone in flow style, {a: 1}, which a line after it cannot continue.
-        block = any(isinstance(value, (list, dict)) for value in content.values())
-        if matrix.ndim == 2 and matrix.size and block and np.isfinite(matrix).all():
-            rows = matrix.tolist()
-        else:
-            content['covariance'] = _plain(covariance)
+    # The text continues ``map`` (the document's last key) only if the dumper writes it as a
+    # block mapping: a mapping of scalars alone it writes in flow style, {a: 1}.
+    if rows is not None and not any(isinstance(v, (list, dict)) for v in content.values()):
+        content['covariance'] = rows
+        rows = None
     document = {'version': MAP_FORMAT_VERSION, 'format': MAP_FORMAT, 'map': content}
     text = yaml.dump(document, Dumper=_DUMPER, sort_keys=False, default_flow_style=None,
                      allow_unicode=True)
     if rows is None:
         return text
-    # ``map`` is the document's last key and a block mapping: a key at its indentation
-    # continues it.
     return f'{text}  covariance:\n{_matrix_text(rows, "  ")}'
 
 

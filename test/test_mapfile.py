@@ -128,12 +128,13 @@ def test_filter_map_round_trip(tmp_path):
     np.testing.assert_allclose(again['covariance'], original['covariance'])
 
 
-def _dumper_text(map_dict: dict) -> str:
+def _dumper_text(map_dict: dict, *, wrap: bool = False) -> str:
     """Render the map file as the YAML dumper alone writes it (number by number)."""
     document = {'version': mapfile.MAP_FORMAT_VERSION, 'format': mapfile.MAP_FORMAT,
                 'map': mapfile._plain(map_dict)}
     return yaml.dump(document, Dumper=mapfile._DUMPER, sort_keys=False,
-                     default_flow_style=None, allow_unicode=True, width=10 ** 9)
+                     default_flow_style=None, allow_unicode=True,
+                     width=None if wrap else 10 ** 9)
 
 
 # Floats whose shortest text has no dot (1e-07 is a string to YAML 1.1), subnormals, the
@@ -167,14 +168,32 @@ def test_the_covariance_text_is_the_dumpers_and_loads_to_the_same_floats(loader)
 @pytest.mark.parametrize('covariance', [
     [[float('inf'), 0.0], [0.0, 1.0]],          # not finite: .inf is the dumper's to write
     [],                                          # empty
-    [[1.0, 2.0], [3.0]],                         # ragged
-    [[1, 2], [2, 5]],                            # integers: written and read as they are
+    None,                                        # written as null, as before
+    [[1.0, 2.0], [3.0]],                         # ragged, and not all rows floats below
+    [[1, 2], [2, 5]],                            # integers stay integers
+    [[1.0, 2], [2, 5.0]],
+    [[True, 0.0], [0.0, 1.0]],                   # a bool stays a bool
+    [['1.0', 0.0], [0.0, 1.0]],                  # a string stays a string
+    [[10 ** 400, 0.0], [0.0, 1.0]],              # an int no float can hold
+    np.array([[1, 2], [2, 5]]),                  # an integer array
+    np.ma.masked_array([[1.0, 2.0], [2.0, 5.0]], mask=[[0, 1], [1, 0]]),
 ])
 def test_a_covariance_the_text_cannot_write_goes_through_the_dumper(covariance):
     d = {'next_id': 1, 'landmarks': [{'id': 0}], 'covariance': covariance}
+    if isinstance(covariance, np.ma.MaskedArray):
+        # The dumper writes the masked entries as null (``_plain`` takes tolist()).
+        assert mapfile.dump_map(d) == _dumper_text({**d, 'covariance': covariance.tolist()},
+                                                   wrap=True)
+    else:
+        # The dumper's text itself, its long lines wrapped as it wraps them.
+        assert mapfile.dump_map(d) == _dumper_text(d, wrap=True)
+
+
+def test_a_ragged_list_of_floats_is_written_as_the_dumper_writes_it():
+    d = {'next_id': 1, 'landmarks': [{'id': 0}], 'covariance': [[1.0, 2.5], [3.0], []]}
     text = mapfile.dump_map(d)
-    assert yaml.safe_load(text)['map']['covariance'] == yaml.safe_load(_dumper_text(d))[
-        'map']['covariance']
+    assert text == _dumper_text(d)
+    assert yaml.safe_load(text)['map']['covariance'] == [[1.0, 2.5], [3.0], []]
 
 
 def test_a_covariance_after_a_flow_mapping_goes_through_the_dumper():
