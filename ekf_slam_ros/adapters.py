@@ -50,10 +50,10 @@ __all__ = [
     'DIAG_ERROR', 'DIAG_OK', 'DIAG_WARN', 'LandmarkMarkers', 'ScanInput', 'WheelReading',
     'WheelSample', 'delete_all_markers', 'diagnostics_msg', 'feed_wheels', 'initial_pose',
     'joint_state_msg', 'landmark_markers', 'laser_scan_msg', 'map_to_odom_transform',
-    'odom_pose', 'odometry_cdr', 'odometry_msg', 'parse_state_msg', 'path_msg', 'pose_cdr',
-    'pose_msg', 'pose_stamped', 'quaternion_from_yaw', 'result_stamp', 'scan_input',
-    'scan_line_markers', 'sec_to_stamp', 'stamp_to_ns', 'stamp_to_sec', 'state_msg',
-    'wheel_sample', 'yaw_from_quaternion',
+    'ns_to_stamp', 'odom_pose', 'odometry_cdr', 'odometry_msg', 'parse_state_msg', 'path_msg',
+    'pose_cdr', 'pose_msg', 'pose_stamped', 'quaternion_from_yaw', 'result_stamp',
+    'scan_input', 'scan_line_markers', 'sec_to_stamp', 'stamp_to_ns', 'stamp_to_sec',
+    'state_msg', 'wheel_sample', 'yaw_from_quaternion',
 ]
 
 # Indices of x, y and yaw in the 6×6 (x, y, z, roll, pitch, yaw) covariance of geometry_msgs.
@@ -102,8 +102,12 @@ def sec_to_stamp(t: float) -> tuple[int, int]:
         (sec, nanosec) with 0 ≤ nanosec < 10⁹.
 
     """
-    total_ns = max(0, int(round(float(t) * 1e9)))
-    return total_ns // 1_000_000_000, total_ns % 1_000_000_000
+    return ns_to_stamp(int(round(float(t) * 1e9)))
+
+
+def ns_to_stamp(ns: int) -> tuple[int, int]:
+    """Return integer ns as (sec, nanosec) with 0 ≤ nanosec < 10⁹, negative times as 0."""
+    return divmod(max(0, int(ns)), 1_000_000_000)
 
 
 def stamp_to_ns(stamp: Any) -> int:
@@ -121,10 +125,7 @@ def result_stamp(result: Any) -> tuple[int, int]:
     ``/scan`` by stamp needs them equal.
     """
     ns = getattr(result, 'stamp_ns', None)
-    if ns is None:
-        return sec_to_stamp(result.stamp)
-    ns = max(0, int(ns))
-    return ns // 1_000_000_000, ns % 1_000_000_000
+    return sec_to_stamp(result.stamp) if ns is None else ns_to_stamp(ns)
 
 
 def _time_msg(t: float | tuple[int, int]) -> Time:

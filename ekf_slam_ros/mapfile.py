@@ -85,12 +85,10 @@ def _float_rows(value: Any) -> list[list[float]] | None:
         rows = list(value)
     else:
         return None
-    # One pass each over all the numbers, in C (map, set, all): 160 000 of them at 200 landmarks.
-    numbers = itertools.chain.from_iterable(rows)
-    if not set(map(type, numbers)) <= {float} or not all(
-            map(math.isfinite, itertools.chain.from_iterable(rows))):
+    # Two passes over all the numbers, each in C (map, set, all): 160 000 at 200 landmarks.
+    if not set(map(type, itertools.chain.from_iterable(rows))) <= {float}:
         return None
-    return rows
+    return rows if all(map(math.isfinite, itertools.chain.from_iterable(rows))) else None
 
 
 def _matrix_text(rows: list[list[float]], indent: str) -> str:
@@ -120,7 +118,7 @@ def dump_map(map_dict: Mapping[str, Any]) -> str:
 
     """
     content = dict(map_dict)
-    rows = _float_rows(content['covariance']) if 'covariance' in content else None
+    rows = _float_rows(content.get('covariance'))
     if rows is not None:
         del content['covariance']
     content = _plain(content)

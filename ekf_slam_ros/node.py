@@ -600,8 +600,7 @@ class EkfSlamNode(Node):
     def _output_stamp(self) -> tuple[int, int]:
         if self._last_result is not None:
             return adapters.result_stamp(self._last_result)
-        now = self.get_clock().now().nanoseconds
-        return now // 1_000_000_000, now % 1_000_000_000
+        return adapters.ns_to_stamp(self.get_clock().now().nanoseconds)
 
     def _publish_state(self) -> None:
         if self._state_pub.get_subscription_count() == 0:
