@@ -16,6 +16,7 @@ from dataclasses import dataclass, fields, replace
 import math
 from pathlib import Path
 import re
+import sys
 from typing import Any
 
 from ekf_slam_ros.core.ekf import EkfConfig
@@ -326,9 +327,122 @@ def _section_pattern(key: str) -> re.Pattern:
                               else re.escape(part) for part in parts))
 
 
+_RCL_TRUE = frozenset(('y', 'Y', 'yes', 'Yes', 'YES', 'true', 'True', 'TRUE', 'on', 'On', 'ON'))
+_RCL_FALSE = frozenset(('n', 'N', 'no', 'No', 'NO', 'false', 'False', 'FALSE', 'off', 'Off',
+                        'OFF'))
+_RCL_INT = re.compile(r'[ \t\n\v\f\r]*([+-]?)(0[xX][0-9a-fA-F]+|0[0-7]*|[1-9][0-9]*)')
+_RCL_FLOAT = re.compile(r'[ \t\n\v\f\r]*[+-]?(([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?'
+                        r'|inf|infinity|nan(\([0-9A-Za-z_]*\))?)', re.IGNORECASE)
+_RCL_HEX_FLOAT = re.compile(r'[ \t\n\v\f\r]*[+-]?0[xX]([0-9a-fA-F]+\.?[0-9a-fA-F]*'
+                            r'|\.[0-9a-fA-F]+)([pP][+-]?[0-9]+)?')
+_INT64 = (-2 ** 63, 2 ** 63 - 1)
+_YAML_SPECIAL_FLOATS = {**{sign + dot: value for dot in ('.inf', '.Inf', '.INF')
+                           for sign, value in (('', math.inf), ('+', math.inf),
+                                               ('-', -math.inf))},
+                        **{dot: math.nan for dot in ('.nan', '.NaN', '.NAN')}}
+"""YAML's spellings of infinity and NaN, which rcl reads too (NaN without a sign)."""
+
+
+def rcl_scalar(text: str) -> Any:
+    """
+    Type one plain (unquoted) YAML scalar as rcl's parameter parser does.
+
+    rcl, which reads ``--params-file`` and ``-p name:=value`` for the node, does not follow
+    YAML's own rules: a value is a bool when it is one of y/yes/true/on or n/no/false/off (in
+    the spellings rcl lists), else an integer when C's ``strtol`` (base 0: decimal, ``0x``
+    hex, a leading ``0`` for octal) reads all of it within 64 bits, else a double when C's
+    ``strtod`` reads all of it without over- or underflow (``2e-3``, ``1E5``, ``inf``,
+    ``nan``, ``0x1p3``), else a string. YAML would give the string ``'2e-3'``, the integer
+    1000 for ``1_000`` (rcl: a string) and no bool for ``y``. ``~``, ``null`` and an empty
+    value stay None.
+
+    Parameters
+    ----------
+    text : str
+        The scalar as written.
+
+    Returns
+    -------
+    bool, int, float, str or None
+        The value rcl would give the node.
+
+    """
+    if text in ('', '~', 'null', 'Null', 'NULL'):
+        return None
+    if text in _RCL_TRUE:
+        return True
+    if text in _RCL_FALSE:
+        return False
+    match = _RCL_INT.fullmatch(text)
+    if match:
+        digits = match.group(2)
+        base = 16 if digits[:2] in ('0x', '0X') else 8 if digits.startswith('0') else 10
+        value = int(digits, base) * (-1 if match.group(1) == '-' else 1)
+        if _INT64[0] <= value <= _INT64[1]:
+            return value
+    if text in _YAML_SPECIAL_FLOATS:
+        return _YAML_SPECIAL_FLOATS[text]
+    if _RCL_FLOAT.fullmatch(text):
+        value = float(text.strip().lower().split('(')[0].replace('infinity', 'inf'))
+        mantissa, nonzero = re.split('[eE]', text)[0], '[1-9]'
+    elif _RCL_HEX_FLOAT.fullmatch(text):
+        value = float.fromhex(text.strip())
+        mantissa, nonzero = re.split('[pP]', text.strip().lstrip('+-')[2:])[0], '[1-9a-fA-F]'
+    else:
+        return text
+    if re.search('inf|nan', text, re.IGNORECASE):
+        return value
+    if math.isinf(value) or (abs(value) < sys.float_info.min and re.search(nonzero, mantissa)):
+        return text                     # strtod's ERANGE: overflow, underflow to 0 or a subnormal
+    return value
+
+
+class _Plain(str):
+    """A plain (unquoted) scalar, typed later by :func:`rcl_scalar` where it is a value."""
+
+
+class _RclLoader(yaml.SafeLoader):
+    """Safe YAML loader that leaves plain scalars untyped, for :func:`load_rcl_yaml`."""
+
+
+def _plain_scalar(loader: yaml.SafeLoader, node: yaml.ScalarNode) -> Any:
+    return _Plain(loader.construct_scalar(node))
+
+
+_RCL_PLAIN = 'tag:ekf_slam_ros,2026:plain'
+_RclLoader.add_constructor(_RCL_PLAIN, _plain_scalar)
+_RclLoader.yaml_implicit_resolvers = {}                    # the class's own: none of YAML's
+_RclLoader.add_implicit_resolver(_RCL_PLAIN, re.compile(r'.*', re.DOTALL), None)
+
+
+def _typed_as_rcl(data: Any) -> Any:
+    if isinstance(data, dict):
+        return {str(key): _typed_as_rcl(value) for key, value in data.items()}
+    if isinstance(data, list):
+        return [_typed_as_rcl(item) for item in data]
+    if isinstance(data, _Plain):
+        return rcl_scalar(str(data))
+    return data
+
+
+def load_rcl_yaml(text: str) -> Any:
+    """
+    Parse YAML with its plain scalars typed as rcl types parameter values (:func:`rcl_scalar`).
+
+    Mapping keys stay strings (rcl reads them as names); quoted scalars stay strings.
+
+    Raises
+    ------
+    yaml.YAMLError
+        When the text is not YAML.
+
+    """
+    return _typed_as_rcl(yaml.load(text, Loader=_RclLoader))  # a safe loader: plain data only
+
+
 def _read_sections(path: Path) -> dict:
     try:
-        data = yaml.safe_load(path.read_text())
+        data = load_rcl_yaml(path.read_text())
     except (OSError, yaml.YAMLError) as err:
         raise ParameterError(f'cannot read params file {str(path)!r}: {err}') from err
     if not isinstance(data, dict):
@@ -601,7 +715,7 @@ def build_config(values: Mapping[str, Any], *, strict: bool = True) -> NodeConfi
 
 def parse_override(text: str) -> tuple[str, Any]:
     """
-    Parse one ``name:=value`` override; the value is read as YAML (as ros2 run does).
+    Parse one ``name:=value`` override; the value is read as rcl reads it (:func:`load_rcl_yaml`).
 
     Parameters
     ----------
@@ -618,7 +732,7 @@ def parse_override(text: str) -> tuple[str, Any]:
     if not sep or not name:
         raise ParameterError(f'override {text!r} is not of the form name:=value')
     try:
-        value = yaml.safe_load(raw) if raw else ''
+        value = load_rcl_yaml(raw) if raw else ''
     except yaml.YAMLError as err:
         raise ParameterError(f'override {text!r}: bad value: {err}') from err
     return name, value

@@ -313,3 +313,66 @@ def test_laser_yaw_is_wrapped():
     assert config.slam.ekf.laser_mount[2] == pytest.approx(3.1416 - 2.0 * math.pi)
     assert params.build_config({'laser_yaw': -math.pi}).slam.ekf.laser_mount[2] \
         == pytest.approx(math.pi)
+
+
+# Plain values whose type YAML and rcl disagree on (rcl: strtol, then strtod, its own bools),
+# with some they agree on; quoted ones stay strings in both.
+RCL_SCALARS = ['2e-3', '1E5', '3e2', '-.5', '+.5e1', '5.', '0x1p3', 'inf', '-inf', 'Infinity',
+               'NaN', '.inf', '-.inf', '.nan', '1e400', '1e-400', '1e-310', '0.000e-500',
+               '99999999999999999999', '010', '08', '0x10', '-0x10', '0b11', '0o17', '1_000',
+               '+3', '-0', 'y', 'n', 'on', 'Off', 'NO', 'True', 'tRue', '1e', '12abc', '1,5',
+               '"2e-3"', "'7'", '[1.5, 2e-3]', '[true, n]', '[1, 2]']
+
+
+def _same_value(a, b) -> bool:
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same_value(x, y) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a):
+        return math.isnan(b)
+    return type(a) is type(b) and a == b
+
+
+@pytest.mark.ros
+def test_values_are_typed_as_rclpy_types_them(tmp_path):
+    """A params file and -p values read as the node reads them: '2e-3' is a double, not text."""
+    rclpy = pytest.importorskip('rclpy')
+    from rclpy.context import Context
+    path = tmp_path / 'p.yaml'
+    path.write_text('ekf_slam:\n  ros__parameters:\n' + ''.join(
+        f'    v{i}: {text}\n' for i, text in enumerate(RCL_SCALARS)))
+    overrides = [f'w{i}:={text.strip(chr(34))}' for i, text in enumerate(RCL_SCALARS)]
+    context = Context()
+    rclpy.init(context=context, args=['--ros-args', '--params-file', str(path)]
+               + [arg for item in overrides for arg in ('-p', item)])
+    try:
+        node = rclpy.create_node(params.NODE_NAME, context=context,
+                                 automatically_declare_parameters_from_overrides=True)
+        from_file = {f'v{i}': node.get_parameter(f'v{i}').value
+                     for i in range(len(RCL_SCALARS))}
+        names = [item.partition(':=')[0] for item in overrides]
+        from_overrides = {name: node.get_parameter(name).value for name in names}
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+    read = params.load_params_file(path)
+    for i, text in enumerate(RCL_SCALARS):
+        assert _same_value(read[f'v{i}'], from_file[f'v{i}']), (text, read[f'v{i}'])
+    for item in overrides:
+        name, value = params.parse_override(item)
+        assert _same_value(value, from_overrides[name]), (item, value)
+
+
+def test_a_number_in_exponent_form_is_a_number(tmp_path):
+    """The replay takes motion_noise_k: 2e-3 and -p ekf.line_noise_r:=3E-2 as the node does."""
+    from ekf_slam_ros import replay
+    path = tmp_path / 'p.yaml'
+    path.write_text('ekf_slam:\n  ros__parameters:\n    motion_noise_k: 2e-3\n'
+                    "    scan_topic: '1e3'\n")
+    values = replay.load_values(path, replay.parse_overrides(['ekf.line_noise_r:=3E-2']))
+    cfg = params.build_config(values)
+    assert cfg.slam.ekf.motion_noise_k == 0.002
+    assert cfg.slam.ekf.line_noise_r == 0.03
+    assert cfg.scan_topic == '1e3'
+    assert params.rcl_scalar('1_000') == '1_000'            # YAML: 1000; rcl: a string
+    with pytest.raises(params.ParameterError, match='wheel_radius'):
+        params.build_config({**values, 'wheel_radius': params.rcl_scalar('1e400')})
