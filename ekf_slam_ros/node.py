@@ -536,9 +536,11 @@ class EkfSlamNode(Node):
         self._odom_pub.publish(adapters.odometry_msg(result, cfg.map_frame, cfg.base_frame,
                                                      twist=twist, twist_cov=twist_cov))
         self._publish_path(stamp)
-        laser_frame = cfg.laser_frame or scan_frame or 'laser'
+        # The lines lie on the scan's points, in the scan's own frame (laser_frame is only
+        # what the scans are expected to carry).
         self._scan_line_pub.publish(adapters.scan_line_markers(
-            result.lines, laser_frame, stamp, upside_down=cfg.slam.laser_upside_down))
+            result.lines, scan_frame or cfg.laser_frame or 'laser', stamp,
+            upside_down=cfg.slam.laser_upside_down))
         if self._tf is not None:
             if cfg.odom_frame:
                 # map → odom = map → base ⊕ (odom → base)⁻¹, both at the scan's time.

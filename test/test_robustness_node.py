@@ -139,6 +139,9 @@ def test_bad_scans_are_warned_skipped_and_the_run_goes_on(harness, run, capfd):
     assert len(harness.got['pose']) == 3
     # The NaN-laden scan still saw the corridor walls.
     assert len(harness.got['scan_lines'][0].markers[0].points) >= 4
+    # Each scan's lines are drawn in the frame of its points, the expected one or not.
+    assert [m.markers[0].header.frame_id for m in harness.got['scan_lines'][:2]] == [
+        'laser', 'base_scan']
     # Everything after goes through.
     harness.got['pose'].clear()
     n_scans = harness.drive(run)
