@@ -515,6 +515,13 @@ def _safe_loader_names(tree: ast.Module) -> set[str]:
             loaders = {m for m in mentioned if m.endswith('Loader')}
             if loaders and loaders <= _SAFE_LOADERS:
                 names.add(node.targets[0].id)
+        # A loader class derived from safe loaders only (its own constructors are the
+        # module's code, which this check reads too).
+        if isinstance(node, ast.ClassDef) and node.bases:
+            bases = {b.attr if isinstance(b, ast.Attribute) else getattr(b, 'id', '')
+                     for b in node.bases}
+            if bases <= _SAFE_LOADERS | names:
+                names.add(node.name)
     return names
 
 
@@ -573,14 +580,17 @@ def test_the_static_check_catches_what_it_should(tmp_path):
     bad.write_text('import pickle\nimport yaml\nimport numpy as np\n'
                    'eval("1")\nexec("x = 1")\nyaml.load(s)\nyaml.load(s, Loader=yaml.Loader)\n'
                    'yaml.unsafe_load(s)\nnp.load(f, allow_pickle=True)\n'
-                   'yaml.load(s, Loader=yaml.SafeLoader)\n')
+                   'yaml.load(s, Loader=yaml.SafeLoader)\n'
+                   'class Own(yaml.SafeLoader):\n    pass\n\n\n'
+                   'class Unsafe(yaml.Loader):\n    pass\n\n\n'
+                   'yaml.load(s, Loader=Own)\nyaml.load(s, Loader=Unsafe)\n')
     global PACKAGE
     saved, PACKAGE = PACKAGE, bad.parent
     try:
         problems = _unsafe_calls(bad)
     finally:
         PACKAGE = saved
-    assert len(problems) == 7, problems
+    assert len(problems) == 8, problems            # Unsafe too, Own not
 
 
 # --- Bags: what test_replay.py does not cover ------------------------------------------------
