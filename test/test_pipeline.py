@@ -244,6 +244,23 @@ def test_wheel_angles_reported_modulo_one_turn_are_unwrapped(turn_rate, low):
     assert np.hypot(*results[True].odom_pose[:2]) > 0.85
 
 
+@pytest.mark.parametrize('wrapped', [False, True])
+def test_a_gap_in_the_wheel_readings_is_not_taken_for_a_wrap(wrapped):
+    """A dropout of half a turn: the motion it is, for cumulative and for modulo angles."""
+    speed, rate = 0.35, 30.0                  # m/s: 3.5 rad in 0.5 s for a 5 cm wheel
+    stamps = [t for t in np.arange(1.0, 2.5 + 1e-9, 1.0 / rate) if not 1.2 < t < 1.7]
+    pipe = SlamPipeline(_config())
+    pipe.process_scan(_scan(1.0, ranges=np.full(360, np.inf)))
+    for t in stamps:
+        angle = speed * (t - 1.0) / WHEEL_RADIUS           # cumulative, from 0 at boot
+        if wrapped:
+            angle = (angle + math.pi) % (2.0 * math.pi) - math.pi
+        pipe.add_wheel_positions(float(t), angle, angle)
+    result = pipe.process_scan(_scan(stamps[-1], ranges=np.full(360, np.inf)))
+    assert not pipe.warning_counts, pipe.warning_counts
+    assert result.odom_pose[0] == pytest.approx(speed * (stamps[-1] - 1.0), abs=1e-9)
+
+
 def test_odometry_teleport_is_ignored_with_a_warning():
     """An odometry jump of metres in one message does not move the robot."""
     pipe = SlamPipeline(_config(control_source='odom'))

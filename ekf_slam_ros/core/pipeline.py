@@ -403,6 +403,7 @@ class SlamPipeline:
         self._odom_pose = np.zeros(3)
         self._wheel_offset = (0.0, 0.0)
         self._last_wheel_angles: tuple[float, float] | None = None
+        self._last_wheel_rates = (0.0, 0.0)
         self._odom_offset = np.zeros(3)
         # (stamp, offset) of each change of the offset, the offset in effect from that sample on:
         # a scan processed after a later jump takes the offset of its own time.
@@ -646,13 +647,15 @@ class SlamPipeline:
             self._warn('wheel_nan', f'wheel positions ({left!r}, {right!r}) are not finite; '
                        'sample skipped')
             return
+        since = stamp - self._last_raw_control_stamp if self._last_control_stamp is not None \
+            else 0.0
         used = self._accept_control(stamp, 'wheel')
         if used is None:
             return
         # Plain floats: a few operations per sample, at the encoders' rate.
         radius = self.config.wheel_radius
         left, right = float(left), float(right)
-        self._unwrap_wheels(left, right)
+        self._unwrap_wheels(left, right, since)
         travel_l = radius * left
         travel_r = radius * right
         offset_l, offset_r = self._wheel_offset
@@ -676,27 +679,45 @@ class SlamPipeline:
         self._velocity = None
         self._release_held()
 
-    def _unwrap_wheels(self, left: float, right: float) -> None:
+    def _unwrap_wheels(self, left: float, right: float, dt: float) -> None:
         """
         Take a wheel angle that went once round (±2π) as the turn it is, not a jump back.
 
         Some drivers report each wheel's angle modulo one turn, in (−π, π] or in [0, 2π).
-        Between two readings of one of those ranges a change of more than π (half a turn in one
-        sample, 10 cm for a 3.3 cm wheel) is the wrap: the wheel's offset takes the 2π so its
-        travel goes on. Other angles are cumulative and never unwrapped.
+        Between two readings of one of those ranges, the change is read as the one of
+        change − 2π, change and change + 2π nearest to the wheel's last rate times the time
+        ``dt`` (s) since the last reading: a wrap moves the reading by a turn, while a gap in
+        the readings (a dropout) moves the wheel by its rate times the gap. At rest that is
+        the smallest of the three (a change of more than π in one sample, 10 cm for a 3.3 cm
+        wheel, is the wrap). Cumulative angles start in those ranges too (an encoder at 0 after
+        boot): a gap of half a turn in their first turn is then the motion it is. Angles out
+        of those ranges are cumulative and never unwrapped.
         """
         previous = self._last_wheel_angles
+        rates = self._last_wheel_rates
         self._last_wheel_angles = (left, right)
         if previous is None:
+            self._last_wheel_rates = (0.0, 0.0)
             return
         offsets = list(self._wheel_offset)
+        new_rates = list(rates)
         for side, (before, now) in enumerate(zip(previous, (left, right))):
             change = now - before
             wrapping = (abs(before) <= _WRAP_LIMIT and abs(now) <= _WRAP_LIMIT) or (
                 -_WRAP_SLACK <= min(before, now) and max(before, now) <= _TWO_PI + _WRAP_SLACK)
-            if wrapping and abs(change) > math.pi:
-                offsets[side] -= math.copysign(_TWO_PI, change) * self.config.wheel_radius
+            if wrapping:
+                expected = rates[side] * dt if dt > 0.0 else 0.0
+                turns = min((0, -1, 1), key=lambda k: abs(change + k * _TWO_PI - expected))
+                change += turns * _TWO_PI
+                offsets[side] += turns * _TWO_PI * self.config.wheel_radius
+            if dt > 0.0:
+                # A change faster than the wheels turn is an encoder reset (warned about as
+                # a wheel jump): no rate to predict the next change from.
+                plausible = (self.config.wheel_radius * abs(change)
+                             <= self.config.max_wheel_speed * dt + 0.05)
+                new_rates[side] = change / dt if plausible else 0.0
         self._wheel_offset = (offsets[0], offsets[1])
+        self._last_wheel_rates = (new_rates[0], new_rates[1])
 
     def add_wheel_velocities(self, stamp: float, left: float, right: float) -> None:
         """Integrate wheel angular velocities (rad/s) measured at ``stamp`` (s)."""
