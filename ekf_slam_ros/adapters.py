@@ -1022,7 +1022,7 @@ def scan_line_markers(lines: Any, laser_frame: str, stamp: float | tuple[int, in
     return MarkerArray(markers=[marker])
 
 
-def delete_all_markers(frame: str, stamp: float) -> MarkerArray:
+def delete_all_markers(frame: str, stamp: float | tuple[int, int]) -> MarkerArray:
     """Build a MarkerArray holding a single DELETEALL marker (used after a reset)."""
     marker = Marker()
     marker.header.frame_id = frame

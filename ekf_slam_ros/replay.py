@@ -54,7 +54,7 @@ a usage or parameter error, 130 when interrupted (Ctrl-C; what was processed is 
 from __future__ import annotations
 
 import argparse
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 import difflib
@@ -574,6 +574,10 @@ class OutputBag:
         self._previous: Any = None
         self._motion = (float(wheel_separation), float(motion_noise_k))
         self._path_max_length = int(path_max_length)
+        # (exact stamp, pose) of the newest scans of the run since the last reset: ~/path.
+        self._path: deque[tuple[tuple[int, int], np.ndarray]] = deque(
+            maxlen=max(1, self._path_max_length))
+        self._resets_seen = 0
         self._last_ns = 0
         self._closed = False
         self.broken = False
@@ -628,6 +632,7 @@ class OutputBag:
         self._last_ns = max(self._last_ns, int(record_ns))
         record_ns = self._last_ns
         a = adapters
+        self._path.append((a.result_stamp(result), np.asarray(result.pose, dtype=float)))
         # The two per-scan messages are packed directly (they decode to the messages the node
         # publishes; building rclpy messages would cost a tenth of the scan's processing), and
         # in batches: packed and written in one loop they cost a fraction of what they cost
@@ -647,6 +652,32 @@ class OutputBag:
                 self._queue.append((name, self._serialize(a.state_msg(filt)), record_ns))
         if len(self._queue) >= OUTPUT_BATCH:
             self._flush()
+
+    def restart(self, resets: int, result: Any) -> None:
+        """
+        Start the outputs of a new run when the filter was reset since the last scan.
+
+        As the node does on ``clock_jump_back`` (a bag recorded in a loop): ~/path starts
+        again, a DELETEALL clears ~/landmarks, the periodic topics are due at once on the new
+        clock and ~/odometry's twist does not span the two runs.
+
+        Parameters
+        ----------
+        resets : int
+            The pipeline's ``clock_jump_back`` count so far.
+        result : ScanResult
+            The first scan of the new run (stamps the DELETEALL).
+
+        """
+        if resets <= self._resets_seen:
+            return
+        self._resets_seen = resets
+        self._path.clear()
+        self._due.clear()
+        self._previous = None
+        self._markers.reset()
+        self._queue.append(('landmarks', self._serialize(adapters.delete_all_markers(
+            self._map_frame, adapters.result_stamp(result))), self._last_ns))
 
     def set_duration(self, duration_s: float) -> None:
         """
@@ -694,8 +725,15 @@ class OutputBag:
             return
         a = adapters
         record_ns = self._last_ns
-        stamp = run.stamps[-1] if run.stamps else 0.0
-        if run.stamps:
+        stamp: float | tuple[int, int] = run.stamps[-1] if run.stamps else 0.0
+        if self._path:
+            # The scans' exact stamps, of the run since the last reset.
+            stamp = self._path[-1][0]
+            self._write('path', a.path_msg([t for t, _ in self._path],
+                                           np.array([pose for _, pose in self._path]),
+                                           self._map_frame), record_ns)
+        elif run.stamps:
+            # Over DDS: the poses the node published.
             keep = self._path_max_length
             self._write('path', a.path_msg(run.stamps[-keep:], np.asarray(run.poses[-keep:]),
                                            self._map_frame), record_ns)
@@ -1183,6 +1221,7 @@ def _record(run: ReplayRun, result: Any, pipeline: Any, output: OutputBag | None
     run.whiteness.add(result.report.innovations)
     if output is not None and not output.broken:
         try:
+            output.restart(pipeline.warning_counts.get('clock_jump_back', 0), result)
             output.add_scan(result, pipeline.filter, record_ns)
         except Exception as err:  # noqa: B902 - the replay goes on without output.mcap
             output.broken = True

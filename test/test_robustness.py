@@ -12,6 +12,7 @@ whole input streams, and a static check that no input is ever evaluated or unpic
 from __future__ import annotations
 
 import ast
+from collections import Counter
 import math
 from pathlib import Path
 
@@ -627,6 +628,54 @@ def test_replay_of_a_bag_recorded_in_a_loop(tmp_path, caplog):
     assert np.all(np.isfinite(poses))
     np.testing.assert_allclose(poses[n:], poses[:n], atol=1e-9)   # the same run again
     assert report['landmarks'] > 0
+    # output.mcap starts again with the second run, as the node's topics do.
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import get_typestore, Stores
+    store = get_typestore(Stores.ROS2_JAZZY)
+    jump_ns = second[0][2]
+    after, pose_stamps, path, delete_all = Counter(), [], None, 0
+    with Reader(out / 'output.mcap') as reader:
+        for conn, ns, raw in reader.messages():
+            name = conn.topic.rsplit('/', 1)[-1]
+            msg = store.deserialize_cdr(raw, conn.msgtype)
+            if ns >= jump_ns:
+                after[name] += 1
+            if name == 'pose':
+                pose_stamps.append((msg.header.stamp.sec, msg.header.stamp.nanosec))
+            elif name == 'path':
+                path = [(p.header.stamp.sec, p.header.stamp.nanosec) for p in msg.poses]
+            elif name == 'landmarks':
+                delete_all += any(m.action == m.DELETEALL for m in msg.markers)
+    assert delete_all == 1
+    # The periodic topics go on on the new clock (before: only the final message of each).
+    assert after['landmarks'] > 2 and after['state'] > 2, after
+    assert path == pose_stamps[n:]              # the second run only, its stamps exactly
+
+
+def test_replay_path_carries_wall_clock_stamps_exactly(tmp_path):
+    """output.mcap's ~/path is stamped with the scans' own stamps, to the ns, like ~/pose."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import get_typestore, Stores
+
+    from test_replay import _sim_messages, _simulate
+    run = _simulate(2.0)
+    messages = list(_sim_messages(run, truth=False))
+    shift = 1_760_000_000 * 10 ** 9 + 123               # a wall clock; a float holds 240 ns
+    scan_stamps = []
+    for topic, _, _, msg in messages:
+        ns = msg.header.stamp.sec * 10 ** 9 + msg.header.stamp.nanosec + shift
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 10 ** 9)
+        if topic == '/scan':
+            scan_stamps.append(divmod(ns, 10 ** 9))
+    code, report, out = _replay_bag(tmp_path, messages)
+    assert code == 0 and report['scans_processed'] == len(scan_stamps)
+    store = get_typestore(Stores.ROS2_JAZZY)
+    with Reader(out / 'output.mcap') as reader:
+        (conn,) = [c for c in reader.connections if c.topic.endswith('/path')]
+        (path,) = [store.deserialize_cdr(raw, conn.msgtype)
+                   for _, _, raw in reader.messages(connections=[conn])]
+    assert [(p.header.stamp.sec, p.header.stamp.nanosec) for p in path.poses] == scan_stamps
+    assert (path.header.stamp.sec, path.header.stamp.nanosec) == scan_stamps[-1]
 
 
 def test_replay_control_topic_of_wrong_or_unknown_type(tmp_path, caplog):
