@@ -339,7 +339,7 @@ class BagWriter:
         return record_ns
 
 
-def open_bag(path: str | Path) -> tuple[Any, str | None]:
+def open_bag(path: str | Path, *, shown_as: str | Path | None = None) -> tuple[Any, str | None]:
     """
     Open a rosbag2 bag (folder with ``metadata.yaml``, or a bare ``.mcap`` / ``.db3`` file).
 
@@ -351,6 +351,8 @@ def open_bag(path: str | Path) -> tuple[Any, str | None]:
     ----------
     path : str or Path
         The bag.
+    shown_as : str or Path, optional
+        The bag to name in messages (the recording, when ``path`` is a temporary copy of it).
 
     Returns
     -------
@@ -367,15 +369,19 @@ def open_bag(path: str | Path) -> tuple[Any, str | None]:
 
     """
     path = Path(path)
+    name = path if shown_as is None else shown_as
     if not path.exists():
         raise BagError(f'bag {path} does not exist')
-    target: Path | None = path
     files = _storage_files(path)
+    logs = [f for f in files if _wal_of(f) is not None]
+    if logs:
+        return _open_with_wal(path, files, logs)
+    target: Path | None = path
     if path.is_dir() and not (path / 'metadata.yaml').exists():
         if not files:
-            raise BagError(f'bag folder {path} has no metadata.yaml and no storage file '
+            raise BagError(f'bag folder {name} has no metadata.yaml and no storage file '
                            '(.mcap/.db3)')
-        LOG.warning('bag folder %s has no metadata.yaml; reading %s directly', path,
+        LOG.warning('bag folder %s has no metadata.yaml; reading %s directly', name,
                     ', '.join(f.name for f in files))
         target = files[0] if len(files) == 1 else None
     error: Exception | None = None
@@ -391,16 +397,94 @@ def open_bag(path: str | Path) -> tuple[Any, str | None]:
             return (reader if target.is_dir() else _DecompressingReader(reader)), None
     reason = f'{type(error).__name__}: {error}' if error is not None else 'no metadata.yaml'
     if not files:
-        raise BagError(f'cannot open bag {path}: {reason}')
+        raise BagError(f'cannot open bag {name}: {reason}')
     salvage = SalvageReader(files, message_compression=_message_compression(path))
     if not salvage.connections:
-        raise BagError(f'cannot open bag {path}: {reason}'
+        raise BagError(f'cannot open bag {name}: {reason}'
                        + (f' ({"; ".join(salvage.problems)})' if salvage.problems else ''))
     if error is None and not salvage.problems:
         return salvage, None
-    return salvage, (f'bag {path} is damaged ({reason}); recovered {salvage.message_count} '
+    return salvage, (f'bag {name} is damaged ({reason}); recovered {salvage.message_count} '
                      'messages recorded before the damage'
                      + (f': {"; ".join(salvage.problems)}' if salvage.problems else ''))
+
+
+def _wal_of(file: Path) -> Path | None:
+    """Return the non-empty SQLite write-ahead log beside a ``.db3`` file, or None."""
+    if file.suffix != '.db3':
+        return None
+    wal = file.with_name(file.name + '-wal')
+    return wal if wal.is_file() and wal.stat().st_size > 0 else None
+
+
+class _TemporaryCopyReader:
+    """A reader of a temporary copy of a bag, which it removes when closed."""
+
+    def __init__(self, reader: Any, folder: Path) -> None:
+        """Wrap the open ``reader`` of the copy in ``folder``."""
+        self._reader = reader
+        self._folder = folder
+
+    def __getattr__(self, name: str) -> Any:
+        """Give the wrapped reader's attribute."""
+        return getattr(self._reader, name)
+
+    def close(self) -> None:
+        """Close the wrapped reader and remove the copy."""
+        try:
+            self._reader.close()
+        finally:
+            shutil.rmtree(self._folder, ignore_errors=True)
+
+
+def _open_with_wal(path: Path, files: Sequence[Path], logs: Sequence[Path]
+                   ) -> tuple[Any, str | None]:
+    """
+    Open a sqlite3 bag whose newest messages are still in SQLite write-ahead logs.
+
+    rosbag2's ``resilient`` storage preset writes in SQLite's WAL mode: until the recorder
+    closes the file cleanly, the messages since the last checkpoint are only in the
+    ``<file>-wal`` beside it, which a reader of the ``.db3`` alone (rosbags opens it
+    immutable) does not see. The bag is copied, with its logs, into a temporary folder, each
+    log merged into its copy there (the recording is left as it is) and the copy read.
+    """
+    import sqlite3
+    import tempfile
+    folder = Path(tempfile.mkdtemp(prefix='ekf_slam_wal_'))
+    try:
+        copy = folder / path.name
+        if path.is_dir():
+            copy.mkdir()
+            for item in path.iterdir():
+                # Not the shared-memory index of a log (-shm): SQLite rebuilds it from the log.
+                if item.is_file() and not item.name.endswith('-shm'):
+                    shutil.copy2(item, copy / item.name)
+            copies = [copy / f.name for f in logs]
+        else:
+            shutil.copy2(path, copy)
+            shutil.copy2(_wal_of(path), copy.with_name(copy.name + '-wal'))
+            copies = [copy]
+        merged = []
+        for db in copies:
+            try:
+                con = sqlite3.connect(str(db))
+                try:
+                    con.execute('PRAGMA wal_checkpoint(TRUNCATE)')
+                finally:
+                    con.close()
+                merged.append(db.name)
+            except sqlite3.DatabaseError as err:
+                LOG.warning('bag %s: the write-ahead log of %s could not be merged (%s); '
+                            'its messages may be missing', path, db.name, err)
+        if merged:
+            LOG.warning('bag %s: %s had unmerged SQLite write-ahead logs (a recording with '
+                        "the 'resilient' storage preset that was not closed cleanly): read "
+                        'with them, from a temporary copy', path, ', '.join(merged))
+        reader, damage = open_bag(copy, shown_as=path)
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+    return _TemporaryCopyReader(reader, folder), damage
 
 
 MCAP_MAGIC = b'\x89MCAP0\r\n'

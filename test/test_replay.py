@@ -1021,6 +1021,57 @@ def test_bag_folder_without_metadata(tmp_path, sim_bag):
     assert _report(out)['scans_processed'] > 0
 
 
+def _wal_recording(intact: Path, bag: Path, merged_share: float) -> None:
+    """Write ``intact``'s messages as rosbag2's resilient preset does, killed: WAL, no metadata."""
+    import sqlite3
+    (db,) = intact.glob('*.db3')
+    source = sqlite3.connect(db)
+    bag.mkdir()
+    live = sqlite3.connect(bag / 'rec_0.db3')
+    live.execute('PRAGMA journal_mode=WAL')
+    live.execute('PRAGMA wal_autocheckpoint=0')
+    for (sql,) in source.execute("SELECT sql FROM sqlite_master WHERE type = 'table'"):
+        live.execute(sql)
+    for (table,) in source.execute("SELECT name FROM sqlite_master WHERE type = 'table'"):
+        rows = list(source.execute(f'SELECT * FROM {table} ORDER BY rowid'))
+        if table == 'messages':
+            cut = int(merged_share * len(rows))
+            live.executemany(f'INSERT INTO {table} VALUES ({",".join("?" * len(rows[0]))})',
+                             rows[:cut])
+            live.commit()
+            live.execute('PRAGMA wal_checkpoint(TRUNCATE)')     # these reached the .db3
+            rows = rows[cut:]                                    # the rest only the log
+        if rows:
+            live.executemany(f'INSERT INTO {table} VALUES ({",".join("?" * len(rows[0]))})',
+                             rows)
+    live.commit()
+    source.close()
+    # Copied while the recorder still holds the file open: as after a kill.
+    snapshot = bag.parent / (bag.name + '_snapshot')
+    snapshot.mkdir()
+    for f in bag.iterdir():
+        shutil.copy(f, snapshot / f.name)
+    live.close()                                 # a clean close merges the log; not this copy
+    shutil.rmtree(bag)
+    snapshot.rename(bag)
+
+
+def test_sqlite_recording_with_an_unmerged_write_ahead_log(tmp_path, sim_bag, sim_replay):
+    """The resilient preset's WAL, recorder killed: the log's messages are read too."""
+    bag = tmp_path / 'resilient'
+    _wal_recording(sim_bag, bag, 0.2)
+    assert (bag / 'rec_0.db3-wal').stat().st_size > (bag / 'rec_0.db3').stat().st_size
+    before = {p.name: p.read_bytes() for p in bag.iterdir()}
+    out = tmp_path / 'out'
+    assert main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 0
+    report = _report(out)
+    assert report['scans_processed'] == _report(sim_replay[0])['scans_processed'] > 0
+    assert (out / 'trajectory.tum').read_text() == (sim_replay[0] / 'trajectory.tum').read_text()
+    # The recording is left as it was; no temporary copy is left behind.
+    assert {p.name: p.read_bytes() for p in bag.iterdir()} == before
+    assert not list(Path(tempfile.gettempdir()).glob('ekf_slam_wal_*'))
+
+
 # ---------------------------------------------------------------------------------------------
 # Plot
 
