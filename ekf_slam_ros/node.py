@@ -209,6 +209,7 @@ class EkfSlamNode(Node):
         self._scans_since_path = 0
         self._last_result = None
         self._last_scan_wall: float | None = None
+        self._last_input_wall = time.monotonic()           # steady time of the newest input
         self._scan_walls: deque[float] = deque(maxlen=50)
         self._step_ms: deque[float] = deque(maxlen=50)
         self._step_window: deque[float] = deque(maxlen=STEP_PERCENTILE_WINDOW)
@@ -403,9 +404,17 @@ class EkfSlamNode(Node):
                       'use_sim_time:=false); poses are published as scans come')
 
     def _release_held_scans(self) -> None:
-        """Process the scans that waited for control longer than the hold, on the node clock."""
-        if self.pipeline.held_scans:
-            self.pipeline.release_expired(self.get_clock().now().nanoseconds * 1e-9)
+        """
+        Process the scans that waited for control longer than the hold, on the data clock.
+
+        Once the inputs stop, the data clock is taken to run on from the newest stamp at the
+        pace of the steady clock. Not the node's clock: it may be another computer's than the
+        robot's (no NTP), or sim time, and held scans would then all be released at once,
+        before the control they wait for.
+        """
+        newest = self.pipeline.newest_stamp
+        if self.pipeline.held_scans and newest is not None:
+            self.pipeline.release_expired(newest + time.monotonic() - self._last_input_wall)
             self._publish_results()
 
     def _load_map_file(self) -> None:
@@ -461,6 +470,7 @@ class EkfSlamNode(Node):
     # -- inputs ------------------------------------------------------------------------------
 
     def _on_joint_state(self, msg: JointState) -> None:
+        self._last_input_wall = time.monotonic()
         try:
             reading = adapters.wheel_sample(msg, self.config.left_wheel_joint,
                                             self.config.right_wheel_joint)
@@ -474,6 +484,7 @@ class EkfSlamNode(Node):
         self._publish_results()
 
     def _on_odom(self, msg: Odometry) -> None:
+        self._last_input_wall = time.monotonic()
         try:
             stamp, pose = adapters.odom_pose(msg)
         except (AttributeError, TypeError, ValueError) as err:
@@ -483,6 +494,7 @@ class EkfSlamNode(Node):
         self._publish_results()
 
     def _on_scan(self, msg: LaserScan) -> None:
+        self._last_input_wall = time.monotonic()
         try:
             scan = adapters.scan_input(msg)
         except (AttributeError, TypeError, ValueError) as err:

@@ -251,6 +251,38 @@ def test_outputs_carry_the_scans_header_stamp_exactly(harness, run, tmp_path, mo
     assert stamps(harness.got['path'][-1:]) == sent[-1:]
 
 
+def test_a_held_scan_waits_for_its_control_on_the_data_clock(harness, run, tmp_path):
+    """
+    A scan ahead of the control waits for it, whatever the node's clock says.
+
+    The robot's stamps here are 1.7e9 s behind the node's clock (another computer, no NTP):
+    the hold runs on the data clock, and expires 0.5 s after the inputs stopped.
+    """
+    params_file = write_params_file(tmp_path / 'params.yaml', robot_parameters(run))
+    harness.start(cli_args=['--ros-args', '--params-file', str(params_file)])
+    t0 = 50.0
+    joints = ['caster', RIGHT, LEFT]
+    harness.joint_pub.publish(adapters.joint_state_msg(t0, joints, position=[0.0, 0.0, 0.0]))
+    assert harness.spin_until(lambda: harness.control_calls == 1)
+    step = next(s for s in run.steps() if s.ranges is not None)
+    harness.scan_pub.publish(harness.scan_msg(t0 + 0.1, step.ranges, run))
+    assert harness.spin_until(lambda: harness.node.pipeline.held_scans == 1)
+    harness.spin_for(0.35)                          # three checks of the held scans
+    assert harness.node.pipeline.held_scans == 1 and not harness.got['pose']
+    # Its control arrives: taken at its own stamp, halfway between the two wheel samples.
+    harness.joint_pub.publish(adapters.joint_state_msg(t0 + 0.2, joints,
+                                                       position=[0.0, 2.0, 2.0]))
+    assert harness.spin_until(lambda: len(harness.got['pose']) == 1)
+    assert harness.got['pose'][0].pose.pose.position.x == pytest.approx(
+        run.config.robot.wheel_radius * 1.0, rel=0.2)
+    # The inputs stop with a scan ahead of the control: out after the hold, not before.
+    harness.scan_pub.publish(harness.scan_msg(t0 + 0.3, step.ranges, run))
+    assert harness.spin_until(lambda: harness.node.pipeline.held_scans == 1)
+    waited = time.monotonic()
+    assert harness.spin_until(lambda: len(harness.got['pose']) == 2, timeout=3.0)
+    assert time.monotonic() - waited >= 0.3
+
+
 def test_sim_time_without_clock_is_reported_until_the_clock_runs(harness, monkeypatch):
     """With use_sim_time and no /clock the ROS-clock timers never fire: the node says why."""
     from builtin_interfaces.msg import Time as TimeMsg

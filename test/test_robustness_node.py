@@ -132,9 +132,11 @@ def test_bad_scans_are_warned_skipped_and_the_run_goes_on(harness, run, capfd):
                 flat, absurd_min):
         harness.scan_pub.publish(msg)
         harness.spin_for(0.05)
+    # The three good scans are ahead of the last control: out once the hold expires.
     values = _wait_for_problems(harness, {'problem: scan_frame': 1,
                                           'problem: scan_angle_max': 1,
-                                          'skipped: scan_malformed': 4})
+                                          'skipped: scan_malformed': 4,
+                                          'scans processed': 3})
     assert values['scans processed'] == '3'
     assert len(harness.got['pose']) == 3
     # The NaN-laden scan still saw the corridor walls.

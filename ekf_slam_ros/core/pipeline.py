@@ -468,6 +468,13 @@ class SlamPipeline:
         """Return how many scans wait for control."""
         return len(self._held)
 
+    @property
+    def newest_stamp(self) -> float | None:
+        """Return the newest stamp (s) taken so far, of a scan (held or processed) or control."""
+        stamps = [t for t in (self._last_scan_stamp, self._last_control_stamp,
+                              self._held[-1].stamp if self._held else None) if t is not None]
+        return max(stamps) if stamps else None
+
     def _process_held(self) -> None:
         result = self._process_now(self._held.popleft())
         if result is not None:
