@@ -366,7 +366,8 @@ class EkfSlamNode(Node):
             # The robot's driver publishes odom → base from the same wheels; map → odom must
             # be computed against that frame, not against the node's own dead reckoning
             # (which starts where the node started).
-            self._tf_buffer = TfBuffer()
+            # Given the node, the buffer follows its clock: cleared when it jumps back.
+            self._tf_buffer = TfBuffer(node=self)
             self._tf_listener = TransformListener(self._tf_buffer, self)
 
     def _make_timers(self) -> None:
@@ -455,7 +456,11 @@ class EkfSlamNode(Node):
     def _drain(self) -> None:
         for warning in self.pipeline.drain_warnings():
             if warning.kind == 'clock_jump_back':
-                # The pipeline restarted (bag loop): the old path and markers are another run's.
+                # The pipeline restarted (bag loop): the old path and markers are another run's,
+                # and so are the driver's transforms (newer than the new run's: they would
+                # be taken for it, and the new ones refused as too old).
+                if self._tf_buffer is not None:
+                    self._tf_buffer.clear()
                 self._path.clear()
                 self._last_result = None
                 self._markers.reset()

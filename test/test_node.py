@@ -853,6 +853,14 @@ class FakeTfBuffer:
     node = None
     fail = False
     driver_start = np.array([2.0, 0.0, 0.0])
+    made_with: list = []
+    cleared = 0
+
+    def __init__(self, node=None) -> None:
+        FakeTfBuffer.made_with.append(node)
+
+    def clear(self) -> None:
+        FakeTfBuffer.cleared += 1
 
     def lookup_transform(self, target, source, when):
         if FakeTfBuffer.fail:
@@ -892,3 +900,21 @@ def test_tf_map_to_odom_follows_the_drivers_odom_frame(harness, run, monkeypatch
     else:
         assert np.linalg.norm(map_odom[:2]) < 0.05
         assert 'no TF odom → base_link from the robot' in err and "odom_frame:=''" in err
+
+
+def test_tf_buffer_follows_the_node_clock_and_forgets_a_run_before_a_clock_jump(
+        harness, run, monkeypatch):
+    """A bag played twice: the driver's transforms of the first run are dropped at the jump."""
+    import ekf_slam_ros.node as node_module
+    monkeypatch.setattr(node_module, 'TransformBroadcaster', FakeBroadcaster)
+    monkeypatch.setattr(node_module, 'TfBuffer', FakeTfBuffer)
+    monkeypatch.setattr(node_module, 'TransformListener', lambda buffer, node: None)
+    FakeBroadcaster.sent, FakeTfBuffer.made_with, FakeTfBuffer.cleared = [], [], 0
+    FakeTfBuffer.fail = False
+    FakeTfBuffer.node = harness.start(parameter_overrides=[
+        Parameter(k, value=v) for k, v in robot_parameters(run).items()])
+    assert FakeTfBuffer.made_with == [FakeTfBuffer.node]
+    harness.drive(run)
+    assert FakeTfBuffer.cleared == 0
+    harness.drive(run)                                 # the same stamps again: a bag loop
+    assert FakeTfBuffer.cleared == 1
