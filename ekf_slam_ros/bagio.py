@@ -49,6 +49,9 @@ STORAGES = ('mcap', 'sqlite3')
 BAG_FILE_SUFFIXES = ('.mcap', '.db3')
 """Suffixes of the storage files of a bag (mcap, sqlite3): a bag can be given as one of them."""
 
+BAG_COMPRESSED_SUFFIXES = ('.mcap.zstd', '.db3.zstd')
+"""Suffixes of storage files that ``--compression-mode file`` compressed whole."""
+
 BAG_VERSION = 8
 """rosbag2 metadata version written (8: read by ROS 2 Jazzy and later, and by rosbags)."""
 
@@ -339,7 +342,8 @@ class BagWriter:
         return record_ns
 
 
-def open_bag(path: str | Path, *, shown_as: str | Path | None = None) -> tuple[Any, str | None]:
+def open_bag(path: str | Path, *, shown_as: str | Path | None = None,
+             without_metadata: str | None = None) -> tuple[Any, str | None]:
     """
     Open a rosbag2 bag (folder with ``metadata.yaml``, or a bare ``.mcap`` / ``.db3`` file).
 
@@ -353,6 +357,9 @@ def open_bag(path: str | Path, *, shown_as: str | Path | None = None) -> tuple[A
         The bag.
     shown_as : str or Path, optional
         The bag to name in messages (the recording, when ``path`` is a temporary copy of it).
+    without_metadata : str, optional
+        Why the copy ``path`` has no ``metadata.yaml`` where the recording has one (already
+        said): named in the damage message instead of "no metadata.yaml".
 
     Returns
     -------
@@ -373,6 +380,11 @@ def open_bag(path: str | Path, *, shown_as: str | Path | None = None) -> tuple[A
     if not path.exists():
         raise BagError(f'bag {path} does not exist')
     files = _storage_files(path)
+    compressed = _compressed_files(path)
+    unlisted = _unlisted_files(path, files + compressed)
+    if compressed and (unlisted or path.is_file() or not (path / 'metadata.yaml').exists()) \
+            or (unlisted and shown_as is None):
+        return _open_without_metadata(path, files, compressed, unlisted)
     logs = [f for f in files if _wal_of(f) is not None]
     if logs:
         return _open_with_wal(path, files, logs)
@@ -381,8 +393,9 @@ def open_bag(path: str | Path, *, shown_as: str | Path | None = None) -> tuple[A
         if not files:
             raise BagError(f'bag folder {name} has no metadata.yaml and no storage file '
                            '(.mcap/.db3)')
-        LOG.warning('bag folder %s has no metadata.yaml; reading %s directly', name,
-                    ', '.join(f.name for f in files))
+        if without_metadata is None:
+            LOG.warning('bag folder %s has no metadata.yaml; reading %s directly', name,
+                        ', '.join(f.name for f in files))
         target = files[0] if len(files) == 1 else None
     error: Exception | None = None
     if target is not None:
@@ -395,7 +408,8 @@ def open_bag(path: str | Path, *, shown_as: str | Path | None = None) -> tuple[A
             # rosbags decompresses compression_mode message itself when metadata.yaml says so;
             # a storage file read alone does not say it.
             return (reader if target.is_dir() else _DecompressingReader(reader)), None
-    reason = f'{type(error).__name__}: {error}' if error is not None else 'no metadata.yaml'
+    reason = f'{type(error).__name__}: {error}' if error is not None else (
+        without_metadata or 'no metadata.yaml')
     if not files:
         raise BagError(f'cannot open bag {name}: {reason}')
     salvage = SalvageReader(files, message_compression=_message_compression(path))
@@ -407,6 +421,72 @@ def open_bag(path: str | Path, *, shown_as: str | Path | None = None) -> tuple[A
     return salvage, (f'bag {name} is damaged ({reason}); recovered {salvage.message_count} '
                      'messages recorded before the damage'
                      + (f': {"; ".join(salvage.problems)}' if salvage.problems else ''))
+
+
+def _compressed_files(path: Path) -> list[Path]:
+    """Return a bag's storage files compressed whole (``--compression-mode file``: ``.zstd``)."""
+    if path.is_file():
+        return [path] if path.name.endswith(BAG_COMPRESSED_SUFFIXES) else []
+    return sorted(f for suffix in BAG_COMPRESSED_SUFFIXES for f in path.glob(f'*{suffix}'))
+
+
+def _unlisted_files(path: Path, files: Sequence[Path]) -> list[Path]:
+    """Return the storage files of a bag folder that its readable ``metadata.yaml`` omits."""
+    import yaml
+    metadata = path / 'metadata.yaml'
+    if not path.is_dir() or not metadata.is_file():
+        return []
+    try:
+        info = yaml.safe_load(metadata.read_text(encoding='utf-8'))
+        listed = {Path(str(name)).name
+                  for name in info['rosbag2_bagfile_information']['relative_file_paths']}
+    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError):
+        return []                    # damaged metadata: the regular reader says what is wrong
+    return [f for f in files if f.name not in listed]
+
+
+def _open_without_metadata(path: Path, files: Sequence[Path], compressed: Sequence[Path],
+                           unlisted: Sequence[Path]) -> tuple[Any, str | None]:
+    """
+    Open a bag from all its storage files (decompressed where compressed whole), not its metadata.
+
+    A recording with ``--compression-mode file`` compresses each split when it is closed
+    (``bag_0.mcap.zstd``); the split being written when the recorder died is a plain file,
+    and ``metadata.yaml`` is missing or lists the splits of an earlier moment. The bag is read
+    from a temporary folder holding every split (decompressed, or linked to), without the
+    metadata, as a bag whose metadata is missing.
+    """
+    import tempfile
+    folder = Path(tempfile.mkdtemp(prefix='ekf_slam_files_'))
+    try:
+        copy = folder / (path.name if path.is_dir() else path.name.split('.')[0])
+        copy.mkdir()
+        if unlisted:
+            LOG.warning('bag %s: metadata.yaml does not list %s (written before the recording '
+                        'ended): the bag is read from all its storage files', path,
+                        ', '.join(f.name for f in unlisted))
+        if compressed:
+            LOG.warning('bag %s: %d storage file(s) compressed whole (--compression-mode '
+                        'file) are read from a temporary decompressed copy', path,
+                        len(compressed))
+        zstd = _zstd()
+        for file in compressed:
+            target = copy / file.name[:-len('.zstd')]
+            try:
+                with open(file, 'rb') as source, open(target, 'wb') as out:
+                    shutil.copyfileobj(zstd.ZstdFile(source), out, 1 << 20)
+            except (OSError, EOFError, zstd.ZstdError) as err:
+                LOG.warning('bag %s: %s does not decompress whole (%s); what does is read',
+                            path, file.name, err)
+        for file in files:
+            if file not in compressed:
+                (copy / file.name).symlink_to(file.resolve())
+        reader, damage = open_bag(copy, shown_as=path, without_metadata=(
+            'its metadata.yaml does not list every storage file' if unlisted else None))
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+    return _TemporaryCopyReader(reader, folder), damage
 
 
 def _wal_of(file: Path) -> Path | None:

@@ -795,6 +795,50 @@ def test_truncated_bag_gives_partial_result(tmp_path, sim_bag, sim_bag_mcap, sim
     assert report['trajectory'] == 'final_map'
 
 
+@pytest.mark.parametrize('metadata', [False, True])
+def test_crashed_recording_of_file_compression(tmp_path, sim_run, sim_replay, metadata):
+    """
+    ``--compression-mode file``, recorder killed: closed splits ``.mcap.zstd``, the last cut.
+
+    The metadata, when there is one, lists only the splits closed before it was rewritten.
+    Every split is read: before, only the plain last one (no metadata), or all but it.
+    """
+    zstd = bagio._zstd()
+    messages = list(_sim_messages(sim_run))
+    bag = tmp_path / 'crashed'
+    bag.mkdir()
+    parts = np.array_split(np.arange(len(messages)), 3)
+    for i, part in enumerate(parts):
+        split = tmp_path / f'split_{i}'
+        write_bag(split, [messages[k] for k in part], storage='mcap')
+        (file,) = split.glob('*.mcap')
+        data = file.read_bytes()
+        if i < 2:
+            (bag / f'rec_{i}.mcap.zstd').write_bytes(zstd.compress(data))
+            if i == 0:
+                info = yaml.safe_load((split / 'metadata.yaml').read_text())
+        else:
+            (bag / f'rec_{i}.mcap').write_bytes(data[:len(data) // 2])      # being written
+    if metadata:
+        section = info['rosbag2_bagfile_information']
+        section.update(compression_mode='FILE', compression_format='zstd',
+                       relative_file_paths=['rec_0.mcap.zstd', 'rec_1.mcap.zstd'])
+        section['files'] = [dict(section['files'][0], path=name)
+                            for name in section['relative_file_paths']]
+        (bag / 'metadata.yaml').write_text(yaml.safe_dump(info))
+    out = tmp_path / 'out'
+    assert main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 0
+    report = _report(out)
+    full = _report(sim_replay[0])
+    scans_closed = sum(1 for k in np.concatenate(parts[:2]) if messages[k][0] == '/scan')
+    assert scans_closed < report['scans_processed'] < full['scans_processed']
+    assert 'damaged' in report['errors'][0]
+    lines = (out / 'trajectory_online.tum').read_text().splitlines()
+    full_lines = (sim_replay[0] / 'trajectory_online.tum').read_text().splitlines()
+    assert lines == full_lines[:len(lines)]
+    assert not list(Path(tempfile.gettempdir()).glob('ekf_slam_files_*'))
+
+
 @pytest.mark.parametrize('given', ['folder', 'file'])
 def test_truncated_bag_of_per_message_compression(tmp_path, sim_run, sim_replay, given):
     """Each payload a zstd frame: salvaged decompressed, from the metadata or the magic number."""
