@@ -397,15 +397,23 @@ class ReplayRun:
 # ---------------------------------------------------------------------------------------------
 # Reading the bag
 
+_STORAGE_OF_SUFFIX = {'.mcap': 'mcap', '.db3': 'sqlite3'}
+
+
 def _storage_name(path: Path) -> str:
-    if path.is_file():
-        return {'.mcap': 'mcap', '.db3': 'sqlite3'}.get(path.suffix, path.suffix)
-    metadata = path / 'metadata.yaml'
-    try:
-        info = yaml.safe_load(metadata.read_text(encoding='utf-8'))
-        return str(info['rosbag2_bagfile_information']['storage_identifier'])
-    except (OSError, KeyError, TypeError, yaml.YAMLError):
-        return ''
+    """Return the bag's storage plugin: from its metadata, else from its files' suffixes."""
+    if path.is_dir():
+        try:
+            info = yaml.safe_load((path / 'metadata.yaml').read_text(encoding='utf-8'))
+            return str(info['rosbag2_bagfile_information']['storage_identifier'])
+        except (OSError, KeyError, TypeError, yaml.YAMLError):
+            pass                                # no (readable) metadata: the files tell
+        files = [f.name for f in path.iterdir() if f.is_file()]
+    else:
+        files = [path.name]
+    found = {storage for suffix, storage in _STORAGE_OF_SUFFIX.items()
+             if any(name.endswith((suffix, suffix + '.zstd')) for name in files)}
+    return found.pop() if len(found) == 1 else ','.join(sorted(found))
 
 
 def open_bag(path: Path) -> tuple[Any, str | None]:

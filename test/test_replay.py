@@ -832,7 +832,7 @@ def test_crashed_recording_of_file_compression(tmp_path, sim_run, sim_replay, me
     full = _report(sim_replay[0])
     scans_closed = sum(1 for k in np.concatenate(parts[:2]) if messages[k][0] == '/scan')
     assert scans_closed < report['scans_processed'] < full['scans_processed']
-    assert 'damaged' in report['errors'][0]
+    assert 'damaged' in report['errors'][0] and report['storage'] == 'mcap'
     lines = (out / 'trajectory_online.tum').read_text().splitlines()
     full_lines = (sim_replay[0] / 'trajectory_online.tum').read_text().splitlines()
     assert lines == full_lines[:len(lines)]
@@ -1063,6 +1063,7 @@ def test_bag_folder_without_metadata(tmp_path, sim_bag):
     out = tmp_path / 'out'
     assert main([str(bag), '--out', str(out), '--no-progress', *SIM_PARAMS]) == 0
     assert _report(out)['scans_processed'] > 0
+    assert _report(out)['storage'] == 'sqlite3'              # from the files, not the metadata
 
 
 def _wal_recording(intact: Path, bag: Path, merged_share: float) -> None:
