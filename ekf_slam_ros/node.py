@@ -210,6 +210,7 @@ class EkfSlamNode(Node):
         self._last_result = None
         self._last_scan_wall: float | None = None
         self._last_input_wall = time.monotonic()           # steady time of the newest input
+        self._restarts_seen = 0
         self._scan_walls: deque[float] = deque(maxlen=50)
         self._step_ms: deque[float] = deque(maxlen=50)
         self._step_window: deque[float] = deque(maxlen=STEP_PERCENTILE_WINDOW)
@@ -455,18 +456,22 @@ class EkfSlamNode(Node):
 
     def _drain(self) -> None:
         for warning in self.pipeline.drain_warnings():
-            if warning.kind == 'clock_jump_back':
-                # The pipeline restarted (bag loop): the old path and markers are another run's,
-                # and so are the driver's transforms (newer than the new run's: they would
-                # be taken for it, and the new ones refused as too old).
-                if self._tf_buffer is not None:
-                    self._tf_buffer.clear()
-                self._path.clear()
-                self._last_result = None
-                self._markers.reset()
-                self._landmark_pub.publish(adapters.delete_all_markers(
-                    self.config.map_frame, self.get_clock().now().nanoseconds * 1e-9))
             self._throttle(warning.kind, warning.message)
+
+    def _restart_outputs(self, restarts: int) -> None:
+        """Start the outputs again when the pipeline restarted (bag loop) before a result."""
+        if restarts == self._restarts_seen:
+            return
+        self._restarts_seen = restarts
+        # The old path and markers are another run's, and so are the driver's transforms
+        # (newer than the new run's: they would be taken for it, the new ones refused as old).
+        if self._tf_buffer is not None:
+            self._tf_buffer.clear()
+        self._path.clear()
+        self._last_result = None
+        self._markers.reset()
+        self._landmark_pub.publish(adapters.delete_all_markers(
+            self.config.map_frame, self.get_clock().now().nanoseconds * 1e-9))
 
     def _problem(self, kind: str, message: str) -> None:
         self._input_problems[kind] += 1
@@ -510,8 +515,9 @@ class EkfSlamNode(Node):
 
     def _publish_results(self, result: Any = None) -> None:
         """Publish the held scans the last pipeline call processed, then ``result``."""
-        # Results of held scans come before the warnings: a clock restart flushes the held
-        # scans of the old run first, and _drain then clears the outputs.
+        # Results of held scans come first, in the order processed: a clock restart flushes
+        # the held scans of the old run, then takes again the new run's that waited; each
+        # result's ``restarts`` tells where the outputs start again.
         for held in self.pipeline.take_results():
             self._on_result(held)
         self._drain()
@@ -519,6 +525,7 @@ class EkfSlamNode(Node):
             self._on_result(result)
 
     def _on_result(self, result: Any) -> None:
+        self._restart_outputs(result.restarts)
         now = time.monotonic()
         self._last_scan_wall = now
         self._scan_walls.append(now)

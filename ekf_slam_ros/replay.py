@@ -1229,7 +1229,7 @@ def _record(run: ReplayRun, result: Any, pipeline: Any, output: OutputBag | None
     run.whiteness.add(result.report.innovations)
     if output is not None and not output.broken:
         try:
-            output.restart(pipeline.warning_counts.get('clock_jump_back', 0), result)
+            output.restart(result.restarts, result)
             output.add_scan(result, pipeline.filter, record_ns)
         except Exception as err:  # noqa: B902 - the replay goes on without output.mcap
             output.broken = True

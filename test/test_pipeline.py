@@ -176,9 +176,50 @@ def test_clock_jump_back_resets_instead_of_corrupting():
     _straight_wheels(pipe, 100.0, 101.0, speed=0.3)
     pipe.process_scan(_scan(101.0, pose=(0.3, 0.0, 0.0)))
     assert pipe.filter.pose[0] > 0.2
-    assert pipe.process_scan(_scan(1.0)) is not None
-    assert pipe.warning_counts['clock_jump_back'] == 1
+    # A scan 100 s back: one stale scan, or the first of a restarted clock? It waits.
+    assert pipe.process_scan(_scan(1.0)) is None and pipe.waiting_samples == 1
+    assert not pipe.warning_counts
+    pipe.add_wheel_positions(1.0, 0.0, 0.0)             # the control went back too: a restart
+    assert pipe.warning_counts['clock_jump_back'] == 1 and pipe.waiting_samples == 0
+    (first,) = pipe.take_results()                      # the scan that waited, taken again
+    assert first.stamp == 1.0 and first.pose == pytest.approx([0.0, 0.0, 0.0], abs=1e-9)
     assert pipe.filter.pose == pytest.approx([0.0, 0.0, 0.0], abs=1e-9)
+
+
+@pytest.mark.parametrize('stale', ['scan', 'wheel'])
+def test_one_stale_sample_far_back_is_dropped_and_the_map_kept(stale):
+    """A second publisher, a device stamping from its boot: one sample 2 s old. No reset."""
+    pipe = SlamPipeline(_config())
+    pipe.process_scan(_scan(100.0))
+    _straight_wheels(pipe, 100.0, 101.0, speed=0.3)
+    pipe.process_scan(_scan(101.0, pose=(0.3, 0.0, 0.0)))
+    landmarks = pipe.filter.num_landmarks
+    assert landmarks >= 3
+    if stale == 'scan':
+        assert pipe.process_scan(_scan(99.0)) is None
+    else:
+        pipe.add_wheel_positions(99.0, 0.0, 0.0)
+    assert pipe.waiting_samples == 1
+    for t in np.arange(101.01, 101.5 + 1e-9, 0.01):      # the clock goes on from before
+        angle = 0.3 * (t - 100.0) / WHEEL_RADIUS
+        pipe.add_wheel_positions(float(t), angle, angle)
+    result = pipe.process_scan(_scan(101.5, pose=(0.45, 0.0, 0.0)))
+    assert pipe.waiting_samples == 0 and 'clock_jump_back' not in pipe.warning_counts
+    assert pipe.warning_counts['stamp_outlier'] == 1
+    assert pipe.skipped == ({'scan_stamp_outlier': 1} if stale == 'scan' else {})
+    assert pipe.filter.num_landmarks >= landmarks
+    assert result.odom_pose[0] == pytest.approx(0.45, abs=1e-6)
+
+
+def test_a_stale_sample_left_waiting_at_the_end_of_input_is_dropped():
+    """Nothing came after it to decide: dropped as stale, counted, said."""
+    pipe = SlamPipeline(_config())
+    pipe.process_scan(_scan(100.0))
+    pipe.process_scan(_scan(101.0))
+    assert pipe.process_scan(_scan(50.0)) is None and pipe.waiting_samples == 1
+    pipe.flush()
+    assert pipe.waiting_samples == 0 and pipe.skipped == {'scan_stamp_outlier': 1}
+    assert pipe.scans_processed == 2 and pipe.warning_counts == {'stamp_outlier': 1}
 
 
 def test_encoder_reset_is_ignored_with_a_warning():
@@ -586,19 +627,27 @@ def test_clock_that_stays_ahead_then_jumps_back_still_resets():
         pipe.process_scan(_scan(t))
     for t in (50.0, 50.2, 50.4, 50.6, 50.8):        # the new clock goes on
         pipe.process_scan(_scan(t))
-    assert pipe.process_scan(_scan(1.6)) is not None
+    # Back again, for good: after more than OUTLIER_MAX_RUN scans on it, a restart.
+    for t in (1.6, 1.8, 2.0, 2.2):
+        assert pipe.process_scan(_scan(t)) is None
+    assert [r.stamp for r in pipe.take_results()] == [1.6, 1.8, 2.0, 2.2]
     assert pipe.warning_counts == {'clock_jump_back': 1}
-    assert pipe.filter.scan_index == 1
+    assert pipe.filter.scan_index == 4
 
 
-def test_outlier_older_than_the_stamp_before_it_is_a_restart():
-    """After a far-future stamp, a stamp older than the one before it resets (bag loop)."""
+def test_after_an_outlier_the_clock_from_before_goes_on_or_restarts():
+    """After a far-future stamp: a little older than the one before it goes on; far, restarts."""
     pipe = SlamPipeline(_config())
     for t in (10.0, 10.2, 10.4):
         pipe.process_scan(_scan(t))
     pipe.process_scan(_scan(500.0))
-    assert pipe.process_scan(_scan(10.3)) is not None
-    assert pipe.warning_counts == {'clock_jump_back': 1}
+    assert pipe.process_scan(_scan(10.3)) is not None          # a small regression: goes on
+    assert pipe.warning_counts == {'stamp_outlier': 1} and pipe.filter.scan_index == 5
+    pipe.process_scan(_scan(500.0))
+    for t in (1.0, 1.2, 1.4, 1.6):                             # far back: they wait, then
+        assert pipe.process_scan(_scan(t)) is None             # the fourth makes it a restart
+    assert [r.stamp for r in pipe.take_results()] == [1.0, 1.2, 1.4, 1.6]
+    assert pipe.warning_counts['clock_jump_back'] == 1
 
 
 def _late_control_run(order: str):
@@ -698,9 +747,12 @@ def test_clock_restart_processes_held_scans_of_the_old_run_first():
     pipe = SlamPipeline(_config())
     _straight_wheels(pipe, 100.0, 101.0, speed=0.3)
     assert pipe.process_scan(_scan(101.05, pose=(0.3, 0.0, 0.0))) is None
-    pipe.add_wheel_positions(1.0, 0.0, 0.0)
-    (old,) = pipe.take_results()
+    pipe.add_wheel_positions(1.0, 0.0, 0.0)                     # waits: stale, or a restart?
+    assert pipe.held_scans == 1 and pipe.waiting_samples == 1
+    assert pipe.process_scan(_scan(1.0)) is None                # the scans' clock too: restart
+    old, new = pipe.take_results()
     assert old.stamp == 101.05 and old.odom_pose[0] == pytest.approx(0.3, abs=1e-9)
+    assert new.stamp == 1.0 and new.pose == pytest.approx([0.0, 0.0, 0.0])
     assert pipe.warning_counts == {'clock_jump_back': 1}
     assert pipe.held_scans == 0 and pipe.filter.pose == pytest.approx([0.0, 0.0, 0.0])
 

@@ -263,17 +263,22 @@ def test_bag_loop_in_localization_keeps_the_fixed_map():
     pipe.filter.load_map_dict(mapper.filter.to_map_dict())
     landmarks = pipe.filter.landmarks.copy()
     assert pipe.process_scan(_scan(100.0)) is not None
-    assert pipe.process_scan(_scan(1.0)) is not None        # the bag starts over
+    # The bag starts over: the first scans back wait; the fourth makes it a restart.
+    for t in (1.0, 1.2, 1.4, 1.6):
+        assert pipe.process_scan(_scan(t)) is None
+    assert len(pipe.take_results()) == 4
     assert pipe.warning_counts['clock_jump_back'] == 1
     assert 'fixed map is kept' in pipe.drain_warnings()[0].message
     np.testing.assert_allclose(pipe.filter.landmarks, landmarks, atol=1e-6)
-    assert len(pipe.process_scan(_scan(1.2)).report.matched) >= 3
+    assert len(pipe.process_scan(_scan(1.8)).report.matched) >= 3
     # In mapping mode the restart is a clean reset (see test_pipeline.py): an empty map.
-    mapper.process_scan(_scan(100.0))
-    mapper.process_scan(_scan(1.0))
+    for t in (100.0, 100.2, 100.4, 100.6, 100.8):            # a clock that went on ahead
+        mapper.process_scan(_scan(t))
+    for t in (1.0, 1.2, 1.4, 1.6):                           # and starts over
+        mapper.process_scan(_scan(t))
     assert mapper.warning_counts['clock_jump_back'] == 1
-    assert mapper.filter.num_landmarks >= 3                  # mapped again from this scan
-    assert mapper.filter.scan_index == 1
+    assert mapper.filter.num_landmarks >= 3                  # mapped again from these scans
+    assert mapper.filter.scan_index == 4
 
 
 def test_control_on_another_clock_than_the_scans_is_reported():
@@ -424,10 +429,14 @@ def test_any_input_stream_never_raises_or_corrupts(ops, source):
             ranges = _ranges((b, 0.5 * b, 3.0 * b), seed=a)
             ranges[rng.random(ranges.size) < b] = rng.choice([np.nan, np.inf, -1.0, 0.0])
             before = sum(pipe.skipped.values())
+            processed = pipe.scans_processed
             result = pipe.process_scan(_scan(stamp, ranges))
             n_scans += 1
-            if result is None:     # skipped, or held until control reaches its stamp
-                assert sum(pipe.skipped.values()) == before + 1 or pipe.held_scans > 0
+            if result is None:
+                # Skipped; held until control reaches its stamp; waiting for a jump back of
+                # the clock to be decided; or taken again at once, as a restart's first.
+                assert (sum(pipe.skipped.values()) == before + 1 or pipe.held_scans > 0
+                        or pipe.waiting_samples > 0 or pipe.scans_processed > processed)
         results.extend(pipe.take_results())     # held scans released by this call come first
         if kind == 'scan' and result is not None:
             results.append(result)
@@ -650,6 +659,32 @@ def test_replay_of_a_bag_recorded_in_a_loop(tmp_path, caplog):
     # The periodic topics go on on the new clock (before: only the final message of each).
     assert after['landmarks'] > 2 and after['state'] > 2, after
     assert path == pose_stamps[n:]              # the second run only, its stamps exactly
+
+
+@pytest.mark.parametrize('stale', ['/joint_states', '/scan'])
+def test_replay_of_one_stale_message_keeps_the_map(tmp_path, stale):
+    """One message 2 s older than the rest, mid-run (a second publisher): no reset, no loss."""
+    import copy
+
+    from test_replay import _sim_messages, _simulate
+    run = _simulate(4.0)
+    messages = list(_sim_messages(run, truth=False))
+    code, clean, clean_out = _replay_bag(tmp_path / 'clean', messages)
+    assert code == 0
+    of_topic = [i for i, m in enumerate(messages) if m[0] == stale]
+    k = of_topic[len(of_topic) // 2]
+    topic, kind, ns, msg = messages[k]
+    old = copy.deepcopy(msg)
+    old.header.stamp.sec -= 2
+    code, report, out = _replay_bag(tmp_path / 'stale', messages[:k + 1] + [
+        (topic, kind, ns + 1, old)] + [(t, y, n + 2, m) for t, y, n, m in messages[k + 1:]])
+    assert code == 0
+    assert 'clock_jump_back' not in report['warnings']
+    assert report['warnings']['stamp_outlier'] == 1
+    assert report['landmarks'] == clean['landmarks']
+    assert report['scans_processed'] == clean['scans_processed']
+    assert report['scans_skipped'] == ({'scan_stamp_outlier': 1} if stale == '/scan' else {})
+    assert (out / 'trajectory.tum').read_text() == (clean_out / 'trajectory.tum').read_text()
 
 
 def test_replay_path_carries_wall_clock_stamps_exactly(tmp_path):

@@ -14,6 +14,10 @@ arrives. :meth:`SlamPipeline.process_scan` then returns None, and the result com
 :meth:`SlamPipeline.take_results`, which callers read after every ``add_*``, ``process_scan``
 and :meth:`SlamPipeline.flush` call, before the value ``process_scan`` returned.
 
+A sample stamped far before its stream's newest waits the same way until it is clear whether
+the clock restarted (a bag loop: the filter is reset and the waiting samples are taken again as
+the new run's first) or the sample was stale (dropped); see ``SlamPipeline._check_clock``.
+
 Bad input never raises out of this module's ``add_*`` and :meth:`SlamPipeline.process_scan`
 methods: it is skipped, counted, and a :class:`PipelineWarning` is queued for the caller (the
 node logs through rclpy, the replay through :mod:`logging`).
@@ -26,6 +30,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 import math
 import time
+from typing import Any
 
 from ekf_slam_ros.core.ekf import EkfConfig, EkfSlam, UpdateReport
 from ekf_slam_ros.core.lines import extract_lines, LineExtractionConfig, Lines
@@ -204,6 +209,9 @@ class ScanResult:
     stamp_ns : int or None
         ``stamp`` in integer ns, exactly: the scan's ``stamp_ns`` plus the offset. None when
         the scan had none.
+    restarts : int
+        Clock restarts (``clock_jump_back`` resets) before this scan: a consumer's outputs of
+        an earlier count belong to the run before (the results of one call can span one).
 
     """
 
@@ -218,6 +226,7 @@ class ScanResult:
     frame_id: str = ''
     input_odom_pose: np.ndarray | None = None
     stamp_ns: int | None = None
+    restarts: int = 0
 
 
 class _ControlTrack:
@@ -358,6 +367,16 @@ class _ForwardJump:
     """Samples received on the new clock so far."""
 
 
+@dataclass
+class _BackwardJump:
+    """The clock of one input stream jumped back: its samples wait until that is decided."""
+
+    newest: float
+    """The newest stamp (s, as used) before the jump."""
+    run: int = 1
+    """Samples received on the older clock so far."""
+
+
 def _lerp(v0: np.ndarray, v1: np.ndarray, weight: float) -> np.ndarray:
     return v0 + weight * (v1 - v0)
 
@@ -413,6 +432,11 @@ class SlamPipeline:
         self._last_raw_control_stamp = 0.0
         self._jump_dt = _NOMINAL_JUMP_DT
         self._forward: dict[str, _ForwardJump] = {}
+        self._backward: dict[str, _BackwardJump] = {}
+        self._deferred_now = False
+        self.restarts = 0
+        # (stream, call, arguments) of the samples that wait for a jump back to be decided.
+        self._deferred: list[tuple[str, Callable[..., Any], tuple]] = []
 
     # -- bookkeeping -------------------------------------------------------------------------
 
@@ -429,6 +453,8 @@ class SlamPipeline:
         self._last_scan_stamp = None
         self._last_control_stamp = None
         self._forward.clear()
+        self._backward.clear()
+        self._deferred.clear()
         self._held.clear()
 
     def take_results(self) -> list[ScanResult]:
@@ -446,9 +472,24 @@ class SlamPipeline:
         return out
 
     def flush(self) -> None:
-        """Process the held scans now with the control there is (end of input)."""
+        """
+        Process the held scans now with the control there is (end of input).
+
+        Samples still waiting for a jump back of their clock to be decided (nothing came
+        after them) are dropped as stale, with a warning (``stamp_outlier``).
+        """
+        for stream in list(self._backward):
+            self._drop_deferred(stream, 'no', math.nan)
+        self._flush_held()
+
+    def _flush_held(self) -> None:
         while self._held:
             self._process_held()
+
+    @property
+    def waiting_samples(self) -> int:
+        """Return how many samples wait for a jump back of their clock to be decided."""
+        return len(self._deferred)
 
     def release_expired(self, now: float) -> None:
         """
@@ -474,6 +515,12 @@ class SlamPipeline:
         stamps = [t for t in (self._last_scan_stamp, self._last_control_stamp,
                               self._held[-1].stamp if self._held else None) if t is not None]
         return max(stamps) if stamps else None
+
+    def _process_deferred_scan(self, scan: ScanInput) -> None:
+        """Take a scan again after a restart: held, or processed (see :meth:`take_results`)."""
+        result = self._take_scan(scan)
+        if result is not None:
+            self._results.append(result)
 
     def _process_held(self) -> None:
         result = self._process_now(self._held.popleft())
@@ -558,11 +605,28 @@ class SlamPipeline:
         self.skipped[kind] += 1
         self._warn(kind, message)
 
-    def _check_clock(self, stamp: float, last: float | None, what: str) -> float | None:
-        """Return the stamp to use, clamping a small regression; None after a reset."""
+    def _check_clock(self, stamp: float, last: float | None, what: str,
+                     call: tuple[Callable[..., Any], tuple] | None = None) -> float | None:
+        """
+        Return the stamp to use, clamping a small regression; None after a reset or a deferral.
+
+        A stamp more than ``max_stamp_regression`` older than its stream's newest is either
+        one stale sample (a second publisher, a device stamping from its own boot) or a clock
+        that restarted (a bag played in a loop, a simulator restarted). The sample waits, with
+        ``call`` to take it again, until that is decided: the stream's next sample on the
+        clock from before makes it an outlier, dropped (``stamp_outlier``); the other stream
+        jumping back too, or more than :data:`OUTLIER_MAX_RUN` samples on the older clock, a
+        restart: the filter is reset (``clock_jump_back``) and the waiting samples are taken
+        again in their order, then this one. ``self._deferred_now`` tells a caller that its
+        sample is waiting (None was returned without a reset).
+        """
+        self._deferred_now = False
         stream = 'scan' if what == 'scan' else 'control'
         limit = self.config.max_stamp_regression
         jump = self._forward.get(stream)
+        if last is None or stamp >= last - limit:
+            if stream in self._backward:
+                self._drop_deferred(stream, what, stamp)
         if last is None or stamp >= last:
             if jump is not None:
                 jump.run += 1
@@ -579,19 +643,32 @@ class SlamPipeline:
                        f'{what} stamp {stamp:.6f} s is {back:.3f} s older than the newest '
                        f'({last:.6f} s); processed as if at the newest time')
             return last
-        if jump is not None and stamp >= jump.base:
-            # The newest stamp jumped ahead and this one continues the clock from before it:
-            # the jump was one bad stamp (logs have them), not a restart.
+        if jump is not None and stamp >= jump.base - limit:
+            # The newest stamp jumped ahead and this one continues the clock from before it
+            # (as a stamp after it, or one regressing by less than the limit, clamped): the
+            # jump was one bad stamp (logs have them), not a restart.
             del self._forward[stream]
             self._warn('stamp_outlier',
                        f'{what} stamp {last:.6f} s was {last - jump.base:.3f} s ahead of the '
                        f'one before ({jump.base:.6f} s) and {stamp:.6f} s continues from that: '
                        'an outlier stamp, dropped; the filter goes on')
+            used = max(stamp, jump.base)
             if stream == 'control':
-                self._drop_control_after(jump, stamp)
-            return stamp
+                self._drop_control_after(jump, used)
+            return used
+        pending = self._backward.get(stream)
+        other = self._backward.get('control' if stream == 'scan' else 'scan')
+        if call is not None and other is None and (pending is None
+                                                   or pending.run < OUTLIER_MAX_RUN):
+            if pending is None:
+                self._backward[stream] = _BackwardJump(newest=last)
+            else:
+                pending.run += 1
+            self._deferred.append((stream, call[0], call[1]))
+            self._deferred_now = True
+            return None
         # The held scans belong to the run before the restart.
-        self.flush()
+        self._flush_held()
         # In localization the map is given and fixed: a restart relocalises in it.
         keep_map = self.config.ekf.mode == 'localization'
         self._warn('clock_jump_back',
@@ -599,8 +676,31 @@ class SlamPipeline:
                    f'max_stamp_regression = {limit} s): the clock '
                    'restarted (bag loop?); the filter was reset'
                    + (' (the fixed map is kept)' if keep_map else ''))
+        waiting = self._deferred + ([(stream, call[0], call[1])] if call is not None else [])
         self.reset(keep_map=keep_map)
+        self.restarts += 1
+        if call is None:
+            return None
+        # The samples that waited are the new run's first, in the order they came, then this
+        # one: each taken again from the start, as if the run had begun with it.
+        for _, method, args in waiting:
+            method(*args)
+        self._deferred_now = True
         return None
+
+    def _drop_deferred(self, stream: str, what: str, stamp: float) -> None:
+        """Drop a stream's waiting samples: its clock went on from before its jump back."""
+        pending = self._backward.pop(stream)
+        dropped = sum(1 for s, _, _ in self._deferred if s == stream)
+        self._deferred = [item for item in self._deferred if item[0] != stream]
+        if stream == 'scan':
+            self.skipped['scan_stamp_outlier'] += dropped
+        after = (f'were followed by {what} stamp {stamp:.6f} s, which continues the clock'
+                 if math.isfinite(stamp) else 'were the last input')
+        self._warn('stamp_outlier',
+                   f'{dropped} {stream} sample(s) stamped more than max_stamp_regression '
+                   f'before the newest ({pending.newest:.6f} s) {after}: stale samples, '
+                   'dropped; the filter goes on')
 
     def _drop_control_after(self, jump: _ForwardJump, stamp: float) -> None:
         """Forget the buffered control samples of an outlier clock, newer than ``stamp``."""
@@ -617,14 +717,17 @@ class SlamPipeline:
             self._velocity = (samples[-1][0], jump.velocity[1])
         self._last_raw_control_stamp = jump.raw_base
 
-    def _accept_control(self, stamp: float, what: str) -> float | None:
+    def _accept_control(self, stamp: float, what: str,
+                        call: tuple[Callable[..., Any], tuple] | None = None) -> float | None:
         if not math.isfinite(stamp) or stamp <= 0.0:
             self._warn(f'{what}_bad_stamp', f'{what} stamp {stamp!r} is not a positive time; '
                        'sample skipped')
             return None
         previous = self._last_control_stamp
-        used = self._check_clock(stamp, previous, what)
+        used = self._check_clock(stamp, previous, what, call)
         if used is None:
+            if self._deferred_now:
+                return None                    # waits: a stale sample, or a restart's first
             used = stamp
         # The motion allowed before a sample counts as a jump is measured on the samples' own
         # stamps, never less than a nominal interval: real logs have stamps 1 ms apart for
@@ -656,7 +759,8 @@ class SlamPipeline:
             return
         since = stamp - self._last_raw_control_stamp if self._last_control_stamp is not None \
             else 0.0
-        used = self._accept_control(stamp, 'wheel')
+        used = self._accept_control(stamp, 'wheel', (self.add_wheel_positions,
+                                                     (stamp, left, right)))
         if used is None:
             return
         # Plain floats: a few operations per sample, at the encoders' rate.
@@ -740,7 +844,8 @@ class SlamPipeline:
             self._warn('wheel_jump', f'wheel speeds {speed.tolist()} m/s exceed '
                        f'max_wheel_speed = {self.config.max_wheel_speed} m/s; sample skipped')
             return
-        used = self._accept_control(stamp, 'wheel')
+        used = self._accept_control(stamp, 'wheel', (self.add_wheel_velocities,
+                                                     (stamp, left, right)))
         if used is None:
             return
         last = self._track.last
@@ -766,7 +871,7 @@ class SlamPipeline:
             self._warn('odom_nan', f'odometry pose {pose.tolist()!r} is not a finite (x, y, θ); '
                        'sample skipped')
             return
-        used = self._accept_control(stamp, 'odom')
+        used = self._accept_control(stamp, 'odom', (self.add_odometry, (stamp, pose)))
         if used is None:
             return
         pose = compose_pose(self._odom_offset, pose)
@@ -904,21 +1009,29 @@ class SlamPipeline:
                            f'(0, {MAX_SWEEP_TIME:g}] s: the scan is taken from one pose')
                 scan = replace(scan, time_increment=0.0)
         self._note_control_lead(scan)
+        return self._take_scan(scan)
+
+    def _take_scan(self, scan: ScanInput) -> ScanResult | None:
+        """Hold a validated scan until control reaches it, or process it now."""
+        stamp = float(scan.stamp)
         if self._should_hold(stamp, self._sweep_end(scan)):
             while len(self._held) >= MAX_HELD_SCANS:
                 self._process_held()
             self.release_expired(stamp)
             self._held.append(scan)
             return None
-        self.flush()
+        self._flush_held()
         return self._process_now(scan)
 
     def _process_now(self, scan: ScanInput) -> ScanResult | None:
         """Process a validated scan: integrate, extract, update."""
         start = time.perf_counter()
         stamp = float(scan.stamp)
-        used = self._check_clock(stamp, self._last_scan_stamp, 'scan')
+        used = self._check_clock(stamp, self._last_scan_stamp, 'scan',
+                                 (self._process_deferred_scan, (scan,)))
         if used is None:
+            if self._deferred_now:
+                return None                    # waits: a stale scan, or a restart's first
             used = stamp
         self._last_scan_stamp = used
         self._integrate_to(used, scan=True)
@@ -953,7 +1066,7 @@ class SlamPipeline:
                           input_odom_pose=self._input_odom_pose(),
                           extract_ms=extract_ms,
                           step_ms=1e3 * (time.perf_counter() - start), frame_id=scan.frame_id,
-                          stamp_ns=scan.stamp_ns)
+                          stamp_ns=scan.stamp_ns, restarts=self.restarts)
 
     def _sweep_motion(self, scan: ScanInput, start: float) -> np.ndarray | None:
         """
