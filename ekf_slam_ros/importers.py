@@ -63,6 +63,9 @@ URG_SCAN_TIME = 0.1
 SIM_START_TIME = 1000.0
 """First stamp (s) of a simulated bag: clear of zero, which ROS tools read as "time not set"."""
 
+MAX_SIM_DURATION = 36000.0
+"""Longest simulated run (s) ``ekf_slam_import sim`` writes: it is simulated in memory first."""
+
 
 @dataclass
 class ImportSummary:
@@ -376,6 +379,11 @@ def import_sim(output: str | Path, *, steps: int | None = None, duration: float 
         options['duration'] = (steps - 1) / defaults.control_rate
     elif duration is not None:
         options['duration'] = duration
+    if options.get('duration', 0.0) > MAX_SIM_DURATION:
+        raise ValueError(f'a simulated run of {options["duration"]:g} s is longer than '
+                         f'{MAX_SIM_DURATION:g} s: the run is simulated in memory first (at '
+                         f'{defaults.control_rate:g} Hz control and {defaults.scan_rate:g} Hz '
+                         'scans); write longer runs as several bags')
     run = sim.simulate(sim.SimConfig(**options), seed=seed)
     laser = run.config.laser
     geometry = bagio.ScanGeometry(

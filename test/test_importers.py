@@ -166,6 +166,14 @@ def test_sim_bag(tmp_path: Path) -> None:
             assert bagio.header_ns(messages[k - 1][2]) == bagio.header_ns(msg)
 
 
+@pytest.mark.parametrize('length', [['--duration', '1e9'], ['--steps', '100000000000']])
+def test_sim_run_too_long_to_simulate_is_a_usage_error(tmp_path: Path, caplog, length) -> None:
+    """A run of years is refused at once with the limit, not after running out of memory."""
+    assert importers.main(['sim', str(tmp_path / 'sim'), *length]) == 2
+    assert 'longer than 36000 s' in caplog.text
+    assert not (tmp_path / 'sim').exists()
+
+
 def test_bundled_bags(bags_dir: Path) -> None:
     """The bundled bags exist, stay small, and the Intel cut scores like its source log."""
     total = sum(bagio.bag_size(p) for p in bags_dir.iterdir() if p.is_dir())
