@@ -6,7 +6,8 @@ Import real and simulated recordings into rosbag2: ``ekf_slam_import carmen|mine
 ::
 
     ekf_slam_import carmen LOG.clf OUT [--start S] [--duration D] [--relations R
-                                       --relations-out F]
+                                       --relations-out F] [--odometry-scale ROT TRANS]
+                                       [--odometry-noise K [--seed S]]
     ekf_slam_import mines EXP.dat OUT [--start S] [--duration D]
     ekf_slam_import sim OUT [--steps N | --duration D] [--seed S]
 
@@ -28,6 +29,9 @@ so a reader in bag order sees "wheels moved" then "scan arrived", in the log's l
 ``--start S --duration D`` cut the log to [S, S + D) seconds after its first stamp, measured on
 the running maximum of the stamps: a monotonic clock, so the cut is one contiguous range of
 lines even where stamps jump back.
+
+``--odometry-scale`` and ``--odometry-noise`` write the log with its odometry made worse
+(:func:`perturb_odometry`): to see how a parameter file does with another robot's odometry.
 """
 
 from __future__ import annotations
@@ -229,11 +233,69 @@ def mines_geometry(log: MinesLog) -> bagio.ScanGeometry:
         time_increment=URG_SCAN_TIME / 1024.0)
 
 
+def perturb_odometry(odom: np.ndarray, *, rotation_scale: float = 0.0,
+                     translation_scale: float = 0.0, noise_k: float = 0.0,
+                     wheel_separation: float = 0.33, seed: int = 0) -> np.ndarray:
+    """
+    Return an odometry made worse: scaled increments and wheel-travel noise, integrated again.
+
+    For testing a parameter file on odometry other than the log's own (another robot). Each
+    increment between consecutive poses, in the robot frame of the first, has its rotation
+    scaled by 1 + ``rotation_scale`` and its translation by 1 + ``translation_scale`` (a
+    miscalibrated wheel base or radius); then each wheel's travel Δs_l, Δs_r (the increment
+    on a differential drive of ``wheel_separation``) gets a zero-mean error of variance
+    ``noise_k`` · |Δs| (m), the motion model's own noise. The first pose is kept.
+
+    Parameters
+    ----------
+    odom : (n, 3) ndarray
+        Odometry poses [x m, y m, θ rad], in time order.
+    rotation_scale, translation_scale : float, keyword-only
+        Relative scale errors (0.02: 2 % more).
+    noise_k : float, keyword-only
+        Wheel travel variance per metre travelled (m), ≥ 0.
+    wheel_separation : float, keyword-only
+        b (m) the increments are split into wheel travels with.
+    seed : int, keyword-only
+        Seed of the noise.
+
+    Returns
+    -------
+    (n, 3) ndarray
+        The new poses, θ wrapped to (−π, π].
+
+    """
+    from ekf_slam_ros.core.motion import compose_pose, relative_pose, wrap_angle
+    if not (noise_k >= 0.0 and math.isfinite(noise_k)):
+        raise ValueError(f'the odometry noise must be a finite k >= 0 m, got {noise_k!r}')
+    if not (math.isfinite(rotation_scale) and math.isfinite(translation_scale)
+            and rotation_scale > -1.0 and translation_scale > -1.0):
+        raise ValueError('the odometry scale errors must be finite and > -1, got '
+                         f'{rotation_scale!r}, {translation_scale!r}')
+    odom = np.asarray(odom, dtype=float).reshape(-1, 3)
+    rng = np.random.default_rng(seed)
+    half = 0.5 * float(wheel_separation)
+    out = odom.copy()
+    for i in range(1, odom.shape[0]):
+        dx, dy, dth = relative_pose(odom[i - 1], odom[i])
+        dx, dy = dx * (1.0 + translation_scale), dy * (1.0 + translation_scale)
+        dth *= 1.0 + rotation_scale
+        if noise_k > 0.0:
+            left, right = dx - half * dth, dx + half * dth
+            left += rng.normal(0.0, math.sqrt(noise_k * abs(left)))
+            right += rng.normal(0.0, math.sqrt(noise_k * abs(right)))
+            dx, dth = 0.5 * (left + right), (right - left) / (2.0 * half)
+        out[i] = compose_pose(out[i - 1], np.array([dx, dy, dth]))
+    out[:, 2] = wrap_angle(out[:, 2])
+    return out
+
+
 def import_carmen(log_path: str | Path, output: str | Path, *, start: float = 0.0,
                   duration: float | None = None, storage: str = 'mcap',
                   compress: bool = True, overwrite: bool = False,
                   relations: str | Path | None = None,
                   relations_out: str | Path | None = None,
+                  odometry_error: dict[str, float] | None = None,
                   progress: bool = False) -> ImportSummary:
     """
     Import a CARMEN log's FLASER scans and raw odometry into a rosbag2 bag.
@@ -255,6 +317,9 @@ def import_carmen(log_path: str | Path, output: str | Path, *, start: float = 0.
     relations, relations_out : str or Path, keyword-only
         When both are given, the relations of ``relations`` whose two stamps are scans of the
         cut are written to ``relations_out``.
+    odometry_error : dict, keyword-only
+        Make the odometry worse before writing it: the keyword arguments of
+        :func:`perturb_odometry` (over the whole log, before the cut). None: as recorded.
     progress : bool, keyword-only
         Show a progress bar when stderr is a terminal.
 
@@ -265,6 +330,7 @@ def import_carmen(log_path: str | Path, output: str | Path, *, start: float = 0.
 
     """
     log = read_carmen_log(log_path)
+    odom = log.odom if not odometry_error else perturb_odometry(log.odom, **odometry_error)
     all_relations = read_relations(relations) if relations is not None else None
     i0, i1 = cut_range(log.stamps, start=start, duration=duration)
     geometry = carmen_geometry(log)
@@ -272,11 +338,13 @@ def import_carmen(log_path: str | Path, output: str | Path, *, start: float = 0.
     summary = ImportSummary(output=Path(output), n_skipped_lines=log.n_skipped)
     custom = {'ekf_slam_ros.source': f'CARMEN log {Path(log_path).name}, scans {i0}..{i1 - 1}',
               'ekf_slam_ros.control_source': 'odom'}
+    if odometry_error:
+        custom['ekf_slam_ros.odometry_error'] = repr(dict(sorted(odometry_error.items())))
     with bagio.BagWriter(output, storage=storage, compress=compress, overwrite=overwrite,
                          custom_data=custom) as writer:
         for i in _progress(range(i0, i1), total=i1 - i0, desc='carmen', enabled=progress):
             stamp_ns = bagio.stamp_to_ns(float(log.stamps[i]), resolution_ns=1000)
-            writer.write('/odom', bagio.odometry(stamp_ns, ODOM_FRAME, BASE_FRAME, log.odom[i]))
+            writer.write('/odom', bagio.odometry(stamp_ns, ODOM_FRAME, BASE_FRAME, odom[i]))
             writer.write('/scan', bagio.laser_scan(stamp_ns, LASER_FRAME, geometry,
                                                    log.ranges[i]))
         summary.counts = dict(writer.counts)
@@ -458,6 +526,15 @@ def _build_parser() -> argparse.ArgumentParser:
                         help='benchmark relations file to cut along with the log')
     carmen.add_argument('--relations-out', type=Path, default=None,
                         help='where to write the relations inside the cut')
+    carmen.add_argument('--odometry-scale', type=float, nargs=2, default=None,
+                        metavar=('ROTATION', 'TRANSLATION'),
+                        help='make the odometry worse: scale its increments by 1 + these '
+                             '(0.02: 2 %% more)')
+    carmen.add_argument('--odometry-noise', type=float, default=None, metavar='K',
+                        help='make the odometry worse: add wheel-travel noise of variance '
+                             "K·|Δs| (m), the motion model's, to each increment")
+    carmen.add_argument('--seed', type=int, default=0,
+                        help='seed of --odometry-noise (default 0)')
     _add_common(carmen)
     mines = sub.add_parser('mines', help='Mines ParisTech run (scans + wheel encoders)')
     mines.add_argument('log', type=Path, help='expN.dat file')
@@ -486,9 +563,16 @@ def main(argv: list[str] | None = None) -> int:
         if args.format == 'carmen':
             if (args.relations is None) != (args.relations_out is None):
                 raise ValueError('--relations and --relations-out go together')
+            error: dict[str, float] = {}
+            if args.odometry_scale is not None:
+                error.update(rotation_scale=args.odometry_scale[0],
+                             translation_scale=args.odometry_scale[1])
+            if args.odometry_noise is not None:
+                error.update(noise_k=args.odometry_noise, seed=args.seed)
             summary = import_carmen(args.log, args.output, start=args.start,
                                     duration=args.duration, relations=args.relations,
-                                    relations_out=args.relations_out, **common)
+                                    relations_out=args.relations_out,
+                                    odometry_error=error or None, **common)
         elif args.format == 'mines':
             summary = import_mines(args.log, args.output, start=args.start,
                                    duration=args.duration, **common)

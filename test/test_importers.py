@@ -174,6 +174,30 @@ def test_sim_run_too_long_to_simulate_is_a_usage_error(tmp_path: Path, caplog, l
     assert not (tmp_path / 'sim').exists()
 
 
+def test_perturbed_odometry_has_the_scale_and_noise_asked_for() -> None:
+    """Scaled increments, and wheel-travel noise of the motion model's variance k·|Δs|."""
+    from ekf_slam_ros.evaluation import relative_poses
+    n, step, b = 20001, 0.01, 0.33
+    straight = np.column_stack([step * np.arange(n), np.zeros(n), np.zeros(n)])
+    turning = np.column_stack([np.zeros(n), np.zeros(n), 0.001 * np.arange(n)])
+    assert importers.perturb_odometry(straight) == pytest.approx(straight, abs=1e-12)
+    far = importers.perturb_odometry(straight, translation_scale=0.03)
+    assert far[-1, 0] == pytest.approx(1.03 * straight[-1, 0], rel=1e-9)
+    turned = importers.perturb_odometry(turning, rotation_scale=0.1)
+    assert np.unwrap(turned[:, 2])[-1] == pytest.approx(1.1 * turning[-1, 2], rel=1e-9)
+    k = 2e-3
+    noisy = importers.perturb_odometry(straight, noise_k=k, wheel_separation=b, seed=1)
+    steps = relative_poses(noisy[:-1], noisy[1:])
+    # Each wheel travels 0.01 m a step: var(Δs) = k·(0.01 + 0.01)/4, var(Δθ) = k·0.02/b².
+    assert np.var(steps[:, 0]) == pytest.approx(k * 2 * step / 4, rel=0.05)
+    assert np.var(steps[:, 2]) == pytest.approx(k * 2 * step / b ** 2, rel=0.05)
+    assert np.mean(steps[:, 0]) == pytest.approx(step, abs=1e-4)
+    again = importers.perturb_odometry(straight, noise_k=k, wheel_separation=b, seed=1)
+    np.testing.assert_array_equal(noisy, again)
+    with pytest.raises(ValueError):
+        importers.perturb_odometry(straight, noise_k=-1.0)
+
+
 def test_bundled_bags(bags_dir: Path) -> None:
     """The bundled bags exist, stay small, and the Intel cut scores like its source log."""
     total = sum(bagio.bag_size(p) for p in bags_dir.iterdir() if p.is_dir())
