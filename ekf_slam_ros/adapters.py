@@ -49,7 +49,8 @@ from visualization_msgs.msg import Marker, MarkerArray
 __all__ = [
     'DIAG_ERROR', 'DIAG_OK', 'DIAG_WARN', 'LandmarkMarkers', 'ScanInput', 'WheelReading',
     'WheelSample', 'delete_all_markers', 'diagnostics_msg', 'feed_wheels', 'initial_pose',
-    'joint_state_msg', 'landmark_markers', 'laser_scan_msg', 'map_to_odom_transform',
+    'joint_state_msg', 'landmark_markers', 'laser_mount_from_transforms', 'laser_scan_msg',
+    'map_to_odom_transform',
     'ns_to_stamp', 'odom_pose', 'odometry_cdr', 'odometry_msg', 'parse_state_msg', 'path_msg',
     'pose_cdr', 'pose_msg', 'pose_stamped', 'quaternion_from_yaw', 'result_stamp',
     'scan_input', 'scan_line_markers', 'sec_to_stamp', 'stamp_to_ns', 'stamp_to_sec',
@@ -286,6 +287,59 @@ def feed_wheels(pipeline: Any, sample: WheelSample) -> None:
 def yaw_from_quaternion(q: Any) -> float:
     """Return the yaw (rad, in (−π, π]) of a quaternion-like object with x, y, z, w."""
     return float(motion.yaw_from_quaternion(float(q.x), float(q.y), float(q.z), float(q.w)))
+
+
+_StaticTransform = tuple[str, str, Sequence[float], Sequence[float]]
+
+
+def laser_mount_from_transforms(transforms: Iterable[_StaticTransform], base_frame: str,
+                                laser_frame: str) -> tuple[float, float, float, bool] | None:
+    """
+    Return the laser's mount in the robot frame from static transforms (a bag's /tf_static).
+
+    Parameters
+    ----------
+    transforms : iterable of (parent, child, (x, y, z), (qx, qy, qz, qw))
+        Each transform: the child frame's pose in the parent frame (m, unit quaternion).
+    base_frame, laser_frame : str
+        The robot's frame and the scans' frame (a leading '/' is ignored).
+
+    Returns
+    -------
+    (x m, y m, yaw rad, upside_down) or None
+        The laser frame's origin and the heading of its x axis in the robot's xy plane, and
+        whether its z axis points down (a laser mounted upside down); None when the
+        transforms do not lead from the laser frame up to the robot frame.
+
+    """
+    parent_of: dict[str, tuple[str, np.ndarray]] = {}
+    for parent, child, xyz, quat in transforms:
+        qx, qy, qz, qw = (float(v) for v in quat)
+        norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        if not (norm > 0.0 and math.isfinite(norm)):
+            continue
+        qx, qy, qz, qw = qx / norm, qy / norm, qz / norm, qw / norm
+        T = np.eye(4)
+        T[:3, :3] = [[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw),
+                      2 * (qx * qz + qy * qw)],
+                     [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz),
+                      2 * (qy * qz - qx * qw)],
+                     [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw),
+                      1 - 2 * (qx * qx + qy * qy)]]
+        T[:3, 3] = [float(v) for v in xyz]
+        parent_of[str(child).lstrip('/')] = (str(parent).lstrip('/'), T)
+    base, frame = base_frame.lstrip('/'), laser_frame.lstrip('/')
+    pose = np.eye(4)
+    for _ in range(len(parent_of) + 1):
+        if frame == base:
+            R = pose[:3, :3]
+            return (float(pose[0, 3]), float(pose[1, 3]), math.atan2(R[1, 0], R[0, 0]),
+                    bool(R[2, 2] < 0.0))
+        if frame not in parent_of:
+            return None
+        frame, T = parent_of[frame]
+        pose = T @ pose
+    return None                                 # a cycle
 
 
 def quaternion_from_yaw(yaw: float) -> Quaternion:

@@ -76,7 +76,7 @@ from typing import Any
 from ekf_slam_ros import adapters, bagio, evaluation, mapfile, params, plot
 from ekf_slam_ros.core.ekf import EkfSlam, InnovationWhiteness
 from ekf_slam_ros.core.mapcheck import crossing_walls
-from ekf_slam_ros.core.motion import compose_pose, relative_pose
+from ekf_slam_ros.core.motion import compose_pose, relative_pose, wrap_angle
 from ekf_slam_ros.core.pipeline import ScanInput, SlamPipeline
 from ekf_slam_ros.datasets import read_relations
 import numpy as np
@@ -1006,6 +1006,8 @@ def replay_in_process(bag: Path, config: Any, *, output: OutputBag | None = None
             run.error(f'bag {bag} holds no message on the scan/control topics')
         if output is not None:
             output.set_duration(_bag_duration_s(reader))
+        if map_dict is None:                # the first pass says it; the final-map pass not
+            _check_laser_mount(reader, plan, config, run, loud=loud)
         _run_loop(reader, plan, config, pipeline, run, output, progress, on_result, loud,
                   record_time)
         if plan.total and not run.scans_read and not run.errors:
@@ -1204,6 +1206,60 @@ def _read_ahead(messages: Iterator[tuple[Connection, int, bytes]],
 class _Warning:
     kind: str
     message: str
+
+
+LASER_MOUNT_TOLERANCE = (0.01, math.radians(1.0))
+"""Largest difference (m, rad) between the laser_* parameters and a bag's /tf_static mount."""
+
+
+def _check_laser_mount(reader: Any, plan: _Plan, config: Any, run: ReplayRun, *,
+                       loud: bool = True) -> None:
+    """
+    Warn when the bag's /tf_static places the laser elsewhere than the laser_* parameters.
+
+    The filter takes the mount from its parameters only (the node does not read it from TF):
+    a robot description that says otherwise is a mount the parameters forgot.
+    """
+    static = [c for c in reader.connections
+              if c.topic == '/tf_static' and c.msgtype == 'tf2_msgs/msg/TFMessage']
+    scans = [c for c in plan.connections if plan.kind[c.id] == 'scan']
+    if not static or not scans:
+        return
+    store = get_typestore(Stores.ROS2_JAZZY)
+    try:
+        frame = ''
+        for conn, _, raw in reader.messages(connections=scans):
+            frame = store.deserialize_cdr(raw, conn.msgtype).header.frame_id
+            break
+        edges = []
+        for conn, _, raw in reader.messages(connections=static):
+            for t in store.deserialize_cdr(raw, conn.msgtype).transforms:
+                v, q = t.transform.translation, t.transform.rotation
+                edges.append((t.header.frame_id, t.child_frame_id, (v.x, v.y, v.z),
+                              (q.x, q.y, q.z, q.w)))
+    except Exception as err:  # noqa: B902 - a check only: the run goes on without it
+        LOG.info('the laser mount in /tf_static was not checked: %s: %s',
+                 type(err).__name__, err)
+        return
+    mount = adapters.laser_mount_from_transforms(edges, config.base_frame, frame)
+    if mount is None:
+        return
+    x, y, yaw, upside_down = mount
+    px, py, pyaw = config.slam.ekf.laser_mount
+    if (math.hypot(x - px, y - py) <= LASER_MOUNT_TOLERANCE[0]
+            and abs(wrap_angle(yaw - pyaw)) <= LASER_MOUNT_TOLERANCE[1]
+            and upside_down == config.slam.laser_upside_down):
+        return
+    fix = f'-p laser_x:={x:.3f} -p laser_y:={y:.3f} -p laser_yaw:={yaw:.4f}'
+    if upside_down != config.slam.laser_upside_down:
+        fix += f' -p laser_upside_down:={str(upside_down).lower()}'
+    _WarningLog(run.warnings, loud=loud).log([_Warning(
+        'laser_mount_mismatch',
+        f"the bag's /tf_static puts {frame!r} at x {x:.3f} m, y {y:.3f} m, yaw "
+        f'{math.degrees(yaw):.1f}°{" upside down" if upside_down else ""} in '
+        f'{config.base_frame!r}, but the parameters say x {px:.3f} m, y {py:.3f} m, yaw '
+        f'{math.degrees(pyaw):.1f}°{" upside down" if config.slam.laser_upside_down else ""}'
+        f' (the filter uses the parameters, not TF): {fix} if the TF is right')])
 
 
 def _bad_message(run: ReplayRun, warnings: _WarningLog, kind: str, conn: Connection,

@@ -14,6 +14,7 @@ from types import SimpleNamespace
 
 from ekf_slam_ros import adapters
 from ekf_slam_ros.adapters import ScanInput
+from ekf_slam_ros.core.motion import wrap_angle
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from hypothesis import given, settings, strategies as st
 from nav_msgs.msg import Odometry
@@ -427,3 +428,26 @@ def test_wheel_sample_never_raises(names, position, velocity):
         li, ri = names.index('l'), names.index('r')
         for got, want in ((reading.sample.left, values[li]), (reading.sample.right, values[ri])):
             assert got == want or (math.isnan(got) and math.isnan(want))
+
+
+def test_laser_mount_from_a_chain_of_static_transforms():
+    """base_footprint → base_link → base_scan: the mount in the robot's plane, upside down."""
+    half = 0.5 * math.pi
+    # base_scan 3.2 cm behind base_link, turned to face backwards, rolled over (upside down).
+    qz, qw = math.sin(half), math.cos(half)                     # yaw π
+    roll = (math.sin(half), 0.0, 0.0, math.cos(half))           # roll π
+    # q = q_yaw ⊗ q_roll
+    q = (qw * roll[0], qz * roll[0], qz * roll[3], qw * roll[3])
+    edges = [('base_footprint', 'base_link', (0.0, 0.0, 0.01), (0.0, 0.0, 0.0, 1.0)),
+             ('/base_link', 'base_scan', (-0.032, 0.005, 0.17), q),
+             ('base_link', 'imu_link', (0.1, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))]
+    x, y, yaw, upside_down = adapters.laser_mount_from_transforms(edges, 'base_footprint',
+                                                                  'base_scan')
+    assert (x, y) == pytest.approx((-0.032, 0.005), abs=1e-12)
+    assert abs(wrap_angle(yaw - math.pi)) < 1e-9 and upside_down
+    upright = edges[:1] + [('base_link', 'base_scan', (0.0, 0.0, 0.1), (0.0, 0.0, 0.0, 1.0))]
+    assert adapters.laser_mount_from_transforms(upright, 'base_link', '/base_scan') == (
+        0.0, 0.0, 0.0, False)
+    assert adapters.laser_mount_from_transforms(edges, 'odom', 'base_scan') is None
+    cycle = [('a', 'b', (0, 0, 0), (0, 0, 0, 1)), ('b', 'a', (0, 0, 0), (0, 0, 0, 1))]
+    assert adapters.laser_mount_from_transforms(cycle, 'base_link', 'a') is None

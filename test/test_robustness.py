@@ -687,6 +687,28 @@ def test_replay_of_one_stale_message_keeps_the_map(tmp_path, stale):
     assert (out / 'trajectory.tum').read_text() == (clean_out / 'trajectory.tum').read_text()
 
 
+@pytest.mark.parametrize('mount', [(0.0, 0.0), (-0.032, 0.0)])
+def test_replay_warns_when_tf_static_places_the_laser_elsewhere(tmp_path, mount):
+    """A robot description saying the laser sits 3.2 cm back: the parameters are told."""
+    from rosbags.typesys import get_typestore, Stores
+
+    from test_replay import _sim_messages, _simulate
+    types = get_typestore(Stores.ROS2_JAZZY).types
+    run = _simulate(1.0)
+    messages = list(_sim_messages(run, truth=False))
+    transform = types['geometry_msgs/msg/TransformStamped'](
+        header=types['std_msgs/msg/Header'](
+            stamp=types['builtin_interfaces/msg/Time'](sec=1, nanosec=0), frame_id='base_link'),
+        child_frame_id='laser', transform=types['geometry_msgs/msg/Transform'](
+            translation=types['geometry_msgs/msg/Vector3'](x=mount[0], y=mount[1], z=0.2),
+            rotation=types['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0)))
+    static = ('/tf_static', 'tf2_msgs/msg/TFMessage', messages[0][2] - 1,
+              types['tf2_msgs/msg/TFMessage'](transforms=[transform]))
+    code, report, _ = _replay_bag(tmp_path, [static] + messages)
+    assert code == 0 and report['scans_processed'] > 0
+    assert report['warnings'].get('laser_mount_mismatch', 0) == (1 if mount[0] else 0)
+
+
 def test_replay_path_carries_wall_clock_stamps_exactly(tmp_path):
     """output.mcap's ~/path is stamped with the scans' own stamps, to the ns, like ~/pose."""
     from rosbags.rosbag2 import Reader
