@@ -424,10 +424,16 @@ def open_bag(path: str | Path, *, shown_as: str | Path | None = None,
 
 
 def _compressed_files(path: Path) -> list[Path]:
-    """Return a bag's storage files compressed whole (``--compression-mode file``: ``.zstd``)."""
+    """
+    Return a bag's storage files compressed whole (``--compression-mode file``: ``.zstd``).
+
+    A ``.zstd`` beside its plain file is left out: the recorder compresses a closed split
+    before it removes the plain one, so the pair is a compression cut short.
+    """
     if path.is_file():
         return [path] if path.name.endswith(BAG_COMPRESSED_SUFFIXES) else []
-    return sorted(f for suffix in BAG_COMPRESSED_SUFFIXES for f in path.glob(f'*{suffix}'))
+    return sorted(f for suffix in BAG_COMPRESSED_SUFFIXES for f in path.glob(f'*{suffix}')
+                  if not f.with_name(f.name[:-len('.zstd')]).exists())
 
 
 def _unlisted_files(path: Path, files: Sequence[Path]) -> list[Path]:
@@ -479,10 +485,21 @@ def _open_without_metadata(path: Path, files: Sequence[Path], compressed: Sequen
                 LOG.warning('bag %s: %s does not decompress whole (%s); what does is read',
                             path, file.name, err)
         for file in files:
-            if file not in compressed:
+            if file in compressed:
+                continue
+            wal = _wal_of(file)
+            if wal is not None:
+                # Merged into a copy by the open below: the log is read too.
+                shutil.copy2(file, copy / file.name)
+                shutil.copy2(wal, copy / wal.name)
+            else:
                 (copy / file.name).symlink_to(file.resolve())
         reader, damage = open_bag(copy, shown_as=path, without_metadata=(
             'its metadata.yaml does not list every storage file' if unlisted else None))
+    except OSError as err:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise BagError(f'cannot read bag {path} through a temporary copy in {folder.parent}: '
+                       f'{err}') from err
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
         raise
@@ -535,10 +552,15 @@ def _open_with_wal(path: Path, files: Sequence[Path], logs: Sequence[Path]
         copy = folder / path.name
         if path.is_dir():
             copy.mkdir()
+            copied = {f.name for f in logs} | {f.name + '-wal' for f in logs}
             for item in path.iterdir():
                 # Not the shared-memory index of a log (-shm): SQLite rebuilds it from the log.
-                if item.is_file() and not item.name.endswith('-shm'):
+                if not item.is_file() or item.name.endswith('-shm'):
+                    continue
+                if item.name in copied or item.name == 'metadata.yaml':
                     shutil.copy2(item, copy / item.name)
+                else:
+                    (copy / item.name).symlink_to(item.resolve())
             copies = [copy / f.name for f in logs]
         else:
             shutil.copy2(path, copy)
@@ -561,6 +583,10 @@ def _open_with_wal(path: Path, files: Sequence[Path], logs: Sequence[Path]
                         "the 'resilient' storage preset that was not closed cleanly): read "
                         'with them, from a temporary copy', path, ', '.join(merged))
         reader, damage = open_bag(copy, shown_as=path)
+    except OSError as err:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise BagError(f'cannot merge the write-ahead logs of bag {path} in a temporary copy '
+                       f'in {folder.parent}: {err}') from err
     except BaseException:
         shutil.rmtree(folder, ignore_errors=True)
         raise

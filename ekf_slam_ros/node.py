@@ -456,6 +456,11 @@ class EkfSlamNode(Node):
 
     def _drain(self) -> None:
         for warning in self.pipeline.drain_warnings():
+            if warning.kind == 'clock_jump_back' and self._tf_buffer is not None:
+                # The driver's transforms are the earlier run's (newer than the new run's:
+                # they would be taken for it, and its own refused as too old). Cleared at the
+                # restart itself: the new run's transforms from then on are kept.
+                self._tf_buffer.clear()
             self._throttle(warning.kind, warning.message)
 
     def _restart_outputs(self, restarts: int) -> None:
@@ -463,10 +468,7 @@ class EkfSlamNode(Node):
         if restarts == self._restarts_seen:
             return
         self._restarts_seen = restarts
-        # The old path and markers are another run's, and so are the driver's transforms
-        # (newer than the new run's: they would be taken for it, the new ones refused as old).
-        if self._tf_buffer is not None:
-            self._tf_buffer.clear()
+        # The old path and markers are another run's.
         self._path.clear()
         self._last_result = None
         self._markers.reset()

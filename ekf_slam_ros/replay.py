@@ -1436,22 +1436,27 @@ def replay_over_dds(bag: Path, out_dir: Path, *, values: Mapping[str, object], c
         run.error(damage)
     try:
         plan = _plan(reader, config, namespace=namespace)
-    except ReplayError:
+        run.topics = plan.topics
+        store = get_typestore(Stores.ROS2_JAZZY)
+        params_path = out_dir / '.node_params.yaml'
+        _node_params_file(params_path, values, out_dir, namespace=namespace)
+        log_path = out_dir / 'node.log'
+        command = [*_node_command(), '--ros-args', '--params-file', str(params_path)]
+        if namespace != '/':
+            command += ['-r', f'__ns:={namespace}']
+        fqn = params.fully_qualified_name(namespace, NODE_NAME)
+        LOG.info('starting the node: %s', ' '.join(command))
+        log_file = log_path.open('w', encoding='utf-8')
+        try:
+            proc = subprocess.Popen(command, stdout=log_file, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, env=dict(os.environ))
+        except BaseException:
+            log_file.close()
+            raise
+    except BaseException:
+        # The reader may hold a temporary copy of the bag (a write-ahead log merged).
         reader.close()
         raise
-    run.topics = plan.topics
-    store = get_typestore(Stores.ROS2_JAZZY)
-    params_path = out_dir / '.node_params.yaml'
-    _node_params_file(params_path, values, out_dir, namespace=namespace)
-    log_path = out_dir / 'node.log'
-    command = [*_node_command(), '--ros-args', '--params-file', str(params_path)]
-    if namespace != '/':
-        command += ['-r', f'__ns:={namespace}']
-    fqn = params.fully_qualified_name(namespace, NODE_NAME)
-    LOG.info('starting the node: %s', ' '.join(command))
-    log_file = log_path.open('w', encoding='utf-8')
-    proc = subprocess.Popen(command, stdout=log_file, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, env=dict(os.environ))
     context = rclpy.Context()
     node = executor = spinner = None
     scans_sent = 0

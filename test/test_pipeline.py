@@ -211,6 +211,26 @@ def test_one_stale_sample_far_back_is_dropped_and_the_map_kept(stale):
     assert result.odom_pose[0] == pytest.approx(0.45, abs=1e-6)
 
 
+def test_two_unrelated_stale_samples_are_no_restart():
+    """A stale scan, a held scan of the old clock, then a stale wheel sample: still no reset."""
+    pipe = SlamPipeline(_config())
+    pipe.process_scan(_scan(100.0))
+    _straight_wheels(pipe, 100.0, 101.0, speed=0.3)
+    pipe.process_scan(_scan(101.0, pose=(0.3, 0.0, 0.0)))
+    landmarks = pipe.filter.num_landmarks
+    pipe.process_scan(_scan(50.0))                               # stale: waits
+    pipe.process_scan(_scan(101.02, pose=(0.306, 0.0, 0.0)))     # held for its control
+    # Taking the held scan shows the stale scan for what it is: this one waits alone.
+    pipe.add_wheel_positions(50.0, 0.0, 0.0)
+    assert pipe.restarts == 0 and pipe.filter.num_landmarks >= landmarks
+    for t in np.arange(101.03, 101.5 + 1e-9, 0.01):              # the old clock goes on
+        angle = 0.3 * (t - 100.0) / WHEEL_RADIUS
+        pipe.add_wheel_positions(float(t), angle, angle)
+    result = pipe.process_scan(_scan(101.5, pose=(0.45, 0.0, 0.0)))
+    assert pipe.restarts == 0 and 'clock_jump_back' not in pipe.warning_counts
+    assert result.odom_pose[0] == pytest.approx(0.45, abs=1e-6)
+
+
 def test_a_stale_sample_left_waiting_at_the_end_of_input_is_dropped():
     """Nothing came after it to decide: dropped as stale, counted, said."""
     pipe = SlamPipeline(_config())
@@ -300,6 +320,38 @@ def test_a_gap_in_the_wheel_readings_is_not_taken_for_a_wrap(wrapped):
     result = pipe.process_scan(_scan(stamps[-1], ranges=np.full(360, np.inf)))
     assert not pipe.warning_counts, pipe.warning_counts
     assert result.odom_pose[0] == pytest.approx(speed * (stamps[-1] - 1.0), abs=1e-9)
+
+
+def _modulo(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@pytest.mark.parametrize('case', ['stop_then_silent', 'outlier_stamp', 'batched_stamps'])
+def test_modulo_wheel_angles_gain_no_turn_that_did_not_happen(case):
+    """A silent driver after a stop, one stamp far ahead, stamps 1 ms apart: no extra turn."""
+    speed = 0.3                                            # 6 rad/s on a 5 cm wheel
+    pipe = SlamPipeline(_config(), scan_hold=0.0)
+    pipe.process_scan(_scan(1.0, ranges=np.full(360, np.inf)))
+    samples = []
+    if case == 'stop_then_silent':
+        samples = [(1.0 + 0.01 * i, speed * 0.01 * i) for i in range(1, 101)]
+        samples += [(5.0 + 0.01 * i, speed * 1.0) for i in range(50)]     # 3 s of silence
+        travel = speed * 1.0
+    elif case == 'outlier_stamp':
+        samples = [(1.0 + 0.01 * i + (100.0 if i == 100 else 0.0), speed * 0.01 * i)
+                   for i in range(1, 201)]
+        travel = speed * 2.0
+    else:
+        # Sampled every 20 ms, delivered in pairs, the second stamped 1 ms after the first.
+        samples = [(1.0 + 0.02 * i - (0.019 if i % 2 else 0.0), speed * 0.02 * i)
+                   for i in range(101)]
+        travel = speed * 2.0
+    for stamp, distance in samples:
+        angle = _modulo(distance / WHEEL_RADIUS)
+        pipe.add_wheel_positions(stamp, angle, angle)
+    result = pipe.process_scan(_scan(samples[-1][0] + 0.001, ranges=np.full(360, np.inf)))
+    assert result.odom_pose[0] == pytest.approx(travel, abs=0.01)
+    assert 'wheel_jump' not in pipe.warning_counts
 
 
 def test_odometry_teleport_is_ignored_with_a_warning():

@@ -839,6 +839,47 @@ def test_crashed_recording_of_file_compression(tmp_path, sim_run, sim_replay, me
     assert not list(Path(tempfile.gettempdir()).glob('ekf_slam_files_*'))
 
 
+def test_split_recordings_with_logs_pairs_and_no_room(tmp_path, sim_run, sim_bag, monkeypatch):
+    """A log in an unlisted split; a compression cut short beside its plain file; no room."""
+    zstd = bagio._zstd()
+    messages = list(_sim_messages(sim_run))
+    # A resilient-preset recording killed in its second split: metadata.yaml lists the first.
+    resilient = tmp_path / 'resilient'
+    _wal_recording(sim_bag, resilient, 0.2)
+    intact = tmp_path / 'intact'
+    write_bag(intact, messages, storage='sqlite3')
+    info = yaml.safe_load((intact / 'metadata.yaml').read_text())
+    info['rosbag2_bagfile_information']['relative_file_paths'] = ['rec_1.db3']
+    (resilient / 'metadata.yaml').write_text(yaml.safe_dump(info))
+    shutil.copy(next(intact.glob('*.db3')), resilient / 'rec_1.db3')     # a listed split
+    reader, _ = bagio.open_bag(resilient)
+    try:
+        total = sum(1 for _ in reader.messages())
+    finally:
+        reader.close()
+    assert total == 2 * len(messages)           # both splits whole, the log's messages too
+    # A split compressed (cut short) beside the plain file it was made from: the plain one.
+    pair = tmp_path / 'pair'
+    write_bag(pair, messages, storage='mcap')
+    (plain,) = pair.glob('*.mcap')
+    data = zstd.compress(plain.read_bytes())
+    (pair / (plain.name + '.zstd')).write_bytes(data[:len(data) // 2])
+    (pair / 'metadata.yaml').unlink()
+    reader, damage = bagio.open_bag(pair)
+    try:
+        assert sum(1 for _ in reader.messages()) == len(messages) and damage is None
+    finally:
+        reader.close()
+    # No room for the temporary copy: a clear error, nothing left behind.
+
+    def full(*args, **kwargs):
+        raise OSError(28, 'No space left on device')
+    monkeypatch.setattr(bagio.shutil, 'copy2', full)
+    with pytest.raises(bagio.BagError, match='No space left'):
+        bagio.open_bag(resilient)
+    assert not list(Path(tempfile.gettempdir()).glob('ekf_slam_*_*'))
+
+
 @pytest.mark.parametrize('given', ['folder', 'file'])
 def test_truncated_bag_of_per_message_compression(tmp_path, sim_run, sim_replay, given):
     """Each payload a zstd frame: salvaged decompressed, from the metadata or the magic number."""

@@ -345,6 +345,9 @@ CONTROL_LEAD_LIMIT = 0.5
 """Median lead (s) of control over the scans, at their arrival, that is reported."""
 
 _TWO_PI = 2.0 * math.pi
+WHEEL_AT_REST = 0.5
+"""Wheel rate (rad/s) below which a wheel counts as at rest when angles are unwrapped."""
+
 _WRAP_SLACK = 1e-6
 _WRAP_LIMIT = math.pi + _WRAP_SLACK
 """Largest |wheel angle| (rad) of a driver reporting angles modulo one turn in (−π, π]."""
@@ -422,7 +425,7 @@ class SlamPipeline:
         self._odom_pose = np.zeros(3)
         self._wheel_offset = (0.0, 0.0)
         self._last_wheel_angles: tuple[float, float] | None = None
-        self._last_wheel_rates = (0.0, 0.0)
+        self._last_wheel_directions = (0, 0)
         self._odom_offset = np.zeros(3)
         # (stamp, offset) of each change of the offset, the offset in effect from that sample on:
         # a scan processed after a later jump takes the offset of its own time.
@@ -656,19 +659,13 @@ class SlamPipeline:
             if stream == 'control':
                 self._drop_control_after(jump, used)
             return used
-        pending = self._backward.get(stream)
-        other = self._backward.get('control' if stream == 'scan' else 'scan')
-        if call is not None and other is None and (pending is None
-                                                   or pending.run < OUTLIER_MAX_RUN):
-            if pending is None:
-                self._backward[stream] = _BackwardJump(newest=last)
-            else:
-                pending.run += 1
-            self._deferred.append((stream, call[0], call[1]))
-            self._deferred_now = True
-            return None
-        # The held scans belong to the run before the restart.
+        if call is not None and self._waits(stream):
+            return self._defer(stream, last, call)
+        # The held scans belong to the run before the restart. Taking them may show the
+        # other stream's waiting samples to be stale: then this one waits as well.
         self._flush_held()
+        if call is not None and self._waits(stream):
+            return self._defer(stream, last, call)
         # In localization the map is given and fixed: a restart relocalises in it.
         keep_map = self.config.ekf.mode == 'localization'
         self._warn('clock_jump_back',
@@ -685,6 +682,23 @@ class SlamPipeline:
         # one: each taken again from the start, as if the run had begun with it.
         for _, method, args in waiting:
             method(*args)
+        self._deferred_now = True
+        return None
+
+    def _waits(self, stream: str) -> bool:
+        """Whether a sample of ``stream`` far back waits (rather than making a restart)."""
+        pending = self._backward.get(stream)
+        other = self._backward.get('control' if stream == 'scan' else 'scan')
+        return other is None and (pending is None or pending.run < OUTLIER_MAX_RUN)
+
+    def _defer(self, stream: str, last: float,
+               call: tuple[Callable[..., Any], tuple]) -> None:
+        pending = self._backward.get(stream)
+        if pending is None:
+            self._backward[stream] = _BackwardJump(newest=last)
+        else:
+            pending.run += 1
+        self._deferred.append((stream, call[0], call[1]))
         self._deferred_now = True
         return None
 
@@ -795,40 +809,41 @@ class SlamPipeline:
         Take a wheel angle that went once round (±2π) as the turn it is, not a jump back.
 
         Some drivers report each wheel's angle modulo one turn, in (−π, π] or in [0, 2π).
-        Between two readings of one of those ranges, the change is read as the one of
-        change − 2π, change and change + 2π nearest to the wheel's last rate times the time
-        ``dt`` (s) since the last reading: a wrap moves the reading by a turn, while a gap in
-        the readings (a dropout) moves the wheel by its rate times the gap. At rest that is
-        the smallest of the three (a change of more than π in one sample, 10 cm for a 3.3 cm
-        wheel, is the wrap). Cumulative angles start in those ranges too (an encoder at 0 after
-        boot): a gap of half a turn in their first turn is then the motion it is. Angles out
-        of those ranges are cumulative and never unwrapped.
+        Between two readings of one of those ranges the change is read as one of change − 2π,
+        change and change + 2π: the smallest that does not reverse the wheel's last direction
+        (at rest, the smallest of the three: a change of more than π in one sample, 10 cm for
+        a 3.3 cm wheel, is the wrap). A wrap of a turning wheel reads as a turn backwards; a
+        gap in the readings (a dropout) as the motion it is, also in the first turn of a
+        cumulative encoder that starts at 0. Angles out of those ranges are cumulative and
+        never unwrapped. ``dt`` (s) is the time since the last reading.
         """
         previous = self._last_wheel_angles
-        rates = self._last_wheel_rates
+        directions = self._last_wheel_directions
         self._last_wheel_angles = (left, right)
         if previous is None:
-            self._last_wheel_rates = (0.0, 0.0)
+            self._last_wheel_directions = (0, 0)
             return
         offsets = list(self._wheel_offset)
-        new_rates = list(rates)
+        new_directions = list(directions)
+        interval = max(dt, _NOMINAL_JUMP_DT)
         for side, (before, now) in enumerate(zip(previous, (left, right))):
             change = now - before
             wrapping = (abs(before) <= _WRAP_LIMIT and abs(now) <= _WRAP_LIMIT) or (
                 -_WRAP_SLACK <= min(before, now) and max(before, now) <= _TWO_PI + _WRAP_SLACK)
             if wrapping:
-                expected = rates[side] * dt if dt > 0.0 else 0.0
-                turns = min((0, -1, 1), key=lambda k: abs(change + k * _TWO_PI - expected))
+                going = directions[side]
+                turns = min((k for k in (0, -1, 1) if (change + k * _TWO_PI) * going >= 0.0),
+                            key=lambda k: abs(change + k * _TWO_PI))
                 change += turns * _TWO_PI
                 offsets[side] += turns * _TWO_PI * self.config.wheel_radius
-            if dt > 0.0:
-                # A change faster than the wheels turn is an encoder reset (warned about as
-                # a wheel jump): no rate to predict the next change from.
-                plausible = (self.config.wheel_radius * abs(change)
-                             <= self.config.max_wheel_speed * dt + 0.05)
-                new_rates[side] = change / dt if plausible else 0.0
+            # The direction the wheel turns in, from a change the wheels can make; none at rest
+            # or after an encoder reset (warned about as a wheel jump).
+            plausible = (self.config.wheel_radius * abs(change)
+                         <= self.config.max_wheel_speed * interval + 0.05)
+            turning = abs(change) >= WHEEL_AT_REST * max(dt, 1e-3)
+            new_directions[side] = (1 if change > 0.0 else -1) if plausible and turning else 0
         self._wheel_offset = (offsets[0], offsets[1])
-        self._last_wheel_rates = (new_rates[0], new_rates[1])
+        self._last_wheel_directions = (new_directions[0], new_directions[1])
 
     def add_wheel_velocities(self, stamp: float, left: float, right: float) -> None:
         """Integrate wheel angular velocities (rad/s) measured at ``stamp`` (s)."""
