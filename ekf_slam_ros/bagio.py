@@ -26,6 +26,7 @@ Two clocks are kept apart:
 from __future__ import annotations
 
 from collections import Counter
+from contextlib import contextmanager
 from dataclasses import dataclass
 import logging
 import math
@@ -423,6 +424,30 @@ def open_bag(path: str | Path, *, shown_as: str | Path | None = None,
                      + (f': {"; ".join(salvage.problems)}' if salvage.problems else ''))
 
 
+@contextmanager
+def _temporary_copy(path: Path, doing: str, prefix: str) -> Iterator[Path]:
+    """
+    Give a new temporary folder for a copy of bag ``path``; remove it if the work fails.
+
+    On success the folder stays (a :class:`_TemporaryCopyReader` removes it when closed). An
+    ``OSError`` (no room, no permission) becomes a :class:`BagError` that names the folder.
+    """
+    import tempfile
+    try:
+        folder = Path(tempfile.mkdtemp(prefix=prefix))
+    except OSError as err:
+        raise BagError(f'cannot {doing} bag {path} in a temporary copy: {err}') from err
+    try:
+        yield folder
+    except OSError as err:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise BagError(f'cannot {doing} bag {path} in a temporary copy in {folder.parent}: '
+                       f'{err}') from err
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+
+
 def _compressed_files(path: Path) -> list[Path]:
     """
     Return a bag's storage files compressed whole (``--compression-mode file``: ``.zstd``).
@@ -462,9 +487,7 @@ def _open_without_metadata(path: Path, files: Sequence[Path], compressed: Sequen
     from a temporary folder holding every split (decompressed, or linked to), without the
     metadata, as a bag whose metadata is missing.
     """
-    import tempfile
-    folder = Path(tempfile.mkdtemp(prefix='ekf_slam_files_'))
-    try:
+    with _temporary_copy(path, 'read', 'ekf_slam_files_') as folder:
         copy = folder / (path.name if path.is_dir() else path.name.split('.')[0])
         copy.mkdir()
         if unlisted:
@@ -496,13 +519,6 @@ def _open_without_metadata(path: Path, files: Sequence[Path], compressed: Sequen
                 (copy / file.name).symlink_to(file.resolve())
         reader, damage = open_bag(copy, shown_as=path, without_metadata=(
             'its metadata.yaml does not list every storage file' if unlisted else None))
-    except OSError as err:
-        shutil.rmtree(folder, ignore_errors=True)
-        raise BagError(f'cannot read bag {path} through a temporary copy in {folder.parent}: '
-                       f'{err}') from err
-    except BaseException:
-        shutil.rmtree(folder, ignore_errors=True)
-        raise
     return _TemporaryCopyReader(reader, folder), damage
 
 
@@ -546,9 +562,7 @@ def _open_with_wal(path: Path, files: Sequence[Path], logs: Sequence[Path]
     log merged into its copy there (the recording is left as it is) and the copy read.
     """
     import sqlite3
-    import tempfile
-    folder = Path(tempfile.mkdtemp(prefix='ekf_slam_wal_'))
-    try:
+    with _temporary_copy(path, 'merge the write-ahead logs of', 'ekf_slam_wal_') as folder:
         copy = folder / path.name
         if path.is_dir():
             copy.mkdir()
@@ -583,13 +597,6 @@ def _open_with_wal(path: Path, files: Sequence[Path], logs: Sequence[Path]
                         "the 'resilient' storage preset that was not closed cleanly): read "
                         'with them, from a temporary copy', path, ', '.join(merged))
         reader, damage = open_bag(copy, shown_as=path)
-    except OSError as err:
-        shutil.rmtree(folder, ignore_errors=True)
-        raise BagError(f'cannot merge the write-ahead logs of bag {path} in a temporary copy '
-                       f'in {folder.parent}: {err}') from err
-    except BaseException:
-        shutil.rmtree(folder, ignore_errors=True)
-        raise
     return _TemporaryCopyReader(reader, folder), damage
 
 
