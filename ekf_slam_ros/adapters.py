@@ -312,21 +312,15 @@ def laser_mount_from_transforms(transforms: Iterable[_StaticTransform], base_fra
         transforms do not lead from the laser frame up to the robot frame.
 
     """
+    from scipy.spatial.transform import Rotation
     parent_of: dict[str, tuple[str, np.ndarray]] = {}
     for parent, child, xyz, quat in transforms:
-        qx, qy, qz, qw = (float(v) for v in quat)
-        norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-        if not (norm > 0.0 and math.isfinite(norm)):
-            continue
-        qx, qy, qz, qw = qx / norm, qy / norm, qz / norm, qw / norm
         T = np.eye(4)
-        T[:3, :3] = [[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw),
-                      2 * (qx * qz + qy * qw)],
-                     [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz),
-                      2 * (qy * qz - qx * qw)],
-                     [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw),
-                      1 - 2 * (qx * qx + qy * qy)]]
-        T[:3, 3] = [float(v) for v in xyz]
+        try:
+            T[:3, :3] = Rotation.from_quat(np.asarray(quat, dtype=float)).as_matrix()
+        except ValueError:                                 # a zero or non-finite quaternion
+            continue
+        T[:3, 3] = np.asarray(xyz, dtype=float)
         parent_of[str(child).lstrip('/')] = (str(parent).lstrip('/'), T)
     base, frame = base_frame.lstrip('/'), laser_frame.lstrip('/')
     pose = np.eye(4)

@@ -388,7 +388,7 @@ def open_bag(path: str | Path, *, shown_as: str | Path | None = None,
         return _open_without_metadata(path, files, compressed, unlisted)
     logs = [f for f in files if _wal_of(f) is not None]
     if logs:
-        return _open_with_wal(path, files, logs)
+        return _open_with_wal(path, logs)
     target: Path | None = path
     if path.is_dir() and not (path / 'metadata.yaml').exists():
         if not files:
@@ -550,8 +550,7 @@ class _TemporaryCopyReader:
             shutil.rmtree(self._folder, ignore_errors=True)
 
 
-def _open_with_wal(path: Path, files: Sequence[Path], logs: Sequence[Path]
-                   ) -> tuple[Any, str | None]:
+def _open_with_wal(path: Path, logs: Sequence[Path]) -> tuple[Any, str | None]:
     """
     Open a sqlite3 bag whose newest messages are still in SQLite write-ahead logs.
 

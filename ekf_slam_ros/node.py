@@ -468,7 +468,10 @@ class EkfSlamNode(Node):
         if restarts == self._restarts_seen:
             return
         self._restarts_seen = restarts
-        # The old path and markers are another run's.
+        self._clear_outputs()                  # the old path and markers are another run's
+
+    def _clear_outputs(self) -> None:
+        """Forget the path and the published markers (a DELETEALL): a new run starts."""
         self._path.clear()
         self._last_result = None
         self._markers.reset()
@@ -764,11 +767,7 @@ class EkfSlamNode(Node):
             # The map is fixed in localization: a reset restarts the pose only.
             self.pipeline.filter.load_map_dict(self._loaded_map)
             restored = f'; the fixed map ({self.pipeline.filter.num_landmarks} landmarks) kept'
-        self._path.clear()
-        self._last_result = None
-        self._markers.reset()
-        stamp = self.get_clock().now().nanoseconds * 1e-9
-        self._landmark_pub.publish(adapters.delete_all_markers(self.config.map_frame, stamp))
+        self._clear_outputs()
         response.success = True
         response.message = 'filter reset to the origin' + restored
         self.get_logger().info(response.message)

@@ -1225,7 +1225,7 @@ def _check_laser_mount(reader: Any, plan: _Plan, config: Any, run: ReplayRun, *,
     scans = [c for c in plan.connections if plan.kind[c.id] == 'scan']
     if not static or not scans:
         return
-    store = get_typestore(Stores.ROS2_JAZZY)
+    store = bagio.typestore()
     try:
         frame = ''
         for conn, _, raw in reader.messages(connections=scans):

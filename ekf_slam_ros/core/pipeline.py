@@ -370,16 +370,6 @@ class _ForwardJump:
     """Samples received on the new clock so far."""
 
 
-@dataclass
-class _BackwardJump:
-    """The clock of one input stream jumped back: its samples wait until that is decided."""
-
-    newest: float
-    """The newest stamp (s, as used) before the jump."""
-    run: int = 1
-    """Samples received on the older clock so far."""
-
-
 def _lerp(v0: np.ndarray, v1: np.ndarray, weight: float) -> np.ndarray:
     return v0 + weight * (v1 - v0)
 
@@ -434,8 +424,10 @@ class SlamPipeline:
         self._last_control_stamp: float | None = None
         self._last_raw_control_stamp = 0.0
         self._jump_dt = _NOMINAL_JUMP_DT
+        self._raw_control_dt = 0.0
         self._forward: dict[str, _ForwardJump] = {}
-        self._backward: dict[str, _BackwardJump] = {}
+        # Per stream whose clock jumped back: its newest stamp (s, as used) before the jump.
+        self._backward: dict[str, float] = {}
         self._deferred_now = False
         self.restarts = 0
         # (stream, call, arguments) of the samples that wait for a jump back to be decided.
@@ -660,12 +652,14 @@ class SlamPipeline:
                 self._drop_control_after(jump, used)
             return used
         if call is not None and self._waits(stream):
-            return self._defer(stream, last, call)
+            self._defer(stream, last, call)
+            return None
         # The held scans belong to the run before the restart. Taking them may show the
         # other stream's waiting samples to be stale: then this one waits as well.
         self._flush_held()
         if call is not None and self._waits(stream):
-            return self._defer(stream, last, call)
+            self._defer(stream, last, call)
+            return None
         # In localization the map is given and fixed: a restart relocalises in it.
         keep_map = self.config.ekf.mode == 'localization'
         self._warn('clock_jump_back',
@@ -685,27 +679,24 @@ class SlamPipeline:
         self._deferred_now = True
         return None
 
+    def _waiting_of(self, stream: str) -> int:
+        return sum(1 for s, _, _ in self._deferred if s == stream)
+
     def _waits(self, stream: str) -> bool:
         """Whether a sample of ``stream`` far back waits (rather than making a restart)."""
-        pending = self._backward.get(stream)
-        other = self._backward.get('control' if stream == 'scan' else 'scan')
-        return other is None and (pending is None or pending.run < OUTLIER_MAX_RUN)
+        other = 'control' if stream == 'scan' else 'scan'
+        return other not in self._backward and self._waiting_of(stream) < OUTLIER_MAX_RUN
 
     def _defer(self, stream: str, last: float,
                call: tuple[Callable[..., Any], tuple]) -> None:
-        pending = self._backward.get(stream)
-        if pending is None:
-            self._backward[stream] = _BackwardJump(newest=last)
-        else:
-            pending.run += 1
+        self._backward.setdefault(stream, last)
         self._deferred.append((stream, call[0], call[1]))
         self._deferred_now = True
-        return None
 
     def _drop_deferred(self, stream: str, what: str, stamp: float) -> None:
         """Drop a stream's waiting samples: its clock went on from before its jump back."""
-        pending = self._backward.pop(stream)
-        dropped = sum(1 for s, _, _ in self._deferred if s == stream)
+        newest = self._backward.pop(stream)
+        dropped = self._waiting_of(stream)
         self._deferred = [item for item in self._deferred if item[0] != stream]
         if stream == 'scan':
             self.skipped['scan_stamp_outlier'] += dropped
@@ -713,7 +704,7 @@ class SlamPipeline:
                  if math.isfinite(stamp) else 'were the last input')
         self._warn('stamp_outlier',
                    f'{dropped} {stream} sample(s) stamped more than max_stamp_regression '
-                   f'before the newest ({pending.newest:.6f} s) {after}: stale samples, '
+                   f'before the newest ({newest:.6f} s) {after}: stale samples, '
                    'dropped; the filter goes on')
 
     def _drop_control_after(self, jump: _ForwardJump, stamp: float) -> None:
@@ -747,6 +738,7 @@ class SlamPipeline:
         # stamps, never less than a nominal interval: real logs have stamps 1 ms apart for
         # samples 0.2 s apart, and a clamped stamp says nothing of the time that passed.
         raw_dt = stamp - self._last_raw_control_stamp if previous is not None else 0.0
+        self._raw_control_dt = raw_dt
         self._jump_dt = max(raw_dt, _NOMINAL_JUMP_DT)
         if raw_dt > 0.0:
             self._control_intervals.append(raw_dt)
@@ -771,8 +763,6 @@ class SlamPipeline:
             self._warn('wheel_nan', f'wheel positions ({left!r}, {right!r}) are not finite; '
                        'sample skipped')
             return
-        since = stamp - self._last_raw_control_stamp if self._last_control_stamp is not None \
-            else 0.0
         used = self._accept_control(stamp, 'wheel', (self.add_wheel_positions,
                                                      (stamp, left, right)))
         if used is None:
@@ -780,7 +770,7 @@ class SlamPipeline:
         # Plain floats: a few operations per sample, at the encoders' rate.
         radius = self.config.wheel_radius
         left, right = float(left), float(right)
-        self._unwrap_wheels(left, right, since)
+        self._unwrap_wheels(left, right)
         travel_l = radius * left
         travel_r = radius * right
         offset_l, offset_r = self._wheel_offset
@@ -804,7 +794,7 @@ class SlamPipeline:
         self._velocity = None
         self._release_held()
 
-    def _unwrap_wheels(self, left: float, right: float, dt: float) -> None:
+    def _unwrap_wheels(self, left: float, right: float) -> None:
         """
         Take a wheel angle that went once round (±2π) as the turn it is, not a jump back.
 
@@ -815,7 +805,7 @@ class SlamPipeline:
         a 3.3 cm wheel, is the wrap). A wrap of a turning wheel reads as a turn backwards; a
         gap in the readings (a dropout) as the motion it is, also in the first turn of a
         cumulative encoder that starts at 0. Angles out of those ranges are cumulative and
-        never unwrapped. ``dt`` (s) is the time since the last reading.
+        never unwrapped.
         """
         previous = self._last_wheel_angles
         directions = self._last_wheel_directions
@@ -825,7 +815,7 @@ class SlamPipeline:
             return
         offsets = list(self._wheel_offset)
         new_directions = list(directions)
-        interval = max(dt, _NOMINAL_JUMP_DT)
+        dt = self._raw_control_dt                          # since the last reading (s)
         for side, (before, now) in enumerate(zip(previous, (left, right))):
             change = now - before
             wrapping = (abs(before) <= _WRAP_LIMIT and abs(now) <= _WRAP_LIMIT) or (
@@ -839,7 +829,7 @@ class SlamPipeline:
             # The direction the wheel turns in, from a change the wheels can make; none at rest
             # or after an encoder reset (warned about as a wheel jump).
             plausible = (self.config.wheel_radius * abs(change)
-                         <= self.config.max_wheel_speed * interval + 0.05)
+                         <= self.config.max_wheel_speed * self._jump_dt + 0.05)
             turning = abs(change) >= WHEEL_AT_REST * max(dt, 1e-3)
             new_directions[side] = (1 if change > 0.0 else -1) if plausible and turning else 0
         self._wheel_offset = (offsets[0], offsets[1])
